@@ -161,6 +161,26 @@ class MapSnapshot(Message):
         return self
 
 
+class MapQuality(Message):
+    """Live quality of one learner stream's map against the world's ground truth (equation 10)."""
+
+    schema_name: ClassVar[str] = "irmap.MapQuality"
+    version: ClassVar[int] = 1
+    key_template: ClassVar[str] = "{robot}/quality/{learner}"
+
+    robot: Name
+    learner: Name
+    #: sequence number of the last scan integrated (-1 before the first)
+    seq: Annotated[int, Field(ge=-1)]
+    scans_integrated: Annotated[int, Field(ge=0)]
+    #: equation (10) over the observed cells of the world, and over those truly occupied
+    #: (the grid publishes none before both are defined)
+    fitness_all: Annotated[Finite, Field(ge=0, le=1)]
+    fitness_occupied: Annotated[Finite, Field(ge=0, le=1)]
+    #: share of the ground truth's cells (arena and walls) observed
+    coverage: Annotated[Finite, Field(ge=0, le=1)]
+
+
 class Progress(Message):
     """The last scan a node has fully processed: the simulator's flow control."""
 
@@ -209,7 +229,7 @@ class NodeStatus(Message):
 
 #: schema name -> message class: the registry the codec decodes with.
 MESSAGES: dict[str, type[Message]] = {
-    m.schema_name: m for m in (Scan, IsmPatch, MapSnapshot, Progress, RunState, NodeStatus)
+    m.schema_name: m for m in (Scan, IsmPatch, MapSnapshot, MapQuality, Progress, RunState, NodeStatus)
 }
 
 #: ``irmap/<session>/@node/<name>``: a node's liveliness token.

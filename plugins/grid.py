@@ -3,6 +3,7 @@
 Subscribes to ``<robot>/ism/<learner>`` for each learner it maps, integrates
 each scan's patch once (the paper's equation 8 with a prior of 0.5), counts
 duplicates and gaps, publishes a ``MapSnapshot`` per stream at a modest rate
+(and, when it knows the world, a ``MapQuality``: the live fitness of equation 10)
 and a ``Progress`` (the last scan integrated by every stream) for the
 simulator's flow control. When its run ends it writes
 ``<out>/maps/<learner>.npz`` and the ROS map_server pair, and, when it knows
@@ -16,7 +17,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from framework.messages import IsmPatch, MapSnapshot, Name, Progress, RunState
+from framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, Progress, RunState
 from framework.node import Node
 from framework.png import write_png
 from plugins.map_image import map_rgb, side_by_side, truth_on
@@ -133,6 +134,12 @@ class GridNode(Node):
     def _publish_snapshots(self) -> None:
         for s in self.streams.values():
             self.ctx.publish(self.snapshot(s), lossless=False)
+            q = self._fitness(s)
+            if q and np.isfinite(q["fitness_all"]) and np.isfinite(q["fitness_occupied"]):
+                self.ctx.publish(MapQuality(robot=self.config.robot, learner=s.name, seq=s.last_seq,
+                                            scans_integrated=len(s.integrated), fitness_all=q["fitness_all"],
+                                            fitness_occupied=q["fitness_occupied"], coverage=q["coverage"]),
+                                 lossless=False)
 
     def run(self) -> int:
         self.ctx.spin(period=1.0 / self.config.snapshot_hz, tick=self._publish_snapshots)
