@@ -24,7 +24,7 @@ from pathlib import Path
 
 import zenoh
 
-from framework.errors import BusError
+from framework.errors import BusError, IrmapError
 
 log = logging.getLogger(__name__)
 
@@ -149,6 +149,9 @@ class Bus:
             try:
                 for reply_key, reply, encoding in handler(str(query.key_expr), payload):
                     query.reply(reply_key, reply, encoding=encoding)
+            except IrmapError as exc:  # a refusal the asker caused (a model that does not fit): one line
+                log.warning("query on %s refused: %s", key, str(exc).splitlines()[0])
+                query.reply_err(str(exc).encode())
             except Exception as exc:  # a handler's bug must not kill the node
                 log.exception("query handler for %s failed", key)
                 query.reply_err(str(exc).encode())

@@ -227,9 +227,49 @@ class NodeStatus(Message):
     extra: dict[str, Finite] = Field(default_factory=dict)
 
 
+class SwapRequest(Message):
+    """Asks a learner node to serve another model: the query payload of ``irmap swap`` (never published)."""
+
+    schema_name: ClassVar[str] = "irmap.SwapRequest"
+    version: ClassVar[int] = 1
+    key_template: ClassVar[str] = "{robot}/swap/{learner}"
+
+    robot: Name
+    #: the learner node asked (its node name, the ``learner`` of its patches)
+    learner: Name
+    #: the model file's name on the sender's side, for logs only (never used as a path)
+    name: Annotated[str, Field(min_length=1, max_length=255)]
+    #: the whole ``.onnx`` file: the node needs nothing of the sender's filesystem
+    model: Annotated[bytes, Field(min_length=1)]
+
+
+class SwapReply(Message):
+    """A learner's answer to a ``SwapRequest`` it accepted (a refusal is an error reply saying why)."""
+
+    schema_name: ClassVar[str] = "irmap.SwapReply"
+    version: ClassVar[int] = 1
+    #: the request's key: a reply must be on a key the query matches
+    key_template: ClassVar[str] = "{robot}/swap/{learner}"
+
+    robot: Name
+    learner: Name
+    #: the first scan the new model answers (the last one processed + 1); every scan before it was
+    #: answered by the old model
+    takeover_seq: Annotated[int, Field(ge=0)]
+    old_hash: Annotated[str, Field(min_length=1, max_length=128)]
+    new_hash: Annotated[str, Field(min_length=1, max_length=128)]
+    #: the new model's ``irmap.learner``, feature set and version (learners_onnx/contract.py)
+    model_learner: Annotated[str, Field(min_length=1, max_length=128)]
+    feature_set: Annotated[str, Field(min_length=1, max_length=128)]
+    feature_version: Annotated[int, Field(ge=0)]
+    #: where the node stored the file it now serves
+    path: Annotated[str, Field(min_length=1, max_length=4096)]
+
+
 #: schema name -> message class: the registry the codec decodes with.
 MESSAGES: dict[str, type[Message]] = {
-    m.schema_name: m for m in (Scan, IsmPatch, MapSnapshot, MapQuality, Progress, RunState, NodeStatus)
+    m.schema_name: m
+    for m in (Scan, IsmPatch, MapSnapshot, MapQuality, Progress, RunState, NodeStatus, SwapRequest, SwapReply)
 }
 
 #: ``irmap/<session>/@node/<name>``: a node's liveliness token.

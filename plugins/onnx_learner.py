@@ -53,6 +53,21 @@ load-time test did not cover) get log-odds 0 (no information) and are counted
 (``nonfinite_cells`` in the metrics): the map never receives NaN and the scan
 still counts as processed. Timing of each scan's step (features + inference)
 is in ``metrics.json`` (``learners.<node>``) and the status ``extra``.
+
+**Hot swap.** The node answers ``SwapRequest`` queries on
+``<robot>/swap/<node name>`` (``irmap swap``, :mod:`plugins.swap_cli`): it
+stores the file sent under ``<out>/models/<node>/<hash>.onnx``, checks it
+with :func:`~learners_onnx.contract.load_model` and, if it fits, serves it
+from the next scan on; if not, the error reply says why and the old model
+goes on. Queries are answered in the node thread (``NodeContext.serve``),
+between two scans, so every scan is answered by exactly one model, and the
+reply's ``takeover_seq`` (last scan processed + 1) is the first the new one
+answers. ``swap:`` in the config schedules swaps in *simulated* time: each
+model takes over at the first scan whose ``t`` is ``>= at_s``, so a manifest
+and seed give the same map on any machine; every scheduled model is checked
+in ``setup()``, so a bad one fails the node before it is alive. A scheduled
+swap happens at its time whatever was swapped in by query before it. Each
+swap is listed in ``metrics.json`` (``learners.<node>.swaps``).
 """
 
 from __future__ import annotations
@@ -60,15 +75,20 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, FilePath
+from pydantic import BaseModel, ConfigDict, Field, FilePath, field_validator
 
-from framework.messages import IsmPatch, Name, Progress, Scan
+from framework import codec
+from framework.errors import ModelError
+from framework.messages import IsmPatch, Name, Progress, Scan, SwapReply, SwapRequest
 from framework.node import Node
 from plugins.occupancy import logodds as logit
 from sim_pybullet.khepera3 import PAPER_RESOLUTION
+
+if TYPE_CHECKING:
+    from learners_onnx.contract import ServedModel
 
 #: See the module docstring: ~7 scans per cell moved at cruise speed count as one observation.
 DEFAULT_GAIN = 0.15
@@ -76,6 +96,18 @@ DEFAULT_GAIN = 0.15
 DEFAULT_MAX_ABS_LOGODDS = 1.0
 #: Step times kept for the once-a-second status (the metrics use every one).
 _RECENT_STEPS = 500
+#: How long a swap query may wait for the node thread: longer than ``irmap swap``'s
+#: default wait, so the CLI gives up first (flow control keeps the wait to a few scans).
+SWAP_ANSWER_TIMEOUT_S = 60.0
+
+
+class ScheduledSwap(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    #: simulated time (the Scan's ``t``, s): the model takes over at the first scan with t >= at_s
+    at_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    #: the .onnx file, checked against the contract in setup()
+    model: FilePath
 
 
 class Config(BaseModel):
@@ -97,6 +129,18 @@ class Config(BaseModel):
     #: has no opinion on them, and a cell "observed" at p = 0.5 still costs
     #: 0.5 of error in equation (10)
     min_abs_logodds: Annotated[float, Field(ge=0)] = 0.0
+    #: models to serve from given simulated times on, at_s strictly ascending
+    swap: list[ScheduledSwap] = Field(default_factory=list)
+
+    @field_validator("swap")
+    @classmethod
+    def _schedule_ascending(cls, swap: list[ScheduledSwap]) -> list[ScheduledSwap]:
+        times = [s.at_s for s in swap]
+        for i, (a, b) in enumerate(zip(times, times[1:])):
+            if not a < b:
+                raise ValueError(f"swap[{i + 1}].at_s is {b:g}, not after swap[{i}].at_s {a:g}: "
+                                 f"list the swaps in the order they happen, each at its own time")
+        return swap
 
 
 def scan_logodds(p: np.ndarray, prior: float | None, gain: float, max_abs: float) -> tuple[np.ndarray, int]:
@@ -123,9 +167,15 @@ class OnnxLearnerNode(Node):
         from learners_onnx.features import cells_in_range
 
         cfg: Config = self.config
-        self.model = load_model(cfg.model, resolution=cfg.resolution)  # ModelError: the node does not start
+        model = load_model(cfg.model, resolution=cfg.resolution)  # ModelError: the node does not start
+        self.schedule = self._load_schedule()  # the same, for every scheduled model
+        self.model = model
+        self._next_swap = 0
+        #: every model change: {seq, from, to, path, source} (metrics.json)
+        self.swaps: list[dict] = []
+        self.swaps_refused = 0
         self._cells_in_range = cells_in_range
-        self.prior = self.model.class_prior if cfg.prior == "training" else cfg.prior
+        self.prior = self._prior_of(self.model)
         self.last_seq = -1
         self.steps_ms: list[float] = []
         # the status thread reads what the node thread appends
@@ -136,10 +186,76 @@ class OnnxLearnerNode(Node):
                           cfg.model, self.model.hash, self.model.feature_set.name, self.model.feature_set.version,
                           self.model.class_prior, "none" if self.prior is None else f"{self.prior:.4f}", cfg.gain,
                           cfg.max_abs_logodds)
+        for at_s, m in self.schedule:
+            self.ctx.log.info("scheduled: %s (hash %s) from simulated t = %g s", m.path, m.hash, at_s)
         self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot))
+        self.ctx.serve(SwapRequest.key_pattern(self.ctx.session, robot=cfg.robot, learner=self.ctx.name),
+                       self._on_swap, timeout=SWAP_ANSWER_TIMEOUT_S)
+
+    def _load_schedule(self) -> list[tuple[float, ServedModel]]:
+        """Every scheduled model, loaded and checked now; one ModelError listing all that do not fit."""
+        from learners_onnx.contract import load_model
+
+        cfg: Config = self.config
+        out, problems = [], []
+        for i, entry in enumerate(cfg.swap):
+            try:
+                out.append((entry.at_s, load_model(entry.model, resolution=cfg.resolution)))
+            except ModelError as exc:
+                problems += [f"swap[{i}] (at_s {entry.at_s:g}): {exc.headline}", *(f"  {p}" for p in exc.problems)]
+        if problems:
+            raise ModelError(f"{self.ctx.name}: the swap schedule names models that cannot be served", problems)
+        return out
+
+    def _prior_of(self, model: ServedModel) -> float | None:
+        return model.class_prior if self.config.prior == "training" else self.config.prior
+
+    def _take(self, model: ServedModel, seq: int, source: str) -> None:
+        """Serve ``model`` from scan ``seq`` on (called in the node thread, between two scans)."""
+        old = self.model
+        self.swaps.append({"seq": seq, "from": old.hash, "to": model.hash, "path": str(model.path),
+                           "source": source})
+        self.model, self.prior = model, self._prior_of(model)
+        self.ctx.log.info("swap (%s): from scan %d, %s (hash %s, %s on %s v%d) replaces hash %s", source, seq,
+                          model.path, model.hash, model.learner, model.feature_set.name, model.feature_set.version,
+                          old.hash)
+
+    def _on_swap(self, key: str, payload: bytes) -> list[SwapReply]:
+        """Check the model sent, then serve it from the next scan; a refusal raises (an error reply saying why)."""
+        from learners_onnx.contract import file_hash, load_model
+
+        cfg: Config = self.config
+        req = codec.decode_as(SwapRequest, payload)  # DecodeError: the reply says what is wrong with it
+        if req.key(self.ctx.session) != SwapRequest.key_pattern(self.ctx.session, robot=cfg.robot,
+                                                                learner=self.ctx.name):
+            return []  # a wildcard query meant for another learner
+        digest = file_hash(req.model)
+        old, seq = self.model, self.last_seq + 1
+        if digest != old.hash:
+            path = self.ctx.out_dir / "models" / self.ctx.name / f"{digest}.onnx"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(req.model)
+            try:
+                model = load_model(path, resolution=cfg.resolution)
+            except ModelError as exc:
+                self.swaps_refused += 1
+                path.unlink(missing_ok=True)  # the stored copy's name would only mislead: name the sender's
+                refusal = ModelError(f"{self.ctx.name} refused {req.name} ({len(req.model)} bytes, hash {digest}): "
+                                     f"not a usable irmap model; it goes on serving {old.hash} ({old.path.name})",
+                                     exc.problems)
+                self.ctx.log.warning("%s", refusal)
+                raise refusal from None
+            self._take(model, seq, "query")
+        m = self.model
+        return [SwapReply(robot=cfg.robot, learner=self.ctx.name, takeover_seq=seq, old_hash=old.hash,
+                          new_hash=m.hash, model_learner=m.learner, feature_set=m.feature_set.name,
+                          feature_version=m.feature_set.version, path=str(m.path))]
 
     def _on_scan(self, scan: Scan) -> None:
         cfg: Config = self.config
+        while self._next_swap < len(self.schedule) and scan.t >= self.schedule[self._next_swap][0]:
+            self._take(self.schedule[self._next_swap][1], scan.seq, "schedule")
+            self._next_swap += 1
         m = self.model
         pose = scan.pose_true if cfg.pose == "true" else scan.pose_odom
         t0 = time.perf_counter()
@@ -182,6 +298,7 @@ class OnnxLearnerNode(Node):
             "max_abs_logodds": self.config.max_abs_logodds,
             "scans": len(self.steps_ms), "nonfinite_cells": self.nonfinite_cells,
             "step_ms_median": med, "step_ms_p99": p99,
+            "swaps": self.swaps, "swaps_refused": self.swaps_refused,
         }}}
 
     def status_extra(self) -> dict[str, float]:

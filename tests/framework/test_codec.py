@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 
 from framework import codec
 from framework.errors import DecodeError
-from framework.messages import MESSAGES, IsmPatch, MapSnapshot, NodeStatus, Progress, RunState, Scan
+from framework.messages import (MESSAGES, IsmPatch, MapSnapshot, NodeStatus, Progress, RunState, Scan, SwapReply,
+                                SwapRequest)
 
 
 def scan(seq=3):
@@ -29,6 +30,10 @@ def samples():
         RunState(robot="k3", state="done", last_seq=99, t=1.6, world="deploy/worlds/demo.yaml"),
         NodeStatus(node="grid", kind="grid", pid=12, uptime_s=1.5, received=3, rejected=1, published=2,
                    extra={"classic.integrated": 3.0}),
+        SwapRequest(robot="k3", learner="nn", name="nn_plus.onnx", model=b"\x08\x07\x00onnx bytes\xff"),
+        SwapReply(robot="k3", learner="nn", takeover_seq=412, old_hash="1a4f5e7730d63aa2", new_hash="9602a45d152e01b7",
+                  model_learner="nn_plus", feature_set="beams", feature_version=1,
+                  path="out/demo/models/nn/9602a45d152e01b7.onnx"),
     ]
 
 
@@ -56,7 +61,11 @@ def test_arrays_are_raw_little_endian_bytes():
 
 def test_every_message_has_a_distinct_schema_and_key():
     assert len({m.schema_name for m in MESSAGES.values()}) == len(MESSAGES)
-    assert len({m.key_template for m in MESSAGES.values()}) == len(MESSAGES)
+    # a query's reply must be on a key the query matches: a request and its reply share one (never published)
+    replies = {SwapReply: SwapRequest}
+    assert all(r.key_template == q.key_template for r, q in replies.items())
+    published = [m for m in MESSAGES.values() if m not in replies]
+    assert len({m.key_template for m in published}) == len(published)
     assert scan().key("demo") == "irmap/demo/k3/scan"
     assert IsmPatch.key_pattern("demo", robot="k3") == "irmap/demo/k3/ism/*"
 
@@ -110,7 +119,7 @@ def test_fuzz_random_bytes_raise_decode_error_only(payload, encoding):
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(body=st.dictionaries(st.sampled_from(["robot", "seq", "t", "ir", "pose_true", "pose_odom", "cells",
-                                             "logodds", "learner", "node", "state", "x"]), MSGPACK_VALUES, max_size=8),
+                                             "logodds", "learner", "node", "state", "name", "model", "x"]), MSGPACK_VALUES, max_size=8),
        encoding=ENCODINGS)
 def test_fuzz_structured_garbage_raises_decode_error_only(body, encoding):
     try:
@@ -158,6 +167,16 @@ def test_out_of_range_integers_are_refused_not_wrapped():
     body["cells"] = {"dtype": "<i8", "shape": [1, 2], "data": np.array([[2**32 + 5, 0]], "<i8").tobytes()}
     body["logodds"] = {"dtype": "<f4", "shape": [1], "data": np.zeros(1, "<f4").tobytes()}
     with pytest.raises(DecodeError, match="outside the range"):
+        codec.decode(msgpack.packb(body, use_bin_type=True), encoding)
+
+
+def test_bytes_travel_as_bin_and_a_str_is_refused_for_them():
+    msg = samples()[-2]
+    payload, encoding = codec.encode(msg)
+    body = msgpack.unpackb(payload, raw=False)
+    assert body["model"] == msg.model and b"\xc4" + bytes([len(msg.model)]) + msg.model in payload  # bin 8
+    body["model"] = "onnx bytes"
+    with pytest.raises(DecodeError, match="model"):
         codec.decode(msgpack.packb(body, use_bin_type=True), encoding)
 
 
