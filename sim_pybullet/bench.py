@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from framework.bench import Benchmark, pin_one_cpu
 from framework.errors import ManifestError
 from sim_pybullet.khepera3 import STEP_S
 
@@ -62,16 +63,6 @@ def resolve_world(name: str) -> Path:
             return candidate
     raise ManifestError(f"bench sim: no world {name!r}",
                         [f"give a world file or one of the names in {WORLDS_DIR}/ (e.g. {', '.join(DEFAULT_WORLDS)})"])
-
-
-def pin_one_cpu() -> int | None:
-    """Pin this process to one CPU of those it may use (the lowest); None where the OS cannot."""
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return cpu
-    except (AttributeError, OSError):
-        return None
 
 
 def _make(world, seed: int, v: Variant):
@@ -199,14 +190,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmarks: `irmap bench sim` measures the simulator's real-time factor",
-                       description="Benchmarks that print ratios measured side by side in one run.")
-    targets = p.add_subparsers(dest="target", metavar="TARGET", required=True)
-    s = targets.add_parser("sim", help="real-time factor of the simulator, per world and variant",
-                           description="Simulated seconds per wall second of the PyBullet Khepera III with its "
-                                       "nine IR sensors and the wanderer, for each world; variants run in "
-                                       "turns in the same process. See benchmarks/README.md.")
+def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
     s.add_argument("--worlds", nargs="+", default=list(DEFAULT_WORLDS), metavar="WORLD",
                    help="world names in deploy/worlds/ or world files (default: "
@@ -217,4 +201,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--breakdown", action="store_true",
                    help="also time the parts of a default step in the first world")
     s.add_argument("--no-pin", dest="pin", action="store_false", help="do not pin the process to one CPU")
-    s.set_defaults(func=cmd_bench_sim)
+
+
+#: ``irmap bench sim`` (the ``irmap.benchmarks`` entry point ``sim``; framework/bench.py)
+BENCHMARK = Benchmark(
+    help="real-time factor of the simulator, per world and variant",
+    description="Simulated seconds per wall second of the PyBullet Khepera III with its nine IR sensors and "
+                "the wanderer, for each world; variants run in turns in the same process. See "
+                "benchmarks/README.md.",
+    add_arguments=add_arguments, run=cmd_bench_sim)

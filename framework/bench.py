@@ -1,0 +1,132 @@
+"""``irmap bench NAME``: benchmarks found through the ``irmap.benchmarks`` entry points.
+
+    irmap bench --help                 # the installed benchmarks
+    irmap bench sim --duration 10      # one of them, with its own arguments
+
+A benchmark is a module attribute that the entry point names, an instance of
+:class:`Benchmark`; the entry point's name is the ``NAME`` of ``irmap bench
+NAME``. Like node kinds (``framework/plugins.py``), benchmarks reach the
+framework only through their entry points, and one that does not fit the
+contract is refused when it is loaded, naming the entry point and what it
+lacks. A benchmark that fails to load is left out of ``irmap bench`` with a
+message on stderr; the other benchmarks and commands still work.
+
+What is asked of a benchmark: it prints ratios measured side by side in
+one run (so that the load of a shared machine falls on all alike), and no
+test asserts its times. :func:`pin_one_cpu` pins a benchmark's process to one CPU, so its
+numbers are those of one core; :func:`progress_bar` shows how far a long run is.
+
+A package adds one with, in its ``pyproject.toml``::
+
+    [project.entry-points."irmap.benchmarks"]
+    mine = "my_package.bench:BENCHMARK"
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import EntryPoint, entry_points
+
+from framework.errors import PluginError
+
+GROUP = "irmap.benchmarks"
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """What one benchmark gives ``irmap bench``."""
+
+    #: one line, shown in ``irmap bench --help``
+    help: str
+    #: the text ``irmap bench NAME --help`` starts with; paragraphs are
+    #: separated by blank lines, and indented lines (examples) are kept as written
+    description: str
+    #: adds the benchmark's own arguments to its subparser
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    #: runs it: ``run(args) -> exit code``; a user's mistake raises an IrmapError
+    run: Callable[[argparse.Namespace], int]
+
+
+def _check(ep: EntryPoint, obj: object) -> Benchmark:
+    where = f"benchmark {ep.name!r} ({ep.value})"
+    if not isinstance(obj, Benchmark):
+        raise PluginError(f"{where} is a {type(obj).__name__}, not a framework.bench.Benchmark",
+                          ["point the entry point at a module attribute BENCHMARK = Benchmark(...)"])
+    problems = [f"{f} is not callable" for f in ("add_arguments", "run") if not callable(getattr(obj, f))]
+    problems += [f"{f} is not a non-empty string" for f in ("help", "description")
+                 if not (isinstance(getattr(obj, f), str) and getattr(obj, f).strip())]
+    if problems:
+        raise PluginError(f"{where} does not fit framework.bench.Benchmark", problems)
+    return obj
+
+
+def load(ep: EntryPoint) -> Benchmark:
+    """The benchmark an entry point names; :class:`PluginError` if it cannot be loaded or does not fit."""
+    try:
+        obj = ep.load()
+    except Exception as exc:
+        raise PluginError(f"benchmark {ep.name!r}: cannot load {ep.value}", [f"{type(exc).__name__}: {exc}"]) from None
+    return _check(ep, obj)
+
+
+def known_benchmarks() -> dict[str, EntryPoint]:
+    """Entry-point name -> entry point, for every installed benchmark, by name."""
+    return {ep.name: ep for ep in sorted(entry_points(group=GROUP), key=lambda e: e.name)}
+
+
+def pin_one_cpu() -> int | None:
+    """Pin this process to one CPU of those it may use (the lowest); None where the OS cannot."""
+    try:
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+        return cpu
+    except (AttributeError, OSError):
+        return None
+
+
+def progress_bar(total: int, desc: str, unit: str):
+    """A tqdm bar on stderr, shown on a terminal only, so that piped output holds the tables alone."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, leave=False, disable=None)
+
+
+class _Formatter(argparse.HelpFormatter):
+    """Fills each paragraph of a description, and keeps indented lines (examples) as written."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        out = []
+        for para in textwrap.dedent(text).strip("\n").split("\n\n"):
+            if para[:1].isspace():
+                out.append(textwrap.indent(para, indent))
+            else:
+                out.append(textwrap.fill(" ".join(para.split()), width, initial_indent=indent,
+                                         subsequent_indent=indent))
+        return "\n\n".join(out)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """The ``bench`` command (an ``irmap.commands`` entry point): one subcommand per benchmark."""
+    loaded: dict[str, Benchmark] = {}
+    for name, ep in known_benchmarks().items():
+        try:
+            loaded[name] = load(ep)
+        except PluginError as exc:  # one broken benchmark must not take the others down
+            print(f"irmap: {exc}", file=sys.stderr)
+    p = sub.add_parser(
+        "bench", help="benchmarks: " + (", ".join(loaded) or "none installed"),
+        description="Benchmarks: each prints its numbers and their ratios, measured side by side in one run. "
+                    "`irmap bench NAME --help` says what NAME measures and how; benchmarks/README.md has the "
+                    "results.",
+        epilog=f"a package adds a benchmark with an entry point in the group {GROUP!r} naming a "
+               "framework.bench.Benchmark", formatter_class=_Formatter)
+    targets = p.add_subparsers(dest="target", metavar="NAME", required=True)
+    for name, bench in loaded.items():
+        s = targets.add_parser(name, help=bench.help, description=bench.description, formatter_class=_Formatter)
+        bench.add_arguments(s)
+        s.set_defaults(func=bench.run)
