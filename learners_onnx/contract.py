@@ -25,7 +25,12 @@ The contract, version ``"1"``:
   rows in the training set, in (0, 1): the node needs it to turn the
   classifier's posterior into an inverse sensor model, see
   :mod:`plugins.onnx_learner`), ``irmap.heldout_mse`` (a float),
-  ``irmap.dataset_sha256`` and ``irmap.trained_on`` (provenance strings).
+  ``irmap.dataset_sha256`` and ``irmap.trained_on`` (provenance strings);
+  optionally ``irmap.ism`` (:data:`ISM_KEY`), a JSON object with the
+  parameters of :func:`learners_onnx.ism.scan_logodds` fitted for this
+  model by ``irmap tune`` (``gain``, ``max_abs_logodds``, ``free_below``,
+  ``occupied_above``, and provenance such as ``tuned_on``): the node serves
+  the model with them unless its config says otherwise.
 * **Behaviour**: one test inference at load, on zero rows and on features the
   feature set computes for a synthetic scan, must return finite probabilities
   in [0, 1] whose rows sum to 1.
@@ -62,6 +67,8 @@ META_KEYS = (
     "irmap.dataset_sha256",
     "irmap.trained_on",
 )
+#: Optional: the fitted inverse-sensor-model parameters (learners_onnx/tune.py).
+ISM_KEY = "irmap.ism"
 #: Rows of a test inference may sum to 1 within this (float32 softmax and
 #: tree-ensemble normalisations are off by a few ulps, never by 1e-3).
 SUM_TOLERANCE = 1e-3
@@ -160,7 +167,22 @@ def parse_metadata(props: dict[str, str]) -> tuple[dict[str, Any], list[str]]:
     check("irmap.heldout_mse", real, "a finite float")
     check("irmap.dataset_sha256", text, "a non-empty string")
     check("irmap.trained_on", text, "a non-empty string")
+    check(ISM_KEY, ism_params, "a JSON object of valid learners_onnx.ism.IsmParams fields (gain, max_abs_logodds, "
+                               "free_below, occupied_above): tune the model again with `irmap tune`")
     return out, problems
+
+
+def ism_params(s: str):
+    """The :class:`~learners_onnx.ism.IsmParams` in an ``irmap.ism`` prop (provenance keys are kept in the prop only)."""
+    from learners_onnx.ism import IsmParams
+
+    v = json.loads(s)
+    if not isinstance(v, dict):
+        raise ValueError
+    fields = {k: v[k] for k in ("gain", "max_abs_logodds", "free_below", "occupied_above") if k in v}
+    if any(x is not None and not isinstance(x, (int, float)) for x in fields.values()):
+        raise ValueError
+    return IsmParams(**fields)
 
 
 def file_hash(data: bytes) -> str:
@@ -186,6 +208,8 @@ class ServedModel:
         self.feature_params: dict[str, Any] = parsed["irmap.feature_params"]
         self.class_prior: float = parsed["irmap.class_prior"]
         self.heldout_mse: float = parsed["irmap.heldout_mse"]
+        #: the parameters ``irmap tune`` fitted for this model (None: never tuned)
+        self.ism = parsed.get(ISM_KEY)
         self.n_inputs = len(feature_set.input_names)
         self._session = session
 

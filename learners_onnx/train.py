@@ -7,7 +7,12 @@ only); the held-out split is 20 % of the *scans* (a scan's cells stay
 together: neighbouring cells of one scan are near-duplicates), seeded. The
 learners are the paper's four:
 
-- ``nb``: Gaussian naive Bayes;
+- ``nb``: naive Bayes over binned inputs (each input cut in 16 quantile bins,
+  P(bin | class) counted with Laplace smoothing): the class-conditional
+  densities here are far from Gaussian (a distance to the nearest sensor is
+  bounded and skewed, a reading spans three decades), and Gaussian NB scored
+  worse than the class prior alone (held-out MSE 0.1338 against 0.1259 on
+  the paper's dataset; binned: 0.1148);
 - ``dt``: a decision tree, depth and leaf size limited so that its leaves hold
   probabilities, not 0/1;
 - ``ada``: AdaBoost (SAMME) of shallow trees, few of them (served per scan in
@@ -17,7 +22,7 @@ learners are the paper's four:
   worse than the class prior alone; ``sigmoid(a logit(p) + b)``, ``a, b``
   fitted on the training split (two numbers, appended to the ONNX graph),
   makes it a probability again;
-- ``nn``: an MLP ``n_inputs-32-32-2`` with the training set's mean and standard
+- ``nn``: an MLP ``n_inputs-32-32-2`` (``--hidden`` sets the widths) with the training set's mean and standard
   deviation built in as its first layer, Adam, seeded, one thread.
 
 The held-out MSE is that of P(occupied) against the 0/1 label (Table 2's first
@@ -48,6 +53,10 @@ LEARNERS = ("nb", "dt", "ada", "nn")
 HELDOUT = 0.2
 #: ONNX opset written (onnxruntime 1.32 reads up to 23; 17 is what both exporters do well).
 OPSET = 17
+#: Naive Bayes: quantile bins per input, rows sampled to place the bin edges, Laplace smoothing.
+NB_BINS = 16
+NB_BIN_SAMPLE = 200_000
+NB_ALPHA = 1.0
 #: Decision tree: deep enough for the geometry, leaves big enough to be probabilities.
 DT_MAX_DEPTH = 10
 DT_MIN_LEAF = 100
@@ -81,9 +90,16 @@ def split_scans(n_scans: int, seed: int, heldout: float = HELDOUT) -> np.ndarray
 
 def _fit_sklearn(learner: str, x: np.ndarray, y: np.ndarray, seed: int):
     if learner == "nb":
-        from sklearn.naive_bayes import GaussianNB
+        from sklearn.naive_bayes import MultinomialNB
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import KBinsDiscretizer
 
-        model = GaussianNB()
+        # categorical naive Bayes: each input in NB_BINS quantile bins, one-hot;
+        # multinomial NB on one-hot bins is exactly P(class) prod_k P(bin_k | class)
+        model = make_pipeline(
+            KBinsDiscretizer(n_bins=NB_BINS, encode="onehot-dense", strategy="quantile",
+                             subsample=NB_BIN_SAMPLE, random_state=seed),
+            MultinomialNB(alpha=NB_ALPHA))
     elif learner == "dt":
         from sklearn.tree import DecisionTreeClassifier
 
@@ -162,16 +178,22 @@ class _Platt:
         return m.SerializeToString()
 
 
+def _final(model):
+    """The classifier at the end of a pipeline (the model itself otherwise): where skl2onnx's options go."""
+    steps = getattr(model, "steps", None)
+    return steps[-1][1] if steps else model
+
+
 def _export_sklearn(model, n_inputs: int) -> bytes:
     from skl2onnx import convert_sklearn
     from skl2onnx.common.data_types import FloatTensorType
 
     onx = convert_sklearn(model, initial_types=[("features", FloatTensorType([None, n_inputs]))],
-                          options={id(model): {"zipmap": False}}, target_opset=OPSET)
+                          options={id(_final(model)): {"zipmap": False}}, target_opset=OPSET)
     return onx.SerializeToString()
 
 
-def _fit_nn(x: np.ndarray, y: np.ndarray, seed: int, epochs: int, progress: bool):
+def _fit_nn(x: np.ndarray, y: np.ndarray, seed: int, epochs: int, progress: bool, hidden: tuple[int, ...] = NN_HIDDEN):
     import torch
     from torch import nn
     from tqdm import tqdm
@@ -187,7 +209,7 @@ def _fit_nn(x: np.ndarray, y: np.ndarray, seed: int, epochs: int, progress: bool
             super().__init__()
             self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32))
             self.register_buffer("scale", torch.tensor(1.0 / std, dtype=torch.float32))
-            dims = (x.shape[1], *NN_HIDDEN)
+            dims = (x.shape[1], *hidden)
             layers: list[nn.Module] = []
             for a, b in zip(dims[:-1], dims[1:]):
                 layers += [nn.Linear(a, b), nn.ReLU()]
@@ -283,8 +305,8 @@ def _with_metadata(data: bytes, props: dict[str, str], name: str) -> bytes:
 
 
 def train_model(dataset: Dataset, learner: str, feature_set: str | FeatureSet = "paper", seed: int = 0, *,
-                epochs: int = NN_EPOCHS, dataset_sha256: str | None = None, learner_name: str | None = None,
-                progress: bool = False) -> tuple[bytes, dict]:
+                epochs: int = NN_EPOCHS, hidden: tuple[int, ...] = NN_HIDDEN, dataset_sha256: str | None = None,
+                learner_name: str | None = None, progress: bool = False) -> tuple[bytes, dict]:
     """Train ``learner`` on ``dataset``; returns the ONNX file's bytes and a report.
 
     The report holds the numbers (``heldout_mse``, ``class_prior``, sizes, ...)
@@ -312,7 +334,7 @@ def train_model(dataset: Dataset, learner: str, feature_set: str | FeatureSet = 
     x_train, y_train, x_test, y_test = x[train], y[train], x[test], y[test]
 
     if learner == "nn":
-        native = _Probabilities(_fit_nn(x_train, y_train, seed, epochs, progress))
+        native = _Probabilities(_fit_nn(x_train, y_train, seed, epochs, progress, tuple(hidden)))
         raw = native.export(fs.n_inputs)
         predict_proba = native.predict_proba
     else:
@@ -365,7 +387,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise TrainError(f"dataset {args.data} does not exist (make one with `irmap dataset`)")
     raw = args.data.read_bytes()
     ds = Dataset.load(args.data)
-    data, rep = train_model(ds, args.learner, args.features, args.seed, epochs=args.epochs,
+    data, rep = train_model(ds, args.learner, args.features, args.seed, epochs=args.epochs, hidden=args.hidden,
                             dataset_sha256=hashlib.sha256(raw).hexdigest(), learner_name=args.name,
                             progress=not args.quiet)
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -383,6 +405,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give widths as integers separated by commas, e.g. 64,64") from None
+    if not widths or min(widths) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: every width must be at least 1")
+    return widths
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a learned inverse sensor model and export it as ONNX",
                        description=__doc__.split("\n\n")[0])
@@ -391,6 +423,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--features", default="paper", choices=sorted(FEATURE_SETS), help="feature set (default paper)")
     p.add_argument("--seed", type=int, default=0, help="split and training seed (default 0)")
     p.add_argument("--epochs", type=int, default=NN_EPOCHS, help=f"nn only: epochs (default {NN_EPOCHS})")
+    p.add_argument("--hidden", type=_widths, default=NN_HIDDEN, metavar="W,W",
+                   help=f"nn only: hidden layer widths (default {','.join(map(str, NN_HIDDEN))})")
     p.add_argument("--name", help="irmap.learner written in the file (default: --learner), e.g. nn_plus")
     p.add_argument("--report", type=Path, help="also write the report as JSON")
     p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")

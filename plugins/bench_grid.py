@@ -69,7 +69,7 @@ def make_patches(ir: np.ndarray, pose: np.ndarray, learner: Path, resolution: fl
     from learners_onnx.contract import load_model
     from learners_onnx.features import cells_in_range
     from plugins.classic import Config, build_ism
-    from plugins.onnx_learner import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, scan_logodds
+    from learners_onnx.ism import IsmParams, scan_logodds
 
     ism, _ = build_ism(Config(resolution=resolution, range_model=RANGE_MODEL if RANGE_MODEL.is_file() else None))
     m = load_model(learner, resolution=resolution)
@@ -78,7 +78,8 @@ def make_patches(ir: np.ndarray, pose: np.ndarray, learner: Path, resolution: fl
         classic.append(ism.patch(r, p))
         cells = cells_in_range(p, resolution)
         prob = m.predict(m.feature_set.compute(r, p, cells, resolution, m.feature_params))
-        learned.append((cells, scan_logodds(prob, m.class_prior, DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS)[0]))
+        # every cell in range (no dead zone): the largest patch a learner sends
+        learned.append((cells, scan_logodds(prob, m.class_prior, IsmParams())[0]))
     return {"classic": classic, learner.stem: learned}
 
 

@@ -29,7 +29,7 @@ cell the features are silent about adds 0 and only evidence moves the map; a
 float sets another prior; ``null`` uses logit(p) raw (the paper's recipe, kept
 to show the drift).
 
-**gain** (default :data:`DEFAULT_GAIN`): equation (8) assumes scans
+**gain** (default: the model's tuned value, else :data:`DEFAULT_GAIN`): equation (8) assumes scans
 independent given the map; these are not. A scan comes every 16 ms while the
 robot cruises at ~0.22 m/s (``sim_pybullet.controller.CRUISE``), i.e. it moves
 one 2.5 cm cell in about 7 scans, and scans within that stretch see the same
@@ -41,12 +41,22 @@ observation; 0.15 rounds that, and puts a confident learner (p = 0.9 at pi =
 0.1: 4.4 before the gain, 0.66 after) on the scale of the hand-written model's
 0.85 per hit (``plugins.classic_ism.L_OCC``).
 
-**max_abs_logodds** (default :data:`DEFAULT_MAX_ABS_LOGODDS`): a per-scan
+**max_abs_logodds** (default: the model's tuned value, else :data:`DEFAULT_MAX_ABS_LOGODDS`): a per-scan
 clamp. Naive Bayes and boosted trees return p of 1e-30 or 1 - 1e-9 for
 inputs far from their training data; even after the gain that is 10 log-odds,
 beyond the grid's own clamp (6), so one scan could decide a cell for ever.
 1.0 bounds one scan to p 0.27..0.73 of a fresh cell, and 6 agreeing scans
 reach the grid's clamp.
+
+**dead_zone** (default: the model's, fitted by ``irmap tune`` on training
+arenas and stored in its ``irmap.ism``; none for an untuned model): cells
+whose p lies strictly between ``free_below`` and ``occupied_above`` get no
+term and are left out of the patch. A classifier is unsure about the cells
+next to a surface (is it in this cell or the next?) in the same way from
+every pose, so a p a little above the prior, summed over a hundred scans,
+draws walls two cells thick; :mod:`learners_onnx.ism` has the reasoning and
+``docs/results.md`` the measurements. ``gain`` and ``max_abs_logodds`` too
+default to the model's tuned values, else to the values above.
 
 Cells whose probability comes back non-finite (a model broken on inputs the
 load-time test did not cover) get log-odds 0 (no information) and are counted
@@ -84,16 +94,13 @@ from framework import codec
 from framework.errors import ModelError
 from framework.messages import IsmPatch, Name, Progress, Scan, SwapReply, SwapRequest
 from framework.node import Node
-from plugins.occupancy import logodds as logit
+from learners_onnx.ism import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
 from sim_pybullet.khepera3 import PAPER_RESOLUTION
 
 if TYPE_CHECKING:
     from learners_onnx.contract import ServedModel
 
-#: See the module docstring: ~7 scans per cell moved at cruise speed count as one observation.
-DEFAULT_GAIN = 0.15
-#: See the module docstring: one scan moves a fresh cell to at most p = 0.73.
-DEFAULT_MAX_ABS_LOGODDS = 1.0
+__all__ = ["DEFAULT_GAIN", "DEFAULT_MAX_ABS_LOGODDS", "Config", "OnnxLearnerNode", "scan_logodds"]
 #: Step times kept for the once-a-second status (the metrics use every one).
 _RECENT_STEPS = 500
 #: How long a swap query may wait for the node thread: longer than ``irmap swap``'s
@@ -121,16 +128,27 @@ class Config(BaseModel):
     pose: Literal["true", "odom"] = "true"
     #: the prior whose logit is subtracted: "training" = the model's irmap.class_prior; None = logit(p) raw
     prior: Literal["training"] | Annotated[float, Field(gt=0, lt=1)] | None = "training"
-    #: weight of one scan's log-odds (scans from nearly the same pose are not independent)
-    gain: Annotated[float, Field(gt=0, le=1)] = DEFAULT_GAIN
-    #: per-scan clamp of |log-odds|
-    max_abs_logodds: Annotated[float, Field(gt=0)] = DEFAULT_MAX_ABS_LOGODDS
+    #: weight of one scan's log-odds (scans from nearly the same pose are not
+    #: independent); "model": the model's tuned value (irmap.ism), else DEFAULT_GAIN
+    gain: Literal["model"] | Annotated[float, Field(gt=0, le=1)] = "model"
+    #: per-scan clamp of |log-odds|; "model": the tuned value, else DEFAULT_MAX_ABS_LOGODDS
+    max_abs_logodds: Literal["model"] | Annotated[float, Field(gt=0)] = "model"
+    #: [free_below, occupied_above]: cells whose P(occupied) lies strictly between get no
+    #: term (learners_onnx/ism.py); "model": the model's tuned zone, else none; null: none
+    dead_zone: Literal["model"] | tuple[Annotated[float, Field(ge=0, le=1)], Annotated[float, Field(ge=0, le=1)]] | None = "model"
     #: cells whose |log-odds| is below this are left out of the patch: the model
     #: has no opinion on them, and a cell "observed" at p = 0.5 still costs
     #: 0.5 of error in equation (10)
     min_abs_logodds: Annotated[float, Field(ge=0)] = 0.0
     #: models to serve from given simulated times on, at_s strictly ascending
     swap: list[ScheduledSwap] = Field(default_factory=list)
+
+    @field_validator("dead_zone")
+    @classmethod
+    def _zone_ordered(cls, zone):
+        if isinstance(zone, tuple) and not zone[0] <= zone[1]:
+            raise ValueError(f"dead_zone [{zone[0]:g}, {zone[1]:g}]: free_below must not exceed occupied_above")
+        return zone
 
     @field_validator("swap")
     @classmethod
@@ -141,22 +159,6 @@ class Config(BaseModel):
                 raise ValueError(f"swap[{i + 1}].at_s is {b:g}, not after swap[{i}].at_s {a:g}: "
                                  f"list the swaps in the order they happen, each at its own time")
         return swap
-
-
-def scan_logodds(p: np.ndarray, prior: float | None, gain: float, max_abs: float) -> tuple[np.ndarray, int]:
-    """One scan's l(m_i | z_t, x_t) from P(occupied): ``clamp(gain * (logit(p) - logit(prior)))``.
-
-    Equation (7) for logit; ``prior`` None subtracts nothing. Non-finite p
-    give 0; returns the log-odds (float32) and how many were non-finite.
-    """
-    p = np.asarray(p, dtype=np.float64)
-    bad = ~np.isfinite(p)
-    l = logit(np.where(bad, 0.5, p))
-    if prior is not None:
-        l = l - float(logit(prior))
-    l = np.clip(gain * l, -max_abs, max_abs)
-    l[bad] = 0.0
-    return l.astype(np.float32), int(bad.sum())
 
 
 class OnnxLearnerNode(Node):
@@ -175,17 +177,16 @@ class OnnxLearnerNode(Node):
         self.swaps: list[dict] = []
         self.swaps_refused = 0
         self._cells_in_range = cells_in_range
-        self.prior = self._prior_of(self.model)
+        self.prior, self.ism = self._prior_of(self.model), self._ism_of(self.model)
         self.last_seq = -1
         self.steps_ms: list[float] = []
         # the status thread reads what the node thread appends
         self._recent: collections.deque[float] = collections.deque(maxlen=_RECENT_STEPS)
         self._recent_lock = threading.Lock()
         self.nonfinite_cells = 0
-        self.ctx.log.info("serving %s (hash %s, %s features v%d, class prior %.4f); prior %s, gain %g, clamp %g",
+        self.ctx.log.info("serving %s (hash %s, %s features v%d, class prior %.4f); prior %s, %s",
                           cfg.model, self.model.hash, self.model.feature_set.name, self.model.feature_set.version,
-                          self.model.class_prior, "none" if self.prior is None else f"{self.prior:.4f}", cfg.gain,
-                          cfg.max_abs_logodds)
+                          self.model.class_prior, "none" if self.prior is None else f"{self.prior:.4f}", self.ism)
         for at_s, m in self.schedule:
             self.ctx.log.info("scheduled: %s (hash %s) from simulated t = %g s", m.path, m.hash, at_s)
         self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot))
@@ -210,12 +211,23 @@ class OnnxLearnerNode(Node):
     def _prior_of(self, model: ServedModel) -> float | None:
         return model.class_prior if self.config.prior == "training" else self.config.prior
 
+    def _ism_of(self, model: ServedModel) -> IsmParams:
+        """The model's tuned parameters (or the defaults), with what the config sets instead."""
+        cfg: Config = self.config
+        base = model.ism or IsmParams()
+        lo, hi = base.free_below, base.occupied_above
+        if cfg.dead_zone != "model":
+            lo, hi = cfg.dead_zone if cfg.dead_zone is not None else (None, None)
+        return IsmParams(gain=base.gain if cfg.gain == "model" else cfg.gain,
+                         max_abs_logodds=base.max_abs_logodds if cfg.max_abs_logodds == "model" else cfg.max_abs_logodds,
+                         free_below=lo, occupied_above=hi)
+
     def _take(self, model: ServedModel, seq: int, source: str) -> None:
         """Serve ``model`` from scan ``seq`` on (called in the node thread, between two scans)."""
         old = self.model
         self.swaps.append({"seq": seq, "from": old.hash, "to": model.hash, "path": str(model.path),
                            "source": source})
-        self.model, self.prior = model, self._prior_of(model)
+        self.model, self.prior, self.ism = model, self._prior_of(model), self._ism_of(model)
         self.ctx.log.info("swap (%s): from scan %d, %s (hash %s, %s on %s v%d) replaces hash %s", source, seq,
                           model.path, model.hash, model.learner, model.feature_set.name, model.feature_set.version,
                           old.hash)
@@ -265,14 +277,15 @@ class OnnxLearnerNode(Node):
         self.steps_ms.append(step_ms)
         with self._recent_lock:
             self._recent.append(step_ms)
-        l, bad = scan_logodds(p, self.prior, cfg.gain, cfg.max_abs_logodds)
+        l, keep, bad = scan_logodds(p, self.prior, self.ism)
         if bad:
             if not self.nonfinite_cells:
                 self.ctx.log.warning("%s gave non-finite P(occupied) for %d cells of scan %d: sent as 0 "
                                      "(counted in nonfinite_cells)", m.path, bad, scan.seq)
             self.nonfinite_cells += bad
         if cfg.min_abs_logodds > 0:
-            keep = np.abs(l) >= cfg.min_abs_logodds
+            keep &= np.abs(l) >= cfg.min_abs_logodds
+        if not keep.all():
             cells, l = cells[keep], l[keep]
         self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=self.ctx.name, model_hash=m.hash,
                                   resolution=cfg.resolution, cells=cells, logodds=l))
@@ -294,8 +307,10 @@ class OnnxLearnerNode(Node):
         return {"learners": {self.ctx.name: {
             "model": m.hash, "model_path": str(m.path), "learner": m.learner,
             "feature_set": f"{m.feature_set.name} v{m.feature_set.version}",
-            "class_prior": m.class_prior, "prior": self.prior, "gain": self.config.gain,
-            "max_abs_logodds": self.config.max_abs_logodds,
+            "class_prior": m.class_prior, "prior": self.prior, "gain": self.ism.gain,
+            "max_abs_logodds": self.ism.max_abs_logodds,
+            "dead_zone": None if self.ism.free_below is None else [self.ism.free_below, self.ism.occupied_above],
+            "ism_tuned": m.ism is not None,
             "scans": len(self.steps_ms), "nonfinite_cells": self.nonfinite_cells,
             "step_ms_median": med, "step_ms_p99": p99,
             "swaps": self.swaps, "swaps_refused": self.swaps_refused,

@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plugins.occupancy import DEFAULT_CLAMP, TiledGrid, probability
-from plugins.onnx_learner import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, Config, scan_logodds
+from plugins.onnx_learner import DEFAULT_GAIN, Config
 
 REPO = Path(__file__).resolve().parents[2]
 RES = 0.025
@@ -22,43 +21,7 @@ DURATION_S = 5.0
 N_SCANS = round(DURATION_S / 0.016)
 
 
-# -- the inverse sensor model's calibration (no bus) ---------------------------------------------------------
-
-
-def test_a_posterior_equal_to_the_training_prior_adds_nothing():
-    l, bad = scan_logodds(np.array([0.1, 0.1]), prior=0.1, gain=0.5, max_abs=1.0)
-    assert bad == 0 and l.dtype == np.float32
-    np.testing.assert_allclose(l, 0.0, atol=1e-6)
-
-
-def test_gain_scales_and_the_clamp_bounds_one_scan():
-    l, _ = scan_logodds(np.array([0.5, 0.9, 1.0, 0.0]), prior=None, gain=0.5, max_abs=2.0)
-    np.testing.assert_allclose(l, [0.0, 0.5 * np.log(9), 2.0, -2.0], rtol=1e-6)
-
-
-def test_non_finite_probabilities_become_no_information_and_are_counted():
-    l, bad = scan_logodds(np.array([np.nan, 0.7, np.inf]), prior=0.2, gain=1.0, max_abs=5.0)
-    assert bad == 2 and l[0] == 0.0 and l[2] == 0.0 and l[1] > 0
-
-
-def test_the_training_prior_trap():
-    """A wall cell seen by 170 scans (~2.7 s in range at cruise speed) with P(occ) = 0.3 from a classifier
-    trained where 10% of cells are occupied: evidence *for* occupied. Fused raw (the prior counted once per
-    scan) the wall ends up free; relative to the training prior it ends up occupied, and a cell the
-    features say nothing about (p = prior) stays unknown."""
-    prior, scans = 0.1, 170
-    cells = np.array([[0, 0], [0, 1]], np.int32)  # a wall cell, an uninformative cell
-    p = np.array([0.3, prior])
-    for use_prior, want in ((None, (False, False)), (prior, (True, None))):
-        grid = TiledGrid(RES, clamp=DEFAULT_CLAMP)
-        for _ in range(scans):
-            grid.integrate(cells, scan_logodds(p, use_prior, DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS)[0])
-        wall, silent = probability(grid.values(cells))
-        assert (wall > 0.5) == want[0]
-        if want[1] is None:
-            assert abs(silent - 0.5) < 1e-6
-        else:
-            assert silent < 0.01  # raw: every cell drifts to free
+# -- config (learners_onnx/ism.py has the arithmetic's tests) --------------------------------------------------
 
 
 def test_config_refuses_out_of_range_calibration(tmp_path):
@@ -66,8 +29,11 @@ def test_config_refuses_out_of_range_calibration(tmp_path):
     model.write_bytes(b"x")
     assert Config(model=model).prior == "training"
     assert Config(model=model, prior=None).prior is None and Config(model=model, prior=0.2).prior == 0.2
+    assert Config(model=model).dead_zone == "model" and Config(model=model, dead_zone=None).dead_zone is None
+    assert Config(model=model, dead_zone=[0.05, 0.5]).dead_zone == (0.05, 0.5)
     for bad in ({"gain": 0}, {"gain": 1.5}, {"prior": 1.0}, {"prior": "uniform"}, {"max_abs_logodds": 0},
-                {"model": tmp_path / "missing.onnx"}, {"threads": 2}):
+                {"model": tmp_path / "missing.onnx"}, {"threads": 2}, {"dead_zone": [0.5, 0.2]},
+                {"dead_zone": [0.1, 1.5]}, {"dead_zone": "none"}):
         with pytest.raises(ValueError):
             Config(**{"model": model, **bad})
 

@@ -1,0 +1,198 @@
+"""``irmap tune``: fit a learned model's inverse-sensor-model parameters on training arenas, into its metadata.
+
+    irmap dataset --world deploy/worlds/train_square.yaml --duration 120 --every 1 --seed 0 --out tune.npz
+    irmap tune --model learners_onnx/models/nn.onnx --data tune.npz
+
+A classifier's P(occupied) becomes one scan's log-odds through
+:func:`learners_onnx.ism.scan_logodds`: Thrun's prior correction, a gain for
+correlated scans, a per-scan clamp, and a dead zone ``(free_below,
+occupied_above)`` where the model is unsure. The best values depend on how
+the model is calibrated, so this command drives them from data: it runs the
+model on every scan of the dataset (recorded with ``--every 1``: the gain
+weighs scans 16 ms apart, so the scan rate must be the served one), fuses
+each candidate exactly as the grid does (equation 8, clamped after every
+scan), scores each world's map with equation (10), and keeps the candidate
+with the best mean of "fitness all" plus "fitness occupied" over the worlds
+(ties: the first in the search order). The winner goes into the model's
+``irmap.ism`` metadata with where it was tuned; the node then serves the model
+with it (``plugins/onnx_learner.py``: ``dead_zone``, ``gain`` and
+``max_abs_logodds`` default to ``"model"``).
+
+Tune on training arenas only, never on the arena you report: the fitness is
+what the search maximises. ``make models`` tunes each shipped model on the
+arenas it was trained in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from framework.errors import IrmapError
+from learners_onnx.dataset import Dataset, run_standalone
+from learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
+from plugins.occupancy import DEFAULT_CLAMP, probability
+
+#: The search: free_below as a multiple of the model's class prior, occupied_above, gain.
+FREE_BELOW_X_PRIOR = (0.0, 0.25, 0.5, 0.75, 1.0)
+OCCUPIED_ABOVE = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8)
+GAINS = (0.05, 0.1, 0.15, 0.3)
+_BATCH = 1 << 18
+
+
+class TuneError(IrmapError):
+    """The model or the data cannot be tuned as asked."""
+
+
+class _Fusion:
+    """Equation (8) over a dataset, per world, as the grid computes it (clamped after each scan), but dense.
+
+    The dataset's rows are (scan, cell) pairs with the cell's true label; the
+    cells of one scan are unique, so one scan's update is a gather, an add
+    and a clip.
+    """
+
+    def __init__(self, ds: Dataset, clamp: tuple[float, float] = DEFAULT_CLAMP):
+        self.clamp = clamp
+        self.ds = ds
+        bounds = np.flatnonzero(np.r_[True, ds.scan_index[1:] != ds.scan_index[:-1], True])
+        self.blocks = list(zip(bounds[:-1], bounds[1:]))
+        self.worlds = []
+        row_world = ds.world[ds.scan_index]
+        for k in range(len(ds.meta.get("worlds", [])) or 1):
+            rows = np.flatnonzero(row_world == k)
+            if not len(rows):
+                continue
+            key = ds.cells[rows, 0].astype(np.int64) << 32 | (ds.cells[rows, 1].astype(np.int64) & 0xFFFFFFFF)
+            uniq, inv = np.unique(key, return_inverse=True)
+            flat = np.empty(len(ds.cells), np.int64)
+            flat[rows] = inv
+            truth = np.zeros(len(uniq), bool)
+            truth[inv] = ds.labels[rows].astype(bool)
+            blocks = [(a, b) for a, b in self.blocks if row_world[a] == k]
+            self.worlds.append((k, flat, truth, blocks))
+
+    def score(self, l: np.ndarray, keep: np.ndarray) -> list[tuple[float, float]]:
+        """(fitness all, fitness occupied) per world for per-row log-odds ``l`` (only ``keep`` rows sent)."""
+        lo, hi = self.clamp
+        out = []
+        for _, flat, truth, blocks in self.worlds:
+            acc = np.zeros(len(truth), np.float32)
+            seen = np.zeros(len(truth), bool)
+            for a, b in blocks:
+                k = keep[a:b]
+                idx = flat[a:b][k]
+                if len(idx):
+                    acc[idx] = np.clip(acc[idx] + l[a:b][k], lo, hi)
+                    seen[idx] = True
+            p, t = probability(acc[seen]), truth[seen]
+            err = np.abs(p - t)
+            out.append((float(1 - err.mean()) if len(err) else float("nan"),
+                        float(1 - err[t].mean()) if t.any() else float("nan")))
+        return out
+
+
+def candidates(prior: float) -> list[IsmParams]:
+    """No dead zone at the default gain first (what an untuned model is served with), then the search."""
+    out = [IsmParams()]
+    for x in FREE_BELOW_X_PRIOR:
+        for hi in OCCUPIED_ABOVE:
+            lo = x * prior
+            if hi <= lo:
+                continue
+            for g in GAINS:
+                out.append(IsmParams(gain=g, max_abs_logodds=DEFAULT_MAX_ABS_LOGODDS, free_below=round(lo, 6),
+                                     occupied_above=hi))
+    return out
+
+
+def tune(model_path: Path, ds: Dataset, *, progress: bool = False) -> tuple[IsmParams, list[dict]]:
+    """The best candidate for the model on the dataset, and every candidate's scores (best first)."""
+    from tqdm import tqdm
+
+    from learners_onnx.contract import load_model
+
+    res = float(ds.meta.get("resolution", 0.025))
+    m = load_model(model_path, resolution=res)
+    p = np.empty(len(ds.cells), np.float32)
+    for a in range(0, len(ds.cells), _BATCH):
+        x = m.feature_set.compute_many(ds.ir, ds.pose, ds.scan_index[a:a + _BATCH], ds.cells[a:a + _BATCH], res,
+                                       m.feature_params)
+        p[a:a + _BATCH] = m.predict(x)
+    fusion = _Fusion(ds)
+    rows = []
+    for c in tqdm(candidates(m.class_prior), desc=f"tune {model_path.name}", unit="candidate", disable=not progress):
+        l, keep, _ = scan_logodds(p, m.class_prior, c)
+        per_world = fusion.score(l, keep)
+        fa = float(np.nanmean([w[0] for w in per_world]))
+        fo = float(np.nanmean([w[1] for w in per_world]))
+        score = fa + fo if np.isfinite(fa + fo) else -np.inf
+        rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo})
+    order = sorted(range(len(rows)), key=lambda i: (-rows[i]["score"], i))  # stable: ties keep search order
+    rows = [rows[i] for i in order]
+    return rows[0]["params"], rows
+
+
+def with_ism(data: bytes, ism: dict) -> bytes:
+    """The model's bytes with ``irmap.ism`` set (every other prop kept)."""
+    import onnx
+
+    from learners_onnx.contract import ISM_KEY
+
+    model = onnx.load_from_string(data)
+    props = {p.key: p.value for p in model.metadata_props}
+    props[ISM_KEY] = json.dumps(ism, sort_keys=True)
+    del model.metadata_props[:]
+    onnx.helper.set_model_props(model, props)
+    return model.SerializeToString()
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    if not args.data.is_file():
+        raise TuneError(f"dataset {args.data} does not exist (record one with `irmap dataset ... --every 1`)")
+    if not args.model.is_file():
+        raise TuneError(f"model {args.model} does not exist (train one with `irmap train`)")
+    raw = args.data.read_bytes()
+    ds = Dataset.load(args.data)
+    if int(ds.meta.get("every", 1)) != 1:
+        raise TuneError(f"{args.data} records every {ds.meta['every']}th scan: the gain weighs scans 16 ms apart, "
+                        f"so record the tuning data with `irmap dataset ... --every 1`")
+    best, rows = tune(args.model, ds, progress=not args.quiet)
+    top = rows[0]
+    worlds = ",".join(w["name"] for w in ds.meta.get("worlds", []))
+    ism = {**best.as_dict(), "tuned_on": worlds, "dataset_sha256": hashlib.sha256(raw).hexdigest(),
+           "objective": "mean over worlds of fitness_all + fitness_occupied",
+           "fitness_all": round(top["fitness_all"], 6), "fitness_occupied": round(top["fitness_occupied"], 6)}
+    out = args.out or args.model
+    out.write_bytes(with_ism(args.model.read_bytes(), ism))
+    untuned = next(r for r in rows if r["params"] == IsmParams())
+    print(f"{out}: tuned on {worlds} ({ds.n_scans} scans): gain {best.gain:g}, dead zone "
+          f"({best.free_below:g}, {best.occupied_above:g}); fitness all {top['fitness_all']:.4f}, occupied "
+          f"{top['fitness_occupied']:.4f} (untuned: {untuned['fitness_all']:.4f}, {untuned['fitness_occupied']:.4f})")
+    if args.show:
+        print(f"{'gain':>6} {'free_below':>10} {'occ_above':>9} {'all':>7} {'occupied':>8}")
+        for r in rows[:args.show]:
+            c = r["params"]
+            zone = ("-", "-") if c.free_below is None else (f"{c.free_below:.4f}", f"{c.occupied_above:g}")
+            print(f"{c.gain:>6g} {zone[0]:>10} {zone[1]:>9} {r['fitness_all']:>7.4f} {r['fitness_occupied']:>8.4f}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tune", help="fit a model's inverse-sensor-model parameters on training arenas",
+                       description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", type=Path, required=True, help="the .onnx file to tune")
+    p.add_argument("--data", type=Path, required=True, help="npz from `irmap dataset ... --every 1` (training arenas)")
+    p.add_argument("--out", type=Path, help="where to write the tuned model (default: over --model)")
+    p.add_argument("--show", type=int, default=0, metavar="N", help="print the N best candidates")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_tune)
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_standalone(register, None))

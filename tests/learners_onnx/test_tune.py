@@ -1,0 +1,105 @@
+"""learners_onnx.tune: the search fuses as the grid does, keeps its best, and the file carries it to the node."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+from learners_onnx.contract import ISM_KEY, load_model
+from learners_onnx.dataset import make_dataset
+from learners_onnx.ism import IsmParams, scan_logodds
+from learners_onnx.train import train_model
+from learners_onnx.tune import TuneError, _Fusion, candidates, register, tune
+from plugins.occupancy import DEFAULT_CLAMP, TiledGrid, fitness, probability
+
+REPO = Path(__file__).resolve().parents[2]
+SQUARE = REPO / "deploy" / "worlds" / "train_square.yaml"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tune")
+    ds = make_dataset([SQUARE], duration_s=3.0, seed=0, every=1)
+    model, _ = train_model(make_dataset([SQUARE], duration_s=4.0, seed=1, every=4), "dt", "beams", seed=0)
+    (d / "m.onnx").write_bytes(model)
+    ds.save(d / "tune.npz")
+    return d, ds
+
+
+def _run(*argv: str) -> int:
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["tune", *argv])
+    return args.func(args)
+
+
+def test_dense_fusion_is_the_grids_fusion(data):
+    """_Fusion's gather-add-clip per scan gives the TiledGrid map cell for cell, hence the same fitness."""
+    d, ds = data
+    rng = np.random.default_rng(0)
+    l = rng.normal(0, 1.5, len(ds.cells)).astype(np.float32)  # large terms: the clamp is hit
+    keep = rng.random(len(ds.cells)) > 0.3
+    (fa, fo), = _Fusion(ds).score(l, keep)
+    grid = TiledGrid(0.025, clamp=DEFAULT_CLAMP)
+    for s in range(ds.n_scans):
+        rows = np.flatnonzero((ds.scan_index == s) & keep)
+        grid.integrate(ds.cells[rows], l[rows])
+    cells = np.unique(ds.cells[keep], axis=0)
+    truth = np.zeros(len(cells), bool)
+    lookup = {tuple(c): bool(y) for c, y in zip(ds.cells, ds.labels)}
+    truth[:] = [lookup[tuple(c)] for c in cells]
+    p = probability(grid.values(cells))
+    assert fa == pytest.approx(fitness(p, truth), abs=1e-6)
+    assert fo == pytest.approx(fitness(p[truth], truth[truth]), abs=1e-6)
+
+
+def test_tune_keeps_the_best_candidate_and_writes_it_into_the_file(data, capsys):
+    d, ds = data
+    best, rows = tune(d / "m.onnx", ds)
+    assert rows[0]["params"] == best and len(rows) == len(candidates(load_model(d / "m.onnx").class_prior))
+    scores = [r["score"] for r in rows]
+    assert scores == sorted(scores, reverse=True)
+    untuned = next(r for r in rows if r["params"] == IsmParams())
+    assert rows[0]["score"] >= untuned["score"]
+    assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(d / "t.onnx"),
+                "--quiet", "--show", "3") == 0
+    out = capsys.readouterr().out
+    assert "dead zone" in out and "untuned" in out
+    served = load_model(d / "t.onnx")
+    assert served.ism == best
+    props = {p.key: p.value for p in onnx.load(d / "t.onnx").metadata_props}
+    ism = json.loads(props[ISM_KEY])
+    assert ism["tuned_on"] == "train_square" and ism["fitness_all"] == pytest.approx(rows[0]["fitness_all"], abs=1e-6)
+    # everything else in the file is as trained
+    before = {p.key: p.value for p in onnx.load(d / "m.onnx").metadata_props}
+    assert {k: v for k, v in props.items() if k != ISM_KEY} == before
+    # the served log-odds follow the tuned parameters
+    p = np.array([0.0, best.free_below or 0.0, 0.99])
+    l, keep, _ = scan_logodds(p, served.class_prior, served.ism)
+    assert keep[0] and keep[2] and l[2] > 0
+
+
+def test_tune_refuses_data_recorded_at_another_scan_rate(data, tmp_path):
+    d, _ = data
+    sparse = make_dataset([SQUARE], duration_s=1.0, seed=0, every=2)
+    sparse.save(tmp_path / "sparse.npz")
+    with pytest.raises(TuneError, match="--every 1"):
+        _run("--model", str(d / "m.onnx"), "--data", str(tmp_path / "sparse.npz"))
+    with pytest.raises(TuneError, match="does not exist"):
+        _run("--model", str(tmp_path / "none.onnx"), "--data", str(d / "tune.npz"))
+
+
+def test_a_model_with_a_broken_ism_prop_is_refused_with_the_reason(data, tmp_path):
+    from framework.errors import ModelError
+    from learners_onnx.tune import with_ism
+
+    d, _ = data
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(with_ism((d / "m.onnx").read_bytes(), {"gain": 0.1, "free_below": 0.6, "occupied_above": 0.2}))
+    with pytest.raises(ModelError, match="irmap.ism"):
+        load_model(bad)
