@@ -1,7 +1,7 @@
 """``irmap evaluate``: the paper's Table 2 and Figure 9 from one simulated session.
 
     irmap evaluate --world deploy/worlds/test_unstructured.yaml --duration 120 --seed 1 \\
-        --models nb dt ada nn nn_plus --out out/evaluate
+        --models nb dt ada nn nb_plus dt_plus ada_plus nn_plus --out out/evaluate
 
 One session (every learner and the classic model fed the same scans: the fair
 comparison), then per stream: held-out MSE (from the model's metadata),
@@ -36,10 +36,23 @@ PANEL = {
     "dt": "(c) Decision Tree",
     "ada": "(d) AdaBoost",
     "nn": "(e) Neural Network",
+    "nb_plus": "Naive Bayes, ours",
+    "dt_plus": "Decision Tree, ours",
+    "ada_plus": "AdaBoost, ours",
+    "nn_plus": "Neural Network, ours",
 }
-DEFAULT_MODELS = ["nb", "dt", "ada", "nn", "nn_plus"]
+
+
+def paper_row(stream: str):
+    """The paper's Table 2 row a stream is compared with: its own learner's (``nn_plus`` -> ``nn``)."""
+    return PAPER.get(stream.removesuffix("_plus"))
+
+
+DEFAULT_MODELS = ["nb", "dt", "ada", "nn", "nb_plus", "dt_plus", "ada_plus", "nn_plus"]
 MODELS_DIR = Path("learners_onnx/models")
 RANGE_MODEL = "deploy/range_model.json"
+#: Figure 9 panels per row.
+FIGURE_COLUMNS = 5
 #: log-odds standing in for p = 1 / p = 0 (probability() clips at |l| = 40)
 _HARD = 100.0
 
@@ -98,8 +111,12 @@ def evaluate_rows(out: Path, world_path: str, models: list[str]) -> list[dict]:
             row["mse"] = None
             row["step_median"] = row["step_p99"] = None
         else:
-            row["mse"] = load_model(MODELS_DIR / f"{name}.onnx").heldout_mse
+            model = load_model(MODELS_DIR / f"{name}.onnx")
+            row["mse"] = model.heldout_mse
             lm = learners.get(name, {})
+            zone = lm.get("dead_zone")
+            row["ism"] = (f"gain {lm['gain']:g}" + (f", zone {zone[0]:.3f}..{zone[1]:g}" if zone else "")
+                          + ("" if lm.get("ism_tuned") else " (untuned)")) if "gain" in lm else None
             row["step_median"], row["step_p99"] = lm.get("step_ms_median"), lm.get("step_ms_p99")
         rows.append(row)
     return rows
@@ -107,20 +124,26 @@ def evaluate_rows(out: Path, world_path: str, models: list[str]) -> list[dict]:
 
 def table_markdown(rows: list[dict], header_line: str) -> str:
     cols = ["stream", "held-out MSE", "fitness all", "fitness occupied", "thr 0.5 all", "thr 0.5 occupied",
-            "coverage", "step ms median", "step ms p99",
-            "paper method", "paper MSE", "paper all", "paper occupied", "paper time step (s)"]
+            "coverage", "step ms median", "step ms p99", "ISM served",
+            "paper method", "paper MSE", "paper all", "paper occupied", "paper time step (s)", "beats paper"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        p = PAPER.get(r["stream"])
+        p = paper_row(r["stream"])
         paper = [p[0], f"{p[1]:.4f}", f"{p[2]:.4f}", f"{p[3]:.4f}", f"{p[4]:.2f}"] if p else ["-"] * 5
+        beats = "-"
+        if p and r.get("fitness_all") is not None and r.get("fitness_occupied") is not None:
+            beats = {(True, True): "both", (True, False): "all only", (False, True): "occupied only",
+                     (False, False): "neither"}[(r["fitness_all"] > p[2], r["fitness_occupied"] > p[3])]
         cells = [r["stream"], _fmt(r.get("mse")), _fmt(r.get("fitness_all")), _fmt(r.get("fitness_occupied")),
                  _fmt(r.get("thr_all")), _fmt(r.get("thr_occupied")), _fmt(r.get("coverage")),
-                 _fmt(r.get("step_median"), 2), _fmt(r.get("step_p99"), 2), *paper]
+                 _fmt(r.get("step_median"), 2), _fmt(r.get("step_p99"), 2), r.get("ism") or "-", *paper, beats]
         lines.append("| " + " | ".join(cells) + " |")
     return (f"# Table 2: performance of the learners\n\n{header_line}\n\n" + "\n".join(lines) + "\n\n"
             "Fitness: equation (10) over the observed cells inside the world (arena and walls); "
             "\"thr 0.5\": the map thresholded at p > 0.5. Step times are our per-scan serving times "
-            "(ms), the paper's are seconds per time step on its hardware.\n")
+            "(ms), the paper's are seconds per time step on its hardware. A `_plus` stream is compared with "
+            "its learner's row of the paper. \"ISM served\": the gain and dead zone the node used "
+            "(learners_onnx/ism.py), fitted by `irmap tune` on the model's training arenas.\n")
 
 
 def on_truth_lattice(logodds, observed, origin, res: float, truth) -> tuple[np.ndarray, np.ndarray]:
@@ -163,12 +186,14 @@ def figure9(out: Path, world_path: str, streams: list[str], path: Path) -> None:
     if truth is not None:
         panels.append(("ground truth", truth_on(truth.occupied.shape, truth.origin, truth.resolution, truth.lookup)))
     n = max(1, len(panels))
-    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4), squeeze=False)
-    for ax, (title, img) in zip(axes[0], panels):
+    ncols = min(n, FIGURE_COLUMNS)
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.2 * ncols, 3.3 * nrows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (title, img) in zip(axes.ravel(), panels):
         ax.imshow(img, origin="upper", interpolation="nearest")
         ax.set_title(title, fontsize=9)
-        ax.set_xticks([])
-        ax.set_yticks([])
     fig.suptitle(f"Figure 9: occupancy grid maps, {Path(world_path).stem}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -217,6 +242,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
     p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
     p.add_argument("--models", nargs="+", default=DEFAULT_MODELS, metavar="NAME",
-                   help="models in learners_onnx/models (default: nb dt ada nn nn_plus)")
+                   help=f"models in learners_onnx/models (default: {' '.join(DEFAULT_MODELS)})")
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default out/evaluate)")
     p.set_defaults(func=cmd_evaluate)

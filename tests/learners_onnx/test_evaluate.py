@@ -15,7 +15,7 @@ def test_evaluate_writes_table_and_figure(tmp_path):
     rows = {}
     for line in text.splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if len(cells) == 14 and cells[0] in ("classic", "nn", "dt"):
+        if len(cells) == 16 and cells[0] in ("classic", "nn", "dt"):
             rows[cells[0]] = cells
     assert set(rows) == {"classic", "nn", "dt"}
     for name, cells in rows.items():
@@ -24,6 +24,8 @@ def test_evaluate_writes_table_and_figure(tmp_path):
         assert re.fullmatch(r"0\.\d{4}|1\.0000", cells[2])
     assert rows["classic"][1] == "n/a"
     assert float(rows["nn"][1]) > 0
-    assert rows["nn"][9] == "Neural Network" and rows["nn"][11] == "0.8641"
-    assert rows["dt"][9] == "Decision Tree" and rows["dt"][10] == "0.1227"
+    assert rows["nn"][10] == "Neural Network" and rows["nn"][12] == "0.8641"
+    assert rows["dt"][10] == "Decision Tree" and rows["dt"][11] == "0.1227"
+    assert rows["nn"][9].startswith("gain ") and rows["classic"][9] == "-"
+    assert rows["nn"][15] in ("both", "all only", "occupied only", "neither") and rows["classic"][15] == "-"
     assert (tmp_path / "figure9.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
