@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= out/demo
 
-.PHONY: demo test install install-test clean check models
+.PHONY: demo test install install-test clean check models browser
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -26,25 +26,65 @@ install-test: $(VENV)/.installed-test
 # that this very call reports nothing) is what turns its usage statistics off.
 NO_ANALYTICS := CI=1 $(BIN)/rerun analytics disable >/dev/null 2>&1 || true
 
+# `make demo WATCH=1`: the rerun node also serves the web viewer and the robot
+# drives at the wall clock's pace, to be watched live in a browser.
+WATCH ?=
+WATCH_SET := $(if $(WATCH),--set rerun.serve=true --set sim.realtime=true)
+
 demo: install
 	@$(NO_ANALYTICS)
-	$(BIN)/irmap launch deploy/demo.yaml --out $(OUT)
+	@echo "$(if $(WATCH),watch it live: open the address the rerun node prints ('watch live in a browser'),to watch it live in a browser: make demo WATCH=1)"
+	$(BIN)/irmap launch deploy/demo.yaml --out $(OUT) $(WATCH_SET)
+	@echo "watch the recording: $(BIN)/rerun $(OUT)/session.rrd (add --web-viewer for a browser)"
 
 check: install
 	$(BIN)/irmap check deploy/demo.yaml
 
-test: install-test
+# The browser test (tests/browser/) drives Debian's chromium with playwright-core
+# from npm, both installed here: chromium only when /usr/bin/chromium is missing.
+BROWSER := tests/browser
+CHROMIUM := /usr/bin/chromium
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+$(CHROMIUM):
+	$(SUDO) apt-get update
+	$(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium
+
+$(BROWSER)/node_modules/.installed: $(BROWSER)/package.json $(BROWSER)/package-lock.json
+	cd $(BROWSER) && npm ci --no-audit --no-fund
+	touch $@
+
+browser: $(CHROMIUM) $(BROWSER)/node_modules/.installed
+
+test: install-test browser
 	@$(NO_ANALYTICS)
 	$(BIN)/python -m pytest -q
 
 # Rebuild the shipped learned models from scratch (datasets in out/models/,
 # models in learners_onnx/models/); deterministic: same bytes every time.
+# The paper's protocol (nb dt ada nn): its features, its one training square.
+# Ours (*_plus): sensor-relative "beams" features, the square and six generated
+# arenas. Each model is then tuned (`irmap tune`: gain and dead zone of its
+# inverse sensor model) on the arenas it was trained in, never on the test arena.
+IRMAP := $(BIN)/irmap
+SQUARE := deploy/worlds/train_square.yaml
+NN_PLUS_ARGS ?=
+
 models: install-test
 	mkdir -p out/models
-	$(BIN)/irmap dataset --world deploy/worlds/train_square.yaml --duration 240 --every 4 --seed 0 --quiet --out out/models/paper.npz
-	$(BIN)/irmap dataset --world deploy/worlds/train_square.yaml --random-worlds 6 --duration 120 --every 6 --seed 0 --quiet --out out/models/plus.npz
-	for l in nb dt ada nn; do $(BIN)/irmap train --learner $$l --data out/models/paper.npz --features paper --seed 0 --quiet --out learners_onnx/models/$$l.onnx || exit 1; done
-	$(BIN)/irmap train --learner nn --data out/models/plus.npz --features beams --seed 0 --name nn_plus --quiet --out learners_onnx/models/nn_plus.onnx
+	$(IRMAP) dataset --world $(SQUARE) --duration 240 --every 4 --seed 0 --quiet --out out/models/paper.npz
+	$(IRMAP) dataset --world $(SQUARE) --duration 120 --every 1 --seed 0 --quiet --out out/models/tune_paper.npz
+	$(IRMAP) dataset --world $(SQUARE) --random-worlds 6 --duration 120 --every 6 --seed 0 --quiet --out out/models/plus.npz
+	$(IRMAP) dataset --world $(SQUARE) --random-worlds 3 --duration 60 --every 1 --seed 0 --quiet --out out/models/tune_plus.npz
+	for l in nb dt ada nn; do \
+	  $(IRMAP) train --learner $$l --data out/models/paper.npz --features paper --seed 0 --quiet --out learners_onnx/models/$$l.onnx && \
+	  $(IRMAP) tune --model learners_onnx/models/$$l.onnx --data out/models/tune_paper.npz --quiet || exit 1; \
+	done
+	for l in nb dt ada nn; do \
+	  $(IRMAP) train --learner $$l --data out/models/plus.npz --features beams --seed 0 --name $${l}_plus \
+	    $$([ $$l = nn ] && echo "$(NN_PLUS_ARGS)") --quiet --out learners_onnx/models/$${l}_plus.onnx && \
+	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx --data out/models/tune_plus.npz --quiet || exit 1; \
+	done
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -18,12 +18,17 @@ import yaml
 
 #: Default log-odds clamp. Equation (10) scores *probabilities*, so a clamp is
 #: a floor on the per-cell error a perfectly observed cell can reach:
-#: 1/(1+e^6) = 0.0025, negligible next to the differences between learners in
-#: the paper's Table 2, whereas -2.0 would leave 0.12 per free cell. The clamp
-#: must stay finite so the map can change its mind (a wrongly saturated cell is
-#: undone by ~15 contrary free hits at -0.4, not never), and float32 keeps full
-#: precision of additions at this magnitude.
-DEFAULT_CLAMP = (-6.0, 6.0)
+#: 1/(1+e^10) = 4.5e-5, whereas OctoMap's -2.0 would leave 0.12 per free
+#: cell. A wide clamp is also a long memory: a cell seen free for a hundred
+#: scans and then, from one bad angle, occupied for twenty stays free, where
+#: at +-6 the twenty would already have turned it. Measured on test_unstructured
+#: (120 s, seed 1, docs/results.md): the classic model gives 0.9735 / 0.8631
+#: (all / occupied) at +-6 and 0.9777 / 0.8708 at +-10, the tuned nn_plus
+#: 0.9047 / 0.9523 and 0.9130 / 0.9617; +-15 adds 0.001. The clamp stays
+#: finite so the map can still change its mind (a wrongly saturated cell is
+#: undone by ~25 contrary hits at -0.4), and float32 keeps full precision of
+#: additions at this magnitude.
+DEFAULT_CLAMP = (-10.0, 10.0)
 #: Cells of a tile side: 32 x 32 cells of 2.5 cm = 0.8 m, about seven robot
 #: diameters, so one scan (30 cm of range) touches one to four tiles.
 DEFAULT_TILE = 32

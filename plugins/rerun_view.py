@@ -15,6 +15,7 @@ bus key expression                Rerun entity path
 ``<robot>/ism/<learner>``         ``world/ism/<learner>`` (cell centres)
 ``<robot>/map/<learner>``         ``maps/<learner>`` (image, +y up),
                                   ``world/map/<learner>`` (GridMap in the world)
+``<robot>/quality/<learner>``     ``quality/<learner>/fitness_all|fitness_occupied|coverage``
 ``@status/<node>``                ``nodes/<node>/received|rejected|published``,
                                   ``nodes/<node>/extra/<key>``
 (ground truth, from the world)    ``world/truth`` (GridMap), ``maps/truth`` (image)
@@ -22,9 +23,11 @@ bus key expression                Rerun entity path
 ================================  =============================================
 
 Timelines: ``sim_time`` (duration, the scan's ``t``) and ``scan`` (sequence,
-the scan's ``seq``). A patch or a map carries the ``seq`` of its scan, and gets
-that scan's ``sim_time`` when the view has seen it; a status or an event is
-stamped with the latest scan seen. Rerun keeps the time per thread, so every
+the scan's ``seq``). A patch, a map or a quality carries the ``seq`` of its
+scan, and gets that scan's ``sim_time`` when the view has seen it (else one
+extrapolated from the last two scans it saw: the logger may log one scan in
+N, or drop some); a status is stamped with the latest scan seen, an event with
+its own scan when it has one. Rerun keeps the time per thread, so every
 call sets the time it logs at.
 
 The world view is a Spatial3D view looking straight down: Rerun's 2D view has
@@ -49,7 +52,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.error_utils import catch_and_log_exceptions
 
-from framework.messages import IsmPatch, MapSnapshot, NodeStatus, Scan
+from framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
 from plugins.occupancy import probability
 from sim_pybullet import khepera3
 from sim_pybullet.sensors import range_from_value
@@ -64,6 +67,8 @@ UNOBSERVED_RGB = (150, 170, 200)
 FREE_RGB, PRIOR_RGB, OCCUPIED_RGB = (40, 150, 255), (170, 170, 170), (230, 40, 40)
 BEAM_HIT_RGB, BEAM_MISS_RGB = (255, 140, 0), (120, 120, 120)
 TRUTH_RGBA = (30, 30, 30, 255)
+#: The quality series of a learner, as named in ``MapQuality`` (equation 10, and coverage).
+QUALITY_FIELDS = ("fitness_all", "fitness_occupied", "coverage")
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 
@@ -141,6 +146,7 @@ class RerunView:
         self._times: OrderedDict[int, float] = OrderedDict()
         self._last: tuple[int, float] | None = None
         self._static_sent = False
+        self._quality_named: set[str] = set()
         self._bounds: tuple[float, float, float, float] | None = None
         #: Number of calls that failed (and were swallowed).
         self.errors = 0
@@ -151,13 +157,24 @@ class RerunView:
         # strict=True: a bad archetype raises into _never_raises instead of a RerunWarning.
         self._stream.log(path, *archetypes, static=static, strict=True)
 
+    def _time_of(self, seq: int) -> float | None:
+        """The scan's time if seen, else extrapolated from the last two scans seen (caller holds the lock)."""
+        t = self._times.get(seq)
+        if t is not None or len(self._times) < 2:
+            return t
+        newest = reversed(self._times.items())
+        (s1, t1), (s0, t0) = next(newest), next(newest)
+        if s1 == s0:
+            return None
+        return max(0.0, t1 + (seq - s1) * (t1 - t0) / (s1 - s0))
+
     def _at(self, seq: int | None = None, t: float | None = None) -> None:
         """Set this thread's time: ``seq`` (and its scan's time if known), else the latest scan."""
         with self._lock:
             if seq is None and t is None and self._last is not None:
                 seq, t = self._last
-            elif t is None and seq is not None:
-                t = self._times.get(seq)
+            elif t is None and seq is not None and seq >= 0:
+                t = self._time_of(seq)
         self._stream.reset_time()
         if seq is not None and seq >= 0:
             self._stream.set_time(SCAN_SEQ, sequence=int(seq))
@@ -197,7 +214,8 @@ class RerunView:
         flipped = occ[::-1]
         rgba = np.zeros(occ.shape + (4,), dtype=np.uint8)
         rgba[flipped] = TRUTH_RGBA
-        self._log("world/truth", _grid_map(rgba, (ox, oy), res, 0.001, draw_order=1.0), static=True)
+        # a GridMap blends its alpha only when its opacity is below 1 (Rerun 0.41): else free cells hide the map
+        self._log("world/truth", _grid_map(rgba, (ox, oy), res, 0.001, opacity=0.99, draw_order=1.0), static=True)
         grey = np.where(flipped, 0, 255).astype(np.uint8)
         self._log("maps/truth", rr.Image(grey, color_model="L"), static=True)
         self._bounds = (ox, oy, ox + occ.shape[1] * res, oy + occ.shape[0] * res)
@@ -251,6 +269,19 @@ class RerunView:
         self._log(["world", "map", snapshot.learner], grid)
 
     @_never_raises
+    def log_quality(self, quality: MapQuality) -> None:
+        """A learner's live fitness (equation 10) and coverage, one series each, at its last scan integrated."""
+        learner = str(quality.learner)
+        if learner not in self._quality_named:  # legend names, once per learner
+            for name in QUALITY_FIELDS:
+                label = f"{learner} {name.replace('_', ' ')}"
+                self._log(["quality", learner, name], rr.SeriesLines(names=label), static=True)
+            self._quality_named.add(learner)
+        self._at(int(quality.seq))
+        for name in QUALITY_FIELDS:
+            self._log(["quality", learner, name], rr.Scalars([float(getattr(quality, name))]))
+
+    @_never_raises
     def log_status(self, status: NodeStatus) -> None:
         """A node's counters, at the latest scan the view has seen."""
         self._at()
@@ -261,18 +292,19 @@ class RerunView:
             self._log(["nodes", node, "extra", str(key)], rr.Scalars([float(value)]))
 
     @_never_raises
-    def log_text(self, text: str, level: str = "INFO") -> None:
-        """An event (a swap, a node joining or leaving) in the ``events`` log."""
+    def log_text(self, text: str, level: str = "INFO", seq: int | None = None) -> None:
+        """An event (a swap, a node joining or leaving) in the ``events`` log, at scan ``seq`` or the latest."""
         if not isinstance(text, str):
             raise TypeError(f"text must be a str, not {type(text).__name__}")
-        self._at()
+        self._at(None if seq is None else int(seq))
         level = {"WARNING": "WARN", "FATAL": "CRITICAL"}.get(level.upper(), level.upper())
         self._log("events", rr.TextLog(text, level=level))
 
     @_never_raises
     def blueprint(self, learners: Sequence[str]) -> rrb.Blueprint:
-        """Layout: the ground truth and every learner's map side by side; the world seen from above;
-        node counters, raw IR values and events. ``None`` if it cannot be built."""
+        """Layout: the ground truth and every learner's map side by side; the world seen from above
+        (robot, beams, the first learner's map and ISM patch); fitness curves, events, raw IR values and
+        node counters. ``None`` if it cannot be built."""
         return self._blueprint(learners)
 
     @_never_raises
@@ -294,8 +326,17 @@ class RerunView:
             eye = rrb.EyeControls3D(position=[cx, cy, 1.5 * span], look_target=[cx, cy, 0.0], eye_up=[0, 1, 0])
         world = rrb.Spatial3DView(origin="world", contents=contents, name="world (top-down)", eye_controls=eye)
         side = rrb.Vertical(
-            rrb.TimeSeriesView(origin="nodes", name="nodes"),
-            rrb.TimeSeriesView(origin="scan/ir", name="raw IR"),
+            rrb.TimeSeriesView(origin="quality", name="fitness and coverage", axis_y=rrb.ScalarAxis(range=(0.0, 1.0)),
+                               plot_legend=rrb.PlotLegend(corner="RightBottom")),  # where the rising curves are not
             rrb.TextLogView(origin="events", name="events"),
+            rrb.Tabs(
+                rrb.TimeSeriesView(origin="scan/ir", name="raw IR"), rrb.TimeSeriesView(origin="nodes", name="nodes")
+            ),
         )
-        return rrb.Blueprint(rrb.Vertical(rrb.Horizontal(*maps), rrb.Horizontal(world, side), row_shares=[1, 2]))
+        return rrb.Blueprint(
+            rrb.Vertical(rrb.Horizontal(*maps), rrb.Horizontal(world, side), row_shares=[1, 2]),
+            # the maps get the room: side panels folded away; simulated time, following the newest data
+            rrb.BlueprintPanel(state="collapsed"),
+            rrb.SelectionPanel(state="collapsed"),
+            rrb.TimePanel(timeline=SIM_TIME, state="collapsed", play_state="following"),
+        )

@@ -22,11 +22,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
+import rerun.blueprint as rrb
 from rerun.error_utils import strict_mode
 
-from framework.messages import IsmPatch, MapSnapshot, NodeStatus, Scan
+from framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
 from plugins.occupancy import probability
-from plugins.rerun_view import UNOBSERVED_RGB, RerunView, ir_range, map_rgb
+from plugins.rerun_view import QUALITY_FIELDS, SIM_TIME, UNOBSERVED_RGB, RerunView, ir_range, map_rgb
 from sim_pybullet import khepera3
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
@@ -76,6 +77,11 @@ def _snapshot(seq: int, learner: str, rng: np.random.Generator) -> MapSnapshot:
     )
 
 
+def _quality(seq: int, learner: str) -> MapQuality:
+    return MapQuality(robot="k3", learner=learner, seq=seq, scans_integrated=seq + 1, fitness_all=0.9,
+                      fitness_occupied=0.7, coverage=min(1.0, seq / N_SCANS))
+
+
 def _rows_per_entity(printed: str) -> Counter[str]:
     rows: Counter[str] = Counter()
     for n, path in re.findall(r"with (\d+) rows \([^)]*\) - (/.+?) - data columns", printed):
@@ -101,9 +107,13 @@ def session_rrd(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, RerunVi
         if seq % 150 == 149:
             for learner in LEARNERS:
                 view.log_map(_snapshot(seq, learner, rng))
+        if seq % 100 == 99:
+            for learner in LEARNERS:
+                view.log_quality(_quality(seq, learner))
     status = NodeStatus(node="grid", kind="grid", pid=1, uptime_s=2.0, received=N_SCANS, rejected=0, published=4)
     view.log_status(status)
     view.log_text("swap mlp -> classic", level="warning")
+    view.log_text("mlp: model a -> b at scan 120", seq=120)
     stream.flush()
     stream.disconnect()  # writes the footer: the file is complete
     return path, view
@@ -138,7 +148,10 @@ def test_rrd_print_lists_every_entity_with_exact_rows(session_rrd: tuple[Path, R
     assert rows["/world/robot/ir"] == N_SCANS
     assert rows["/world/odom"] == N_SCANS
     assert rows["/scan/ir"] == N_SCANS + 1  # + the static series names
-    assert rows["/events"] == 1
+    assert rows["/events"] == 2
+    for learner in LEARNERS:
+        for name in QUALITY_FIELDS:
+            assert rows[f"/quality/{learner}/{name}"] == 3 + 1  # + the static series name
     for counter in ("received", "rejected", "published"):
         assert rows[f"/nodes/grid/{counter}"] == 1
     for static in ("/world", "/world/robot/body", "/world/truth", "/maps/truth", "/viewport"):
@@ -199,3 +212,66 @@ def test_map_image_has_y_up_and_marks_unobserved() -> None:
     assert tuple(img[1, 0]) == (0, 0, 0) and tuple(img[1, 1]) == (255, 255, 255)
     assert tuple(img[0, 0]) == (128, 128, 128) and tuple(img[0, 1]) == UNOBSERVED_RGB
     assert probability(np.array([-1e4, 0.0, 1e4])) == pytest.approx([0.0, 0.5, 1.0])
+
+
+class TimeRecorder:
+    """A stand-in stream that records the time each entity was logged at."""
+
+    def __init__(self) -> None:
+        self.now: dict[str, float] = {}
+        self.logged: list[tuple[str, dict[str, float], bool]] = []
+
+    def reset_time(self) -> None:
+        self.now = {}
+
+    def set_time(self, timeline: str, *, sequence: int | None = None, duration: float | None = None) -> None:
+        self.now[timeline] = sequence if sequence is not None else duration
+
+    def log(self, path, *archetypes, static: bool = False, strict: bool = False) -> None:
+        self.logged.append(("/".join(path) if isinstance(path, list) else path, dict(self.now), static))
+
+    def at(self, path: str) -> dict[str, float]:
+        return [now for p, now, static in self.logged if p == path and not static][-1]
+
+
+def test_patches_maps_and_events_get_their_scans_time_even_when_that_scan_was_not_logged() -> None:
+    stream = TimeRecorder()
+    view = RerunView(stream)  # type: ignore[arg-type]
+    rng = np.random.default_rng(3)
+    for seq in (0, 5, 10):  # the logger logged one scan in 5
+        view.log_scan(_scan(seq, rng))
+    view.log_patch(_patch(10, "classic", rng))
+    assert stream.at("world/ism/classic") == {"scan": 10, SIM_TIME: pytest.approx(10 * khepera3.STEP_S)}
+    view.log_quality(_quality(12, "classic"))  # beyond the last scan seen: extrapolated
+    assert stream.at("quality/classic/coverage") == {"scan": 12, SIM_TIME: pytest.approx(12 * khepera3.STEP_S)}
+    view.log_map(_snapshot(7, "nn", rng))  # between two: from the last two scans' pace
+    assert stream.at("maps/nn") == {"scan": 7, SIM_TIME: pytest.approx(7 * khepera3.STEP_S)}
+    view.log_text("nn: model a -> b at scan 7", seq=7)
+    assert stream.at("events") == {"scan": 7, SIM_TIME: pytest.approx(7 * khepera3.STEP_S)}
+    view.log_text("run done")  # no scan of its own: the latest
+    assert stream.at("events") == {"scan": 10, SIM_TIME: pytest.approx(10 * khepera3.STEP_S)}
+    view.log_text("run running: last scan -1", seq=-1)  # before any scan: no time at all
+    assert stream.at("events") == {}
+    assert view.errors == 0
+
+
+def _views(container: rrb.Container) -> list[rrb.View]:
+    out: list[rrb.View] = []
+    for part in container.contents:
+        out += _views(part) if isinstance(part, rrb.Container) else [part]
+    return out
+
+
+def test_the_blueprint_shows_what_issue_5_asks_for() -> None:
+    view = RerunView(rr.RecordingStream("irmap", recording_id="bp"))
+    view.log_world(np.ones((4, 6), dtype=bool), (0.0, 0.0), RES)
+    blueprint = view.blueprint(["classic", "nn"])
+    views = {(v.class_identifier, v.origin, v.name) for v in _views(blueprint.root_container)}
+    top_row = blueprint.root_container.contents[0]
+    # the maps side by side with the ground truth, first
+    assert [(v.origin, v.name) for v in top_row.contents] == [
+        ("maps/truth", "ground truth"), ("maps/classic", "classic"), ("maps/nn", "nn")]
+    assert ("3D", "world", "world (top-down)") in views  # the robot, its beams, the ISM patch
+    assert ("TimeSeries", "quality", "fitness and coverage") in views
+    assert ("TextLog", "events", "events") in views
+    assert blueprint.time_panel.timeline == SIM_TIME
