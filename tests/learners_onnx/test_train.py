@@ -107,3 +107,11 @@ def test_cli_trains_and_refuses_bad_input(tiny, tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(TrainError, match="unknown learner"):
         train_model(tiny, "svm", "paper")
+
+
+def test_nn_hidden_widths_shape_the_exported_network(tiny):
+    data, rep = train_model(tiny, "nn", "beams", seed=0, epochs=1, hidden=(8, 4, 6))
+    m = onnx.load_from_string(data)
+    widths = sorted(int(t.dims[0]) for t in m.graph.initializer if len(t.dims) == 1 and t.name.endswith("bias"))
+    assert widths == [2, 4, 6, 8]  # three hidden layers and the two-class output
+    _check_file(data, rep, "nn", "beams")
