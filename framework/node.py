@@ -25,7 +25,7 @@ import pydantic
 
 from framework import codec
 from framework.bus import Bus, Received
-from framework.errors import DecodeError
+from framework.errors import BusError, DecodeError
 from framework.messages import Message
 
 M = TypeVar("M", bound=Message)
@@ -139,9 +139,13 @@ class NodeContext:
         """
 
         def on_query(qkey: str, payload: bytes) -> list[tuple[str, bytes, str]]:
-            done, box = threading.Event(), {}
+            done, lock, box = threading.Event(), threading.Lock(), {}
 
             def run(_: object) -> None:
+                with lock:  # a query its asker was told timed out must not act later
+                    if box.get("cancelled"):
+                        return
+                    box["started"] = True
                 try:
                     box["msgs"] = handler(qkey, payload)
                 except Exception as exc:  # answered as an error reply, node goes on
@@ -150,8 +154,17 @@ class NodeContext:
                     done.set()
 
             self._inbox.put((run, None))
-            if not done.wait(timeout):
-                raise TimeoutError(f"{self.name} did not answer within {timeout:g} s")
+            deadline = time.monotonic() + timeout
+            while not done.wait(0.1):
+                if time.monotonic() < deadline and not self.stop_event.is_set():
+                    continue
+                with lock:
+                    if not box.get("started"):
+                        box["cancelled"] = True
+                        why = "is stopping" if self.stop_event.is_set() else f"did not get to it within {timeout:g} s"
+                        raise BusError(f"{self.name} {why}: the query was not handled, nothing was done")
+                done.wait()  # it is running: its answer is the truth
+                break
             if "err" in box:
                 raise box["err"]
             return [(m.key(self.session), *codec.encode(m)) for m in box["msgs"]]

@@ -180,8 +180,9 @@ def ism_params(s: str):
     if not isinstance(v, dict):
         raise ValueError
     fields = {k: v[k] for k in ("gain", "max_abs_logodds", "free_below", "occupied_above") if k in v}
-    if any(x is not None and not isinstance(x, (int, float)) for x in fields.values()):
-        raise ValueError
+    for x in fields.values():  # JSON true is an int to Python, and "Infinity" parses: neither is a parameter
+        if x is not None and (isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)):
+            raise ValueError
     return IsmParams(**fields)
 
 

@@ -80,13 +80,15 @@ def scan_logodds(p: np.ndarray, prior: float | None, params: IsmParams) -> tuple
     """
     p = np.asarray(p, dtype=np.float64).reshape(-1)
     bad = ~np.isfinite(p)
-    q = np.clip(np.where(bad, 0.5, p), _EPS, 1.0 - _EPS)
-    l = logit(q)
+    p = np.where(bad, 0.5, p)
+    # the clip is for the logit only: the zone is tested on p as the model said it
+    # (a tree's leaf says exactly 0, which is outside a zone that starts at 0)
+    l = logit(np.clip(p, _EPS, 1.0 - _EPS))
     if prior is not None:
         l = l - float(logit(prior))
     l = np.clip(params.gain * l, -params.max_abs_logodds, params.max_abs_logodds)
     keep = ~bad
     if params.free_below is not None:
-        keep &= ~((q > params.free_below) & (q < params.occupied_above))
+        keep &= ~((p > params.free_below) & (p < params.occupied_above))
     l[~keep] = 0.0
     return l.astype(np.float32), keep, int(bad.sum())

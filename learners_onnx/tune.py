@@ -36,6 +36,7 @@ from framework.errors import IrmapError
 from learners_onnx.dataset import Dataset, run_standalone
 from learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
 from plugins.occupancy import DEFAULT_CLAMP, probability
+from sim_pybullet.khepera3 import PAPER_RESOLUTION
 
 #: The search: free_below as a multiple of the model's class prior, occupied_above, gain.
 FREE_BELOW_X_PRIOR = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -116,7 +117,7 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False) -> tuple[IsmP
 
     from learners_onnx.contract import load_model
 
-    res = float(ds.meta.get("resolution", 0.025))
+    res = float(ds.meta.get("resolution", PAPER_RESOLUTION))
     m = load_model(model_path, resolution=res)
     p = np.empty(len(ds.cells), np.float32)
     for a in range(0, len(ds.cells), _BATCH):
@@ -170,8 +171,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     out = args.out or args.model
     out.write_bytes(with_ism(args.model.read_bytes(), ism))
     untuned = next(r for r in rows if r["params"] == IsmParams())
-    print(f"{out}: tuned on {worlds} ({ds.n_scans} scans): gain {best.gain:g}, dead zone "
-          f"({best.free_below:g}, {best.occupied_above:g}); fitness all {top['fitness_all']:.4f}, occupied "
+    zone = "no dead zone" if best.free_below is None else f"dead zone ({best.free_below:g}, {best.occupied_above:g})"
+    print(f"{out}: tuned on {worlds} ({ds.n_scans} scans): gain {best.gain:g}, {zone}; "
+          f"fitness all {top['fitness_all']:.4f}, occupied "
           f"{top['fitness_occupied']:.4f} (untuned: {untuned['fitness_all']:.4f}, {untuned['fitness_occupied']:.4f})")
     if args.show:
         print(f"{'gain':>6} {'free_below':>10} {'occ_above':>9} {'all':>7} {'occupied':>8}")

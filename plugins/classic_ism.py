@@ -75,7 +75,7 @@ CLEAR_RANGE = _clear_range(INFORMATIVE_RANGE)
 #: 16 ms while the robot moves ~2 mm, so a cell is seen by tens of scans whose
 #: errors are strongly correlated (same surface, same colour, same geometry):
 #: weak evidence per scan keeps one bad glance from saturating the map; 3
-#: agreeing hits reach p = 0.93, 8 the default clamp. Free is weaker than
+#: agreeing hits reach p = 0.93, 12 the default clamp (plugins/occupancy.py). Free is weaker than
 #: occupied because a beam frees many cells but hits one, and because the free
 #: claim rests on the white-obstacle assumption above.
 L_OCC = 0.85

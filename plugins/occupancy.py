@@ -19,9 +19,9 @@ import yaml
 #: Default log-odds clamp. Equation (10) scores *probabilities*, so a clamp is
 #: a floor on the per-cell error a perfectly observed cell can reach:
 #: 1/(1+e^10) = 4.5e-5, whereas OctoMap's -2.0 would leave 0.12 per free
-#: cell. A wide clamp is also a long memory: a cell seen free for a hundred
-#: scans and then, from one bad angle, occupied for twenty stays free, where
-#: at +-6 the twenty would already have turned it. Measured on test_unstructured
+#: cell. A wide clamp is also a longer memory: a cell seen free for a hundred
+#: scans needs 12 classic hits (0.85 each) to turn occupied from -10, where 8
+#: turn it from -6; one bad angle held for a few scans does less harm. Measured on test_unstructured
 #: (120 s, seed 1, docs/results.md): the classic model gives 0.9735 / 0.8631
 #: (all / occupied) at +-6 and 0.9777 / 0.8708 at +-10, the tuned nn_plus
 #: 0.9047 / 0.9523 and 0.9130 / 0.9617; +-15 adds 0.001. The clamp stays

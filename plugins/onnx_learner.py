@@ -44,8 +44,8 @@ observation; 0.15 rounds that, and puts a confident learner (p = 0.9 at pi =
 **max_abs_logodds** (default: the model's tuned value, else :data:`DEFAULT_MAX_ABS_LOGODDS`): a per-scan
 clamp. Naive Bayes and boosted trees return p of 1e-30 or 1 - 1e-9 for
 inputs far from their training data; even after the gain that is 10 log-odds,
-beyond the grid's own clamp (6), so one scan could decide a cell for ever.
-1.0 bounds one scan to p 0.27..0.73 of a fresh cell, and 6 agreeing scans
+the grid's own clamp (10), so one scan could decide a cell for ever.
+1.0 bounds one scan to p 0.27..0.73 of a fresh cell, and 10 agreeing scans
 reach the grid's clamp.
 
 **dead_zone** (default: the model's, fitted by ``irmap tune`` on training
@@ -59,9 +59,9 @@ draws walls two cells thick; :mod:`learners_onnx.ism` has the reasoning and
 default to the model's tuned values, else to the values above.
 
 Cells whose probability comes back non-finite (a model broken on inputs the
-load-time test did not cover) get log-odds 0 (no information) and are counted
-(``nonfinite_cells`` in the metrics): the map never receives NaN and the scan
-still counts as processed. Timing of each scan's step (features + inference)
+load-time test did not cover) are left out of the patch (no information) and
+counted (``nonfinite_cells`` in the metrics): the map never receives NaN and
+the scan still counts as processed. Timing of each scan's step (features + inference)
 is in ``metrics.json`` (``learners.<node>``) and the status ``extra``.
 
 **Hot swap.** The node answers ``SwapRequest`` queries on
@@ -280,8 +280,8 @@ class OnnxLearnerNode(Node):
         l, keep, bad = scan_logodds(p, self.prior, self.ism)
         if bad:
             if not self.nonfinite_cells:
-                self.ctx.log.warning("%s gave non-finite P(occupied) for %d cells of scan %d: sent as 0 "
-                                     "(counted in nonfinite_cells)", m.path, bad, scan.seq)
+                self.ctx.log.warning("%s gave non-finite P(occupied) for %d cells of scan %d: left out "
+                                     "of its patch (counted in nonfinite_cells)", m.path, bad, scan.seq)
             self.nonfinite_cells += bad
         if cfg.min_abs_logodds > 0:
             keep &= np.abs(l) >= cfg.min_abs_logodds

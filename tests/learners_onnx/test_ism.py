@@ -80,3 +80,9 @@ def test_the_dead_zone_keeps_a_consistently_unsure_neighbour_of_a_wall_from_grow
         out[zone] = probability(grid.values(cells))
     assert out[None][0] > 0.5 and out[None][1] > 0.5  # two cells of wall
     assert out[(0.05, 0.5)][0] < 0.5 and out[(0.05, 0.5)][1] > 0.5  # one
+
+
+def test_the_zone_is_tested_on_p_as_said_not_on_the_clipped_p():
+    """A zone that starts at 0 keeps a leaf's exact 0 (free evidence), and one that ends at 1 keeps an exact 1."""
+    l, keep, _ = scan_logodds(np.array([0.0, 0.3, 1.0]), 0.1, IsmParams(free_below=0.0, occupied_above=1.0))
+    assert keep.tolist() == [True, False, True] and l[0] < 0 < l[2]

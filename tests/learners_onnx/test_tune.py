@@ -64,8 +64,7 @@ def test_tune_keeps_the_best_candidate_and_writes_it_into_the_file(data, capsys)
     assert rows[0]["params"] == best and len(rows) == len(candidates(load_model(d / "m.onnx").class_prior))
     scores = [r["score"] for r in rows]
     assert scores == sorted(scores, reverse=True)
-    untuned = next(r for r in rows if r["params"] == IsmParams())
-    assert rows[0]["score"] >= untuned["score"]
+    assert any(r["params"] == IsmParams() for r in rows)  # the untuned default is one of the candidates
     assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(d / "t.onnx"),
                 "--quiet", "--show", "3") == 0
     out = capsys.readouterr().out
@@ -100,6 +99,8 @@ def test_a_model_with_a_broken_ism_prop_is_refused_with_the_reason(data, tmp_pat
 
     d, _ = data
     bad = tmp_path / "bad.onnx"
-    bad.write_bytes(with_ism((d / "m.onnx").read_bytes(), {"gain": 0.1, "free_below": 0.6, "occupied_above": 0.2}))
-    with pytest.raises(ModelError, match="irmap.ism"):
-        load_model(bad)
+    for ism in ({"gain": 0.1, "free_below": 0.6, "occupied_above": 0.2}, {"gain": True},
+                {"gain": 0.1, "max_abs_logodds": float("inf")}, [0.1]):
+        bad.write_bytes(with_ism((d / "m.onnx").read_bytes(), ism))
+        with pytest.raises(ModelError, match="irmap.ism"):
+            load_model(bad)

@@ -150,3 +150,30 @@ def test_serving_imports_neither_torch_nor_sklearn(trained):
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 0, r.stderr
+
+
+def test_a_model_is_served_with_its_tuned_ism_unless_the_config_says_otherwise(tmp_path):
+    """_ism_of: the model's irmap.ism, field by field overridden by the config; defaults for an untuned model."""
+    from learners_onnx.ism import IsmParams
+    from plugins.onnx_learner import OnnxLearnerNode
+
+    class Model:
+        ism = IsmParams(gain=0.05, max_abs_logodds=2.0, free_below=0.02, occupied_above=0.6)
+
+    class Untuned:
+        ism = None
+
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"x")
+
+    def ism(m, **cfg):
+        node = OnnxLearnerNode.__new__(OnnxLearnerNode)
+        node.config = Config(model=model, **cfg)
+        return node._ism_of(m)
+
+    assert ism(Model) == Model.ism
+    assert ism(Untuned) == IsmParams()
+    assert ism(Model, gain=0.3) == IsmParams(gain=0.3, max_abs_logodds=2.0, free_below=0.02, occupied_above=0.6)
+    assert ism(Model, dead_zone=None) == IsmParams(gain=0.05, max_abs_logodds=2.0)
+    assert ism(Untuned, dead_zone=[0.1, 0.5], max_abs_logodds=3.0) == IsmParams(
+        max_abs_logodds=3.0, free_below=0.1, occupied_above=0.5)
