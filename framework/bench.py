@@ -128,5 +128,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     targets = p.add_subparsers(dest="target", metavar="NAME", required=True)
     for name, bench in loaded.items():
         s = targets.add_parser(name, help=bench.help, description=bench.description, formatter_class=_Formatter)
-        bench.add_arguments(s)
+        try:
+            bench.add_arguments(s)
+        except Exception as exc:  # one broken benchmark must not take the others down
+            print(f"irmap: benchmark {name!r} left out: its arguments could not be declared ({exc})",
+                  file=sys.stderr)
+            s.set_defaults(func=lambda _args, name=name: print(f"irmap: benchmark {name!r} is broken") or 2)
+            continue
         s.set_defaults(func=bench.run)

@@ -60,7 +60,8 @@ class Config(BaseModel):
     server_memory_limit: str = "1GiB"
     #: a viewer that connects late gets the newest data first (the current maps at once), then the rest
     newest_first: bool = True
-    #: log every Nth scan and patch (swaps are seen on every patch)
+    #: log every Nth scan and patch (swaps are seen on every patch received; when the logger falls
+    #: behind and drops patches, a swap event may name a later scan than the takeover: metrics.json has the exact one)
     scan_every: Annotated[int, Field(ge=1)] = 1
     #: maps logged per second per learner at most (wall clock)
     map_hz: Annotated[float, Field(gt=0)] = 2.0

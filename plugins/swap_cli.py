@@ -46,8 +46,6 @@ def swap(session: str | None, robot: str, node: str, model: Path, timeout: float
         raise ModelError(f"{model}: cannot read it ({exc.strerror or exc})", ["check the model path"]) from None
     if not data:
         raise ModelError(f"{model}: the file is empty", ["give an .onnx file written by `irmap train`"])
-    if len(data) > codec.MAX_PAYLOAD:
-        raise ModelError(f"{model}: {len(data)} bytes, more than a message may carry ({codec.MAX_PAYLOAD})")
     try:
         request = SwapRequest(robot=robot, learner=node, name=model.name, model=data)
     except pydantic.ValidationError as exc:
@@ -55,8 +53,11 @@ def swap(session: str | None, robot: str, node: str, model: Path, timeout: float
         raise LaunchError("cannot ask for that swap", [f"{what.get(str(e['loc'][0]), e['loc'][0])}: {e['msg']} "
                                                        f"(node names are lowercase, as in the manifest)"
                                                        for e in exc.errors()]) from None
-    entry = find(session)
     payload, _ = codec.encode(request)
+    if len(payload) > codec.MAX_PAYLOAD:  # the request as sent: the file and its envelope
+        raise ModelError(f"{model}: {len(data)} bytes, more than a message may carry "
+                         f"({len(payload)} encoded, at most {codec.MAX_PAYLOAD})")
+    entry = find(session)
     with Bus.client(entry.endpoints) as bus:
         replies = bus.query(request.key(entry.session), payload, timeout=timeout)
     for r in replies:
