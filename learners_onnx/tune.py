@@ -97,6 +97,12 @@ class _Fusion:
         return out
 
 
+def _finite_mean(values: list[float]) -> float:
+    """Mean over the worlds where the score is defined; nan when it is nowhere (no cell of that kind seen)."""
+    v = [x for x in values if np.isfinite(x)]
+    return float(np.mean(v)) if v else float("nan")
+
+
 def candidates(prior: float) -> list[IsmParams]:
     """No dead zone at the default gain first (what an untuned model is served with), then the search."""
     out = [IsmParams()]
@@ -129,8 +135,7 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False) -> tuple[IsmP
     for c in tqdm(candidates(m.class_prior), desc=f"tune {model_path.name}", unit="candidate", disable=not progress):
         l, keep, _ = scan_logodds(p, m.class_prior, c)
         per_world = fusion.score(l, keep)
-        fa = float(np.nanmean([w[0] for w in per_world]))
-        fo = float(np.nanmean([w[1] for w in per_world]))
+        fa, fo = (_finite_mean([w[k] for w in per_world]) for k in (0, 1))
         score = fa + fo if np.isfinite(fa + fo) else -np.inf
         rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo})
     order = sorted(range(len(rows)), key=lambda i: (-rows[i]["score"], i))  # stable: ties keep search order

@@ -1,0 +1,74 @@
+# The paper's Figure 9, live: one simulated drive through the test arena (a world
+# no model was trained in), every learner and the classic inverse sensor model
+# fed the same scans, each into its own map (out/compare/maps/<node>.npz), the
+# recording a side-by-side view of all of them with the ground truth.
+#
+#   irmap launch deploy/compare.yaml --out out/compare
+#   irmap launch deploy/compare.yaml --out out/compare --set rerun.serve=true --set sim.realtime=true  # watch live
+#   irmap evaluate                      # the same comparison, scored: table2.md and figure9.png
+#
+# nb, dt, ada, nn: the paper's protocol (its features, its one training square);
+# *_plus: ours (sensor-relative "beams" features, the square and six generated
+# arenas). Each model is served with the inverse-sensor-model parameters
+# `irmap tune` fitted for it on its training arenas (learners_onnx/models/README.md).
+session: compare
+nodes:
+  sim:
+    kind: sim
+    ends_session: true
+    config:
+      world: deploy/worlds/test_unstructured.yaml
+      duration_s: 120
+      seed: 1
+      realtime: false
+      consumers: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus, grid]
+      wait_for: [rerun]
+  classic:
+    kind: classic
+    restart: {policy: on-failure}
+    config:
+      range_model: deploy/range_model.json
+  nb:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/nb.onnx}
+  dt:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/dt.onnx}
+  ada:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/ada.onnx}
+  nn:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/nn.onnx}
+  nb_plus:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/nb_plus.onnx}
+  dt_plus:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/dt_plus.onnx}
+  ada_plus:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/ada_plus.onnx}
+  nn_plus:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config: {model: learners_onnx/models/nn_plus.onnx}
+  grid:
+    kind: grid
+    restart: {policy: never}
+    config:
+      learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
+      world: deploy/worlds/test_unstructured.yaml
+  rerun:
+    kind: rerun
+    restart: {policy: on-failure}
+    config:
+      learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
+      world: deploy/worlds/test_unstructured.yaml
