@@ -1,7 +1,8 @@
 # The default session: a Khepera III wanders the demo arena for 60 simulated
-# seconds; the shipped neural network (nn, learners_onnx/models/nn.onnx) and
-# the classic inverse sensor model each feed their own log-odds grid; all of
-# it is recorded to out/demo/session.rrd.
+# seconds; the shipped neural network of the paper's protocol (nn,
+# learners_onnx/models/nn.onnx), ours (nn_plus) and the classic inverse sensor
+# model each feed their own log-odds grid; all of it is recorded to
+# out/demo/session.rrd.
 #
 #   irmap check deploy/demo.yaml
 #   irmap launch deploy/demo.yaml --out out/demo [--set sim.duration_s=30]
@@ -15,7 +16,7 @@ nodes:
       duration_s: 60
       seed: 1
       realtime: false           # as fast as the consumers allow (flow control)
-      consumers: [classic, nn, grid]  # paced by these: no scan is lost
+      consumers: [classic, nn, nn_plus, grid]  # paced by these: no scan is lost
       wait_for: [rerun]           # alive before the first scan, but never slows the run
   classic:
     kind: classic
@@ -27,15 +28,20 @@ nodes:
     restart: {policy: on-failure}
     config:
       model: learners_onnx/models/nn.onnx   # the paper's protocol: `make models`, learners_onnx/models/README.md
+  nn_plus:
+    kind: onnx_learner
+    restart: {policy: on-failure}
+    config:
+      model: learners_onnx/models/nn_plus.onnx   # ours: beams features, generated arenas
   grid:
     kind: grid
     restart: {policy: never}    # a restarted grid would have lost its map
     config:
-      learners: [classic, nn]
+      learners: [classic, nn, nn_plus]
       world: deploy/worlds/demo.yaml
   rerun:
     kind: rerun
     restart: {policy: on-failure}
     config:
-      learners: [classic, nn]
+      learners: [classic, nn, nn_plus]
       world: deploy/worlds/demo.yaml
