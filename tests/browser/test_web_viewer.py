@@ -73,9 +73,9 @@ def browser_tools() -> None:
 class Launch:
     """``irmap launch`` in the background, its output collected line by line."""
 
-    def __init__(self, out: Path, session: str, *sets: str):
+    def __init__(self, out: Path, session: str, *sets: str, only: list[str] | None = None):
         args = [sys.executable, "-m", "framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
-                "--session", session]
+                "--session", session, *(["--only", *only] if only else [])]
         for s in sets:
             args += ["--set", s]
         self.proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -117,23 +117,33 @@ def _near(img: np.ndarray, rgb: tuple[int, int, int], tol: int = 12) -> np.ndarr
     return np.all(np.abs(img.astype(int) - np.array(rgb)) <= tol, axis=-1)
 
 
-def _map_panels(png: Path) -> list[np.ndarray]:
-    """The top row of the viewer: ground truth, classic, nn, side by side (the blueprint's first row)."""
+#: The demo's streams this test runs (software WebGL keeps up with two maps on two busy cores, not with three):
+#: the demo less nn_plus, in the blueprint's order.
+LEARNERS = ["classic", "nn"]
+NODES = ["sim", *LEARNERS, "grid", "rerun"]
+#: --set values that take nn_plus out of the demo
+WITHOUT_NN_PLUS = (f"sim.consumers=[{', '.join([*LEARNERS, 'grid'])}]", f"grid.learners=[{', '.join(LEARNERS)}]",
+                   f"rerun.learners=[{', '.join(LEARNERS)}]")
+
+
+def _map_panels(png: Path, n: int) -> list[np.ndarray]:
+    """The top row of the viewer: ground truth, then each learner's map, side by side (the blueprint's first row)."""
     from PIL import Image
 
     img = np.asarray(Image.open(png).convert("RGB"))
     height, width, _ = img.shape
     band = img[int(0.05 * height):int(0.33 * height)]  # below the viewer's top bar, above the world view
-    return [band[:, i * width // 3:(i + 1) * width // 3] for i in range(3)]
+    return [band[:, i * width // n:(i + 1) * width // n] for i in range(n)]
 
 
 def _shows_the_maps(png: Path) -> list[str]:
-    """What the screenshot lacks (nothing: it shows the ground truth and both learners' maps)."""
-    truth, *learners = _map_panels(png)
+    """What the screenshot lacks (nothing: it shows the ground truth and every learner's map)."""
+    names = LEARNERS
+    truth, *learners = _map_panels(png, 1 + len(names))
     # (the viewer's own background may be white: a light theme) the ground truth's black walls and obstacles;
     # each learner map's blue-grey unobserved cells and its dark, occupied ones
     lacks = [] if _near(truth, (0, 0, 0), 30).sum() > 2_000 else ["ground-truth walls"]
-    for name, panel in zip(("classic", "nn"), learners, strict=True):
+    for name, panel in zip(names, learners, strict=True):
         unobserved, occupied = _near(panel, UNOBSERVED_RGB).sum(), _near(panel, (0, 0, 0), 60).sum()
         if unobserved < 2_000 or occupied < 200:
             lacks.append(f"{name} map ({unobserved} unobserved, {occupied} dark px)")
@@ -146,7 +156,8 @@ def test_a_browser_watching_a_live_session_receives_it_and_shows_the_maps(browse
     # At the wall clock's pace (software WebGL needs the CPU the pipeline would take), one scan in 5 drawn
     # (the viewer's decoding is what lags here); the session is stopped once the browser is done.
     launch = Launch(tmp_path / "out", "browser", "sim.duration_s=300", "sim.realtime=true", "rerun.serve=true",
-                    f"rerun.grpc_port={grpc_port}", f"rerun.web_port={web_port}", "rerun.scan_every=5")
+                    f"rerun.grpc_port={grpc_port}", f"rerun.web_port={web_port}", "rerun.scan_every=5",
+                    *WITHOUT_NN_PLUS, only=NODES)
     shots: list[dict] = []
     report: dict = {}
     try:

@@ -41,6 +41,7 @@ const consoleErrors = [];
 const start = Date.now();
 const seconds = () => (Date.now() - start) / 1000;
 let shots = 0;
+let screenshotTimeouts = 0;
 try {
   const page = await browser.newPage({ viewport: { width: viewport[0], height: viewport[1] }, deviceScaleFactor: 1 });
   page.on('console', (msg) => { if (msg.type() === 'error') consoleErrors.push(msg.text().slice(0, 300)); });
@@ -65,12 +66,21 @@ try {
   while (grpc.bytes < minBytes && Date.now() < deadline) await sleep(250);
   while (grpc.bytes >= minBytes && !told && Date.now() < deadline) {
     await sleep(shots ? intervalMs : firstMs); // a screenshot costs seconds of software rendering
-    const path = `${outPrefix}-${++shots}.png`;
-    await page.screenshot({ path, timeout: 60000 }); // software rendering on a busy machine is slow
+    const path = `${outPrefix}-${shots + 1}.png`;
+    try {
+      await page.screenshot({ path, timeout: 60000 }); // software rendering on a busy machine is slow
+    } catch (err) {
+      // a frame that took too long to render (a busy machine): try again until the deadline
+      if (err.name !== 'TimeoutError') throw err;
+      screenshotTimeouts += 1;
+      continue;
+    }
+    shots += 1;
     console.log(JSON.stringify({ path, at_s: seconds(), grpc }));
   }
 } finally {
   await browser.close();
 }
-console.log(JSON.stringify({ done: true, at_s: seconds(), shots, grpc, console_errors: consoleErrors }));
+console.log(JSON.stringify({ done: true, at_s: seconds(), shots, screenshot_timeouts: screenshotTimeouts, grpc,
+                             console_errors: consoleErrors }));
 process.exit(grpc.bytes >= minBytes ? 0 : 1);
