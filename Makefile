@@ -63,8 +63,9 @@ test: install-test browser
 # Rebuild the shipped learned models from scratch (datasets in out/models/,
 # models in learners_onnx/models/); deterministic: same bytes every time.
 # The paper's protocol (nb dt ada nn): its features, its one training square.
-# Ours (*_plus): sensor-relative "beams" features, the square and six generated
-# arenas. Each model is then tuned (`irmap tune`: gain and dead zone of its
+# Ours (*_plus): sensor-relative "beams" features (naive Bayes: "beam1", the
+# nearest beam only, as its inputs must be near-independent), the square and six
+# generated arenas. Each model is then tuned (`irmap tune`: gain and dead zone of its
 # inverse sensor model) on the arenas it was trained in, never on the test arena.
 IRMAP := $(BIN)/irmap
 SQUARE := deploy/worlds/train_square.yaml
@@ -81,7 +82,8 @@ models: install-test
 	  $(IRMAP) tune --model learners_onnx/models/$$l.onnx --data out/models/tune_paper.npz --quiet || exit 1; \
 	done
 	for l in nb dt ada nn; do \
-	  $(IRMAP) train --learner $$l --data out/models/plus.npz --features beams --seed 0 --name $${l}_plus \
+	  $(IRMAP) train --learner $$l --data out/models/plus.npz --features $$([ $$l = nb ] && echo beam1 || echo beams) \
+	    --seed 0 --name $${l}_plus \
 	    $$([ $$l = nn ] && echo "$(NN_PLUS_ARGS)") --quiet --out learners_onnx/models/$${l}_plus.onnx && \
 	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx --data out/models/tune_plus.npz --quiet || exit 1; \
 	done

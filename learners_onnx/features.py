@@ -219,7 +219,22 @@ class BeamFeatures(FeatureSet):
         return out.reshape(n, self.K * 5).astype(np.float32)
 
 
-FEATURE_SETS: dict[str, FeatureSet] = {fs.name: fs for fs in (PaperFeatures(), BeamFeatures())}
+class NearestBeamFeatures(BeamFeatures):
+    """:class:`BeamFeatures` of the one beam that points most nearly at the cell: five inputs.
+
+    For naive Bayes, which multiplies its inputs' likelihoods as if they were
+    independent: three beams' worth of one geometry counts the same evidence
+    three times (``beams`` v1 gave it a held-out MSE worse than the class
+    prior's), one beam does not.
+    """
+
+    name = "beam1"
+    version = 1
+    K = 1
+    input_names = [f"{f}0" for f in ("log_v", "range", "along", "across", "behind")]
+
+
+FEATURE_SETS: dict[str, FeatureSet] = {fs.name: fs for fs in (PaperFeatures(), BeamFeatures(), NearestBeamFeatures())}
 
 
 def get_feature_set(name: str, version: int) -> FeatureSet:

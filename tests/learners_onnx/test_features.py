@@ -147,3 +147,13 @@ def test_serving_imports_neither_torch_nor_sklearn():
             "bad = [m for m in ('torch', 'sklearn', 'skl2onnx') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+def test_beam1_is_the_first_beam_of_beams():
+    """The nearest-beam set (for naive Bayes) is the first five columns of beams v1, on the same inputs."""
+    rng = np.random.default_rng(3)
+    ir = rng.uniform(7, 4000, 9).astype(np.float32)
+    cells = cells_in_range(POSE, RES)
+    one = get_feature_set("beam1", 1).compute(ir, POSE, cells, RES, {})
+    three = get_feature_set("beams", 1).compute(ir, POSE, cells, RES, {})
+    assert one.shape == (len(cells), 5) and np.array_equal(one, three[:, :5])
