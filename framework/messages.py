@@ -249,7 +249,6 @@ class SwapReply(Message):
     schema_name: ClassVar[str] = "irmap.SwapReply"
     version: ClassVar[int] = 1
     #: the request's key: a reply must be on a key the query matches
-    #: a reply is on its query's key
     key_template: ClassVar[str] = SwapRequest.key_template
 
     robot: Name

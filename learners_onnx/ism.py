@@ -1,6 +1,6 @@
 """From a classifier's P(occupied) to one scan's log-odds: the learned inverse sensor model's last step.
 
-Pure numpy: the ``onnx_learner`` node serves with it and ``irmap tune``
+Pure numpy (and :mod:`plugins.occupancy`'s equation 7): the ``onnx_learner`` node serves with it and ``irmap tune``
 (:mod:`learners_onnx.tune`) fits its parameters with it, so what is tuned is
 what is served. ``plugins/onnx_learner.py`` explains why each term exists;
 ``docs/results.md`` ("What each choice does") shows what each does to the
@@ -29,12 +29,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from plugins.occupancy import logodds as logit  # equation (7), clipped away from 0 and 1
+
 #: ~7 scans per cell moved at cruise speed count as one observation (plugins/onnx_learner.py).
 DEFAULT_GAIN = 0.15
 #: One scan moves a fresh cell to at most p = 0.73.
 DEFAULT_MAX_ABS_LOGODDS = 1.0
-#: Probabilities are clipped to [eps, 1 - eps] before the logit (a tree's leaf may say exactly 0 or 1).
-_EPS = 1e-12
 
 
 @dataclass(frozen=True)
@@ -64,12 +64,6 @@ class IsmParams:
         return asdict(self)
 
 
-def logit(p: np.ndarray) -> np.ndarray:
-    """Equation (7): log(p / (1 - p)), float64."""
-    p = np.asarray(p, dtype=np.float64)
-    return np.log(p) - np.log1p(-p)
-
-
 def scan_logodds(p: np.ndarray, prior: float | None, params: IsmParams) -> tuple[np.ndarray, np.ndarray, int]:
     """One scan's l(m_i | z_t, x_t) from P(occupied) ``p`` (float[N]).
 
@@ -81,9 +75,9 @@ def scan_logodds(p: np.ndarray, prior: float | None, params: IsmParams) -> tuple
     p = np.asarray(p, dtype=np.float64).reshape(-1)
     bad = ~np.isfinite(p)
     p = np.where(bad, 0.5, p)
-    # the clip is for the logit only: the zone is tested on p as the model said it
+    # logit clips p for itself; the zone is tested on p as the model said it
     # (a tree's leaf says exactly 0, which is outside a zone that starts at 0)
-    l = logit(np.clip(p, _EPS, 1.0 - _EPS))
+    l = logit(p)
     if prior is not None:
         l = l - float(logit(prior))
     l = np.clip(params.gain * l, -params.max_abs_logodds, params.max_abs_logodds)

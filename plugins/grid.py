@@ -121,8 +121,8 @@ class GridNode(Node):
         res = self.config.resolution
         return logodds[r0:r1, c0:c1], observed[r0:r1, c0:c1], (origin[0] + c0 * res, origin[1] + r0 * res)
 
-    def snapshot(self, s: Stream) -> MapSnapshot:
-        logodds, observed, origin = self._dense(s)
+    def snapshot(self, s: Stream, dense=None) -> MapSnapshot:
+        logodds, observed, origin = dense or self._dense(s)
         return MapSnapshot(robot=self.config.robot, learner=s.name, seq=s.last_seq, resolution=self.config.resolution,
                            origin=np.asarray(origin, dtype=np.float64), logodds=logodds,
                            observed=observed.astype(np.uint8))
@@ -133,8 +133,9 @@ class GridNode(Node):
 
     def _publish_snapshots(self) -> None:
         for s in self.streams.values():
-            self.ctx.publish(self.snapshot(s), lossless=False)
-            q = self._fitness(s)
+            dense = self._dense(s)  # once per stream and tick: the snapshot and its score share it
+            self.ctx.publish(self.snapshot(s, dense), lossless=False)
+            q = self._fitness(s, dense)
             if q and np.isfinite(q["fitness_all"]) and np.isfinite(q["fitness_occupied"]):
                 self.ctx.publish(MapQuality(robot=self.config.robot, learner=s.name, seq=s.last_seq,
                                             scans_integrated=len(s.integrated), fitness_all=q["fitness_all"],
@@ -145,10 +146,10 @@ class GridNode(Node):
         self.ctx.spin(period=1.0 / self.config.snapshot_hz, tick=self._publish_snapshots)
         return 0
 
-    def _fitness(self, s: Stream) -> dict:
+    def _fitness(self, s: Stream, dense=None) -> dict:
         if self.truth is None:
             return {}
-        logodds, observed, origin = self._dense(s)
+        logodds, observed, origin = dense or self._dense(s)
         out = map_fitness(logodds, observed, origin, self.config.resolution, self.truth.lookup, self.truth.inside)
         # coverage: the share of the ground truth's cells (arena and walls) observed
         res, t = self.config.resolution, self.truth

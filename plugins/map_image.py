@@ -15,11 +15,11 @@ UNOBSERVED = (150, 160, 185)
 GAP = 4  # pixels between panels
 
 
-def map_rgb(logodds: np.ndarray, observed: np.ndarray) -> np.ndarray:
+def map_rgb(logodds: np.ndarray, observed: np.ndarray, unobserved: tuple[int, int, int] = UNOBSERVED) -> np.ndarray:
     """Occupancy probability as grey (white free, black occupied), unobserved cells tinted; +y up."""
     grey = np.round(255 * (1.0 - probability(logodds))).astype(np.uint8)
     rgb = np.repeat(grey[..., None], 3, axis=2)
-    rgb[~observed.astype(bool)] = UNOBSERVED
+    rgb[~np.asarray(observed, dtype=bool)] = unobserved
     return rgb[::-1]
 
 

@@ -53,6 +53,7 @@ import rerun.blueprint as rrb
 from rerun.error_utils import catch_and_log_exceptions
 
 from framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
+from plugins import map_image
 from plugins.occupancy import probability
 from sim_pybullet import khepera3
 from sim_pybullet.sensors import range_from_value
@@ -82,11 +83,8 @@ def ir_range(raw: np.ndarray) -> np.ndarray:
 
 
 def map_rgb(logodds: np.ndarray, observed: np.ndarray) -> np.ndarray:
-    """RGB image of a map (free white, occupied black), rows flipped so that +y is up."""
-    grey = np.round(255.0 * (1.0 - probability(logodds))).astype(np.uint8)
-    rgb = np.repeat(grey[..., None], 3, axis=-1)
-    rgb[~np.asarray(observed, dtype=bool)] = UNOBSERVED_RGB
-    return np.ascontiguousarray(rgb[::-1])
+    """RGB image of a map (free white, occupied black, :data:`UNOBSERVED_RGB` never observed), +y up, contiguous."""
+    return np.ascontiguousarray(map_image.map_rgb(logodds, observed, UNOBSERVED_RGB))
 
 
 def _prob_colors(logodds: np.ndarray) -> np.ndarray:
