@@ -15,6 +15,7 @@ session: compare
 nodes:
   sim:
     kind: sim
+    restart: {policy: on-failure}   # a restarted sim continues the same drive
     ends_session: true
     config:
       world: deploy/worlds/test_unstructured.yaml
@@ -62,7 +63,7 @@ nodes:
     config: {model: learners_onnx/models/nn_plus.onnx}
   grid:
     kind: grid
-    restart: {policy: never}
+    restart: {policy: on-failure}   # checkpointed: a restarted grid resumes, nothing lost
     config:
       learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
       world: deploy/worlds/test_unstructured.yaml

@@ -10,6 +10,7 @@ session: demo
 nodes:
   sim:
     kind: sim
+    restart: {policy: on-failure}   # a restarted sim continues the same drive
     ends_session: true          # the session ends when the run is over
     config:
       world: deploy/worlds/demo.yaml
@@ -35,7 +36,7 @@ nodes:
       model: learners_onnx/models/nn_plus.onnx   # ours: beams features, generated arenas
   grid:
     kind: grid
-    restart: {policy: never}    # a restarted grid would have lost its map
+    restart: {policy: on-failure}   # checkpointed: a restarted grid resumes, nothing lost
     config:
       learners: [classic, nn, nn_plus]
       world: deploy/worlds/demo.yaml

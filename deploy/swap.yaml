@@ -12,6 +12,7 @@ session: swap
 nodes:
   sim:
     kind: sim
+    restart: {policy: on-failure}   # a restarted sim continues the same drive
     ends_session: true
     config:
       world: deploy/worlds/demo.yaml
@@ -34,7 +35,7 @@ nodes:
         - {at_s: 30, model: learners_onnx/models/nn_plus.onnx}
   grid:
     kind: grid
-    restart: {policy: never}
+    restart: {policy: on-failure}   # checkpointed: a restarted grid resumes, nothing lost
     config:
       learners: [classic, nn]
       world: deploy/worlds/demo.yaml

@@ -10,16 +10,23 @@ Topology: the launcher holds one Zenoh *router* session listening on loopback
 one *client* session to it. Multicast scouting is always off, so two sessions
 on one machine never find each other; their key expressions differ too
 (``irmap/<session>/...``).
+
+Authentication: a router opened with :class:`Credentials` accepts only
+transports that present them (Zenoh's ``transport/auth/usrpwd``); the launcher
+makes fresh ones per session (docs/protocol.md, "Authentication").
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import secrets
 import socket
+import tempfile
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -54,7 +61,55 @@ def resolve_listen(endpoints: list[str]) -> list[str]:
     return out
 
 
-def _config(mode: str, listen: list[str], connect: list[str], config_file: Path | None) -> zenoh.Config:
+#: the environment variable in which the launcher hands a node its session's credentials (``user:password``)
+AUTH_ENV = "IRMAP_BUS_AUTH"
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """A session's Zenoh user-password pair. ``repr`` leaves the password out, so a log line never shows it."""
+
+    user: str
+    password: str = field(repr=False)
+
+    def __post_init__(self) -> None:
+        # The router's dictionary file has one ``user:password`` per line.
+        for what, value in (("user", self.user), ("password", self.password)):
+            if not isinstance(value, str) or not value or "\n" in value or (what == "user" and ":" in value):
+                raise BusError(f"unusable bus credentials: bad {what}",
+                               ["a user is one line without ':', a password one line; stop the session and start it again"])
+
+    @classmethod
+    def fresh(cls) -> Credentials:
+        """New credentials for one session: 256 random bits of password."""
+        return cls(f"irmap-{secrets.token_hex(4)}", secrets.token_urlsafe(32))
+
+    @classmethod
+    def from_dict(cls, d: object) -> Credentials:
+        if not isinstance(d, dict) or set(d) != {"user", "password"}:
+            raise BusError("unusable bus credentials", ['expected {"user": ..., "password": ...}'])
+        return cls(d["user"], d["password"])
+
+    def to_dict(self) -> dict[str, str]:
+        return {"user": self.user, "password": self.password}
+
+    def env(self) -> dict[str, str]:
+        """What to add to a child's environment (and to nothing else) so that it joins as this user."""
+        return {AUTH_ENV: f"{self.user}:{self.password}"}
+
+    @classmethod
+    def take_from_env(cls) -> Credentials | None:
+        """The credentials the launcher put in this process's environment, removed from it, so that
+        a process this one starts (a viewer, a tool) does not inherit them; None when there are none."""
+        value = os.environ.pop(AUTH_ENV, None)
+        if not value:
+            return None
+        user, _, password = value.partition(":")
+        return cls(user, password)
+
+
+def _config(mode: str, listen: list[str], connect: list[str], config_file: Path | None,
+            auth: Credentials | None = None, dictionary: Path | None = None) -> zenoh.Config:
     try:
         conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
@@ -70,6 +125,18 @@ def _config(mode: str, listen: list[str], connect: list[str], config_file: Path 
         # (flow control bounds how far ahead the simulator runs).
     except Exception as exc:  # zenoh raises its own ZError
         raise BusError("cannot build the Zenoh configuration", [str(exc)]) from None
+    try:
+        # user/password: what this session presents when it connects (a client to
+        # its router, a router to the routers of bus.connect); the dictionary:
+        # whom a router accepts. These overwrite any of bus.zenoh_config.
+        if auth is not None:
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(auth.user))
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(auth.password))
+        if dictionary is not None:
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(dictionary)))
+    except Exception:  # its message could quote the password: say only where
+        raise BusError("cannot set transport/auth/usrpwd in the Zenoh configuration",
+                       ["is bus.zenoh_config a Zenoh 1.x configuration?"]) from None
     return conf
 
 
@@ -85,11 +152,11 @@ class Received:
 class Bus:
     """One Zenoh session: the process's single connection to the bus."""
 
-    def __init__(self, conf: zenoh.Config, label: str):
+    def __init__(self, conf: zenoh.Config, label: str, hints: list[str] = ()):
         try:
             self._session = zenoh.open(conf)
         except Exception as exc:
-            raise BusError(f"cannot open the Zenoh session ({label})", [str(exc)]) from None
+            raise BusError(f"cannot open the Zenoh session ({label})", [str(exc), *hints]) from None
         self.label = label
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._keep: list[object] = []
@@ -97,12 +164,34 @@ class Bus:
         self._closed = False
 
     @classmethod
-    def router(cls, listen: list[str], connect: list[str] = (), config_file: Path | None = None) -> Bus:
-        return cls(_config("router", list(listen), list(connect), config_file), f"router on {', '.join(listen)}")
+    def router(cls, listen: list[str], connect: list[str] = (), config_file: Path | None = None,
+               auth: Credentials | None = None) -> Bus:
+        """A router; with ``auth`` it accepts only sessions that present it, and presents it to ``connect``."""
+        label = f"router on {', '.join(listen)}"
+        if auth is None:
+            return cls(_config("router", list(listen), list(connect), config_file), label)
+        # Zenoh takes the accepted users from a file only. It reads it once, while
+        # the session opens: the file lives in a private temporary folder (0700,
+        # the file 0600) for that long, and never in the output folder.
+        with tempfile.TemporaryDirectory(prefix="irmap-auth-") as tmp:
+            dictionary = Path(tmp) / "usrpwd"
+            fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{auth.user}:{auth.password}\n")
+            return cls(_config("router", list(listen), list(connect), config_file, auth, dictionary), label,
+                       ["bus.connect: do those routers belong to this session, with its credentials?"]
+                       if connect else [])
 
     @classmethod
-    def client(cls, connect: list[str], config_file: Path | None = None) -> Bus:
-        return cls(_config("client", [], list(connect), config_file), f"client of {', '.join(connect)}")
+    def client(cls, connect: list[str], config_file: Path | None = None, auth: Credentials | None = None,
+               *, auth_from_env: bool = False) -> Bus:
+        """A client of ``connect``, presenting ``auth`` (or, with ``auth_from_env``, what the launcher
+        put in this process's environment: see :meth:`Credentials.take_from_env`)."""
+        if auth_from_env:
+            auth = Credentials.take_from_env()
+        return cls(_config("client", [], list(connect), config_file, auth), f"client of {', '.join(connect)}",
+                   ["is the session still running? Its router accepts only clients with the session's "
+                    "credentials (docs/protocol.md, Authentication)" + ("" if auth else ": none were given")])
 
     def _call(self, what: str, key: str, fn, *args, **kwargs):
         """Zenoh errors (a malformed key expression, a closed session) as BusError."""
@@ -164,10 +253,16 @@ class Bus:
         self._keep.append(q)
         return q
 
-    def query(self, key: str, payload: bytes | None = None, timeout: float = 5.0) -> list[Received]:
-        """Ask every queryable under ``key``; errors come back as ``encoding='error'``."""
+    def query(self, key: str, payload: bytes | None = None, timeout: float = 5.0, *,
+              every_reply: bool = False) -> list[Received]:
+        """Ask every queryable under ``key``; errors come back as ``encoding='error'``.
+
+        ``every_reply``: keep every reply, in the order received (a replay answers many on one
+        key, which Zenoh's default consolidation would reduce to the latest).
+        """
         out = []
-        for reply in self._call("querying", key, self._session.get, key, payload=payload, timeout=timeout):
+        kw = {"consolidation": zenoh.ConsolidationMode.NONE} if every_reply else {}
+        for reply in self._call("querying", key, self._session.get, key, payload=payload, timeout=timeout, **kw):
             if reply.ok is not None:
                 s = reply.ok
                 out.append(Received(str(s.key_expr), s.payload.to_bytes(), str(s.encoding)))

@@ -52,12 +52,14 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_launch(args: argparse.Namespace) -> int:
     from framework.launcher import launch
     from framework.manifest import load_manifest
+    from framework.outdir import check_out_dir
 
     overrides = list(args.overrides)
     if args.session:
         overrides.append(f"session={args.session}")
     m = load_manifest(args.manifest, overrides, args.only or [])
-    out = args.out or Path("out") / m.session
+    # resolved: the registry then holds an absolute path that other launches can compare with theirs
+    out = check_out_dir(args.out or Path("out") / m.session)
     return launch(m, out, args.only or [], args.log_level)
 
 
@@ -65,7 +67,8 @@ def _client(session: str | None) -> tuple[Bus, str, int]:
     from framework.sessions import find
 
     entry = find(session)
-    return Bus.client(entry.endpoints), entry.session, entry.pid
+    # the session's router accepts only its credentials, kept in its registry entry
+    return Bus.client(entry.endpoints, auth=entry.credentials), entry.session, entry.pid
 
 
 def cmd_nodes(args: argparse.Namespace) -> int:
@@ -86,6 +89,14 @@ def cmd_nodes(args: argparse.Namespace) -> int:
         deadline = time.monotonic() + max(args.wait, 1.2)
         while time.monotonic() < deadline and not set(alive) <= set(statuses):
             time.sleep(0.05)
+    if args.json:
+        import json
+
+        print(json.dumps({"session": session, "nodes": [
+            {"node": name, **({k: getattr(s, k) for k in ("kind", "pid", "uptime_s", "received", "rejected",
+                                                         "published", "extra")} if (s := statuses.get(name)) else {})}
+            for name in alive]}, indent=2))
+        return 0
     print(f"session {session}: {len(alive)} live node(s)")
     print(f"{'NODE':<12} {'KIND':<10} {'PID':>7} {'UPTIME':>8} {'RECEIVED':>9} {'REJECTED':>9} {'PUBLISHED':>10}  EXTRA")
     for name in alive:
@@ -166,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("nodes", help="list the live nodes of a running session with their counters")
     p.add_argument("--session", help="which session, when several run")
     p.add_argument("--wait", type=float, default=1.5, help="seconds to wait for answers (default 1.5)")
+    p.add_argument("--json", action="store_true", help="print JSON (node, kind, pid, uptime_s, counters, extra) for scripts")
     p.set_defaults(func=cmd_nodes)
 
     p = sub.add_parser("echo", help="print decoded messages from a key expression",

@@ -20,26 +20,29 @@ At the end the nodes' metrics are merged into ``<out>/metrics.json``.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from framework import codec
 from framework.bus import Bus, resolve_listen
-from framework.errors import LaunchError
+from framework.errors import DecodeError, LaunchError
 from framework.manifest import Manifest, NodeSpec
-from framework.messages import liveliness_key, node_of
-from framework.metrics import deep_merge, json_text, summary_line
+from framework.messages import Progress, liveliness_key, node_of
+from framework.metrics import merge_metrics, summary_line
 from framework.runspec import RunSpec
 from framework.sessions import SessionEntry, register
+from framework.statefile import STATE_DIR, read_json
 
 log = logging.getLogger("launch")
 
@@ -47,6 +50,12 @@ log = logging.getLogger("launch")
 #: ONNX Runtime and Rerun take a few seconds on a loaded 2-core machine)
 ALIVE_TIMEOUT_S = 60.0
 POLL_S = 0.05
+#: how often the hang watchdog reads the nodes' heartbeats (s)
+HANG_CHECK_S = 0.5
+#: after a stop, how long the nodes may take to finish the scans in flight (s)
+DRAIN_S = 10.0
+#: exit codes of ``irmap launch`` (docs/reliability.md): 2 is a refusal before anything started (the CLI)
+EXIT_OK, EXIT_FAILED, EXIT_LOST = 0, 1, 3
 _print_lock = threading.Lock()
 
 
@@ -75,6 +84,10 @@ class Child:
     restart_at: float | None = None
     exit_codes: list[int] = field(default_factory=list)
     n_restarts: int = 0
+    #: why each restart happened: "exit code N", "signal N" or "hung"
+    restart_reasons: list[str] = field(default_factory=list)
+    #: set when the watchdog kills the process: the reason its exit is given
+    kill_reason: str | None = None
 
 
 class Launcher:
@@ -95,13 +108,20 @@ class Launcher:
         self.failed_nodes: list[str] = []
         self.endpoints: list[str] = []
         self.bus: Bus | None = None
+        #: one id per launch: a restarted node knows it is the same run (the Rerun logger's recording id)
+        self.run_id = uuid.uuid4().hex
+        self._next_hang_check = 0.0
+        #: the last Progress of each node (the drain after a stop waits on them)
+        self.progress: dict[str, int] = {}
 
     # -- children --------------------------------------------------------------
     def _start(self, child: Child) -> None:
         # IRMAP_RESTART: how many times this node was restarted (0 the first time), so
         # that a node can keep what its previous run wrote (the Rerun logger does)
         env = dict(os.environ, PYTHONUNBUFFERED="1", IRMAP_LAUNCHER_PID=str(os.getpid()),
-                   IRMAP_RESTART=str(child.n_restarts))
+                   IRMAP_RESTART=str(child.n_restarts), IRMAP_RUN_ID=self.run_id)
+        # the bus credentials: in this child's environment only, never in its RunSpec or a log line
+        env.update(self.auth.env())
         child.proc = subprocess.Popen(
             [sys.executable, "-m", "framework.runner", str(child.spec_path)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -140,6 +160,34 @@ class Launcher:
             say("launch", f"{child.name} stopped with exit code {proc.returncode}")
             self.failed_nodes.append(child.name)
 
+    def _on_progress(self, sample) -> None:
+        try:
+            msg = codec.decode_as(Progress, sample.payload)
+        except DecodeError:
+            return
+        with self._alive_lock:
+            self.progress[msg.node] = max(self.progress.get(msg.node, -1), msg.seq)
+
+    def _drain(self) -> None:
+        """After a stop (Ctrl-C, SIGTERM), wait up to DRAIN_S for every node's Progress to reach the last scan."""
+        published = None
+        for child in self.children:
+            if child.spec.ends_session:
+                part = read_json(self.out_dir / "metrics" / f"{child.name}.json")
+                if isinstance(part, dict) and isinstance(part.get("scans_published"), int):
+                    published = part["scans_published"]
+        if not published:
+            return
+        local = {c.name for c in self.children if c.proc is not None}
+        deadline = time.monotonic() + DRAIN_S
+        while time.monotonic() < deadline:
+            with self._alive_lock:
+                behind = {n: s for n, s in self.progress.items() if n in local and s < published - 1}
+            if not behind:
+                return
+            time.sleep(POLL_S)
+        say("launch", f"still behind after {DRAIN_S:g} s: " + ", ".join(f"{n} at {s}" for n, s in sorted(behind.items())))
+
     def _on_liveliness(self, key: str, alive: bool) -> None:
         name = node_of(key)
         with self._alive_lock:
@@ -150,10 +198,46 @@ class Launcher:
                 self.alive.discard(name)
 
     # -- supervision -------------------------------------------------------------
+    def _check_hang(self, child: Child, now: float) -> None:
+        """Kill a hung node (its own heartbeat file says so, or has stopped coming): it restarts by its policy.
+
+        Local to this host: the node's runner writes ``.run/<node>.hb.json``
+        once a second; a frozen process (SIGSTOP) stops writing it, and a node
+        thread stuck in a handler leaves its input waiting. A network
+        partition changes neither.
+        """
+        from framework.runner import heartbeat_path
+        from framework.statefile import read_json
+
+        proc = child.proc
+        if proc is None or child.kill_reason is not None:
+            return
+        hb = read_json(heartbeat_path(self.out_dir, child.name))
+        if not isinstance(hb, dict) or hb.get("pid") != proc.pid or hb.get("phase") != "run":
+            return  # not up yet (setup is never a hang), or stopping
+        timeout = child.spec.hang_timeout_s
+        why = None
+        if now - float(hb.get("t", now)) > timeout:
+            why = f"no heartbeat for {now - float(hb['t']):.1f} s (stopped or frozen)"
+        elif hb.get("pending", 0) > 0 and not hb.get("exempt") and now - float(hb.get("last_dispatch", now)) > timeout:
+            why = f"{hb['pending']} messages waiting and no handler returned for {now - float(hb['last_dispatch']):.1f} s"
+        if why is None:
+            return
+        say("launch", f"WARNING {child.name} is hung ({why}; hang_timeout_s {timeout:g}): killing it")
+        child.kill_reason = "hung"
+        try:
+            proc.send_signal(signal.SIGUSR1)  # its stacks into its log, when it can still run
+            time.sleep(0.2)
+            proc.kill()
+        except ProcessLookupError:
+            pass
+
     def _handle_exit(self, child: Child, rc: int, now: float) -> None:
         child.exit_codes.append(rc)
         child.proc = None
         how = f"signal {-rc}" if rc < 0 else f"code {rc}"
+        if child.kill_reason is not None:
+            how, child.kill_reason = child.kill_reason, None
         if child.spec.ends_session and rc == 0:
             say("launch", f"{child.name} finished: ending the session")
             self.end_reason = f"{child.name} finished"
@@ -182,6 +266,7 @@ class Launcher:
         delay = policy.backoff_s * (2 ** len(child.restarts))
         child.restarts.append(now)
         child.n_restarts += 1
+        child.restart_reasons.append(how)
         child.restart_at = now + delay
         say("launch", f"{child.name} exited ({how}); restarting in {delay:.2f} s "
                       f"({len(child.restarts)}/{policy.max_restarts} in {policy.window_s:g} s)")
@@ -193,11 +278,16 @@ class Launcher:
             self.end_reason = name
             self.stop_requested.set()
         now = time.monotonic()
+        check_hangs = now >= self._next_hang_check
+        if check_hangs:
+            self._next_hang_check = now + HANG_CHECK_S
         for child in self.children:
             if child.proc is not None:
                 rc = child.proc.poll()
                 if rc is not None:
                     self._handle_exit(child, rc, now)
+                elif check_hangs and not self.stop_requested.is_set():
+                    self._check_hang(child, now)
             elif child.restart_at is not None and now >= child.restart_at and not self.stop_requested.is_set():
                 self._start(child)
         # a node that ends the session but runs elsewhere (--only): its token vanishing ends it here
@@ -227,9 +317,15 @@ class Launcher:
     def run(self) -> int:
         m = self.m
         self.endpoints = resolve_listen(m.bus.listen)
+        from framework.sessions import credentials_for
+
+        # Fresh bus credentials, or (bus.connect) those of the session this launcher joins:
+        # its router accepts only them; the registry entry (0600) and the nodes' environment carry them.
+        self.auth, joins = credentials_for(m.session, m.bus.connect)
         # Register first: a launch refused as "already running" touches nothing,
         # not even the output folder that the running session may be using.
-        entry_path = register(SessionEntry(m.session, self.endpoints, os.getpid(), str(self.out_dir), m.file))
+        entry_path = register(SessionEntry(m.session, self.endpoints, os.getpid(), str(self.out_dir), m.file,
+                                           auth=self.auth.to_dict(), joined=joins))
         old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
         def on_signal(signum: int, _frame: object) -> None:
@@ -243,8 +339,13 @@ class Launcher:
             run_dir.mkdir(exist_ok=True)
             for f in (self.out_dir / "metrics").glob("*.json"):
                 f.unlink()
+            # a new run starts from nothing: checkpoints of an earlier run must not be resumed,
+            # nor its heartbeats read
+            shutil.rmtree(self.out_dir / STATE_DIR, ignore_errors=True)
+            for f in [*run_dir.glob("*.hb.json"), *(self.out_dir / "logs").glob("*.log")]:
+                f.unlink(missing_ok=True)  # a node's log holds its run: its restarts append, a new run starts anew
             zcfg = Path(m.bus.zenoh_config) if m.bus.zenoh_config else None
-            self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg)
+            self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth)
         except BaseException:
             entry_path.unlink(missing_ok=True)
             for s, h in old_handlers.items():
@@ -253,6 +354,7 @@ class Launcher:
         rc = 0
         try:
             self.bus.watch(liveliness_key(m.session), self._on_liveliness)
+            self.bus.subscribe(Progress.key_pattern(m.session), self._on_progress)
             connect = [ep.replace("0.0.0.0", "127.0.0.1") for ep in self.endpoints] + list(m.bus.connect)
             for name, spec in m.nodes.items():
                 if self.only and name not in self.only:
@@ -276,34 +378,38 @@ class Launcher:
                 self._supervise_once()
                 time.sleep(POLL_S)
         finally:
-            for child in reversed(self.children):
+            # producers first: the simulator says how far it got ("done"); the others may then
+            # finish the scans in flight (their Progress reaching the last one) before they stop
+            for child in self.children:
                 child.restart_at = None
+                if child.spec.ends_session:
+                    self._stop(child)
+            self._drain()
+            for child in self.children:
                 self._stop(child)
             for s, h in old_handlers.items():
                 signal.signal(s, h)
             metrics = self._merge_metrics()
             entry_path.unlink(missing_ok=True)
             self.bus.close()
+        lost = {name: m.get("scans_lost") for name, m in (metrics.get("streams") or {}).items()
+                if m.get("scans_lost")}
         if self.failed_nodes:
-            rc = 1
+            rc = EXIT_FAILED
             say("launch", f"session failed: {', '.join(self.failed_nodes)}")
+        elif lost:
+            rc = EXIT_LOST
         say("launch", f"done ({self.end_reason or 'stopped'}). Outputs in {self.out_dir}")
         say("launch", summary_line(metrics))
+        if lost:
+            say("launch", "WARNING scans lost: " + ", ".join(f"{n} {k}" for n, k in sorted(lost.items()))
+                + f" (exit code {rc}; see {self.out_dir / 'logs'})")
         return rc
 
     def _merge_metrics(self) -> dict[str, Any]:
-        merged: dict[str, Any] = {"session": self.m.session}
-        for f in sorted((self.out_dir / "metrics").glob("*.json")):
-            try:
-                deep_merge(merged, json.loads(f.read_text()))
-            except (OSError, ValueError) as exc:
-                say("launch", f"cannot read {f}: {exc}")
-        merged["nodes"] = {
-            c.name: {"exit_codes": c.exit_codes, "restarts": c.n_restarts}
-            for c in self.children
-        }
-        (self.out_dir / "metrics.json").write_text(json_text(merged))
-        return merged
+        nodes = {c.name: {"exit_codes": c.exit_codes, "restarts": c.n_restarts, "restart_reasons": c.restart_reasons}
+                 for c in self.children}
+        return merge_metrics(self.out_dir, self.m.session, nodes, warn=lambda line: say("launch", line))
 
 
 def launch(manifest: Manifest, out_dir: Path, only: list[str] = (), log_level: str = "INFO") -> int:

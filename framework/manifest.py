@@ -71,7 +71,10 @@ class NodeSpec(BaseModel):
     ends_session: bool = False
     restart: RestartSpec = Field(default_factory=RestartSpec)
     #: seconds between SIGTERM and SIGKILL when stopping this node
-    grace_s: Annotated[float, Field(gt=0)] = 10.0
+    grace_s: Annotated[float, Field(gt=0, le=3600)] = 10.0
+    #: a node with input waiting and no handler returning for this long (or whose process stopped
+    #: answering, SIGSTOP) is hung: killed and restarted by its policy (not during setup or a swap)
+    hang_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 5.0
     config: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -109,7 +112,7 @@ def parse_set(item: str) -> tuple[tuple[str, ...], str]:
     # (for a config key that shares a spec key's name) and anything else its config
     if parts[1] == "config" and len(parts) > 2:
         return ("nodes", parts[0]) + parts[1:], value
-    if parts[1] in ("restart", "grace_s", "ends_session", "kind"):
+    if parts[1] in ("restart", "grace_s", "hang_timeout_s", "ends_session", "kind"):
         return ("nodes",) + parts, value
     return ("nodes", parts[0], "config") + parts[1:], value
 

@@ -82,6 +82,9 @@ class Message(BaseModel):
     version: ClassVar[int]
     #: Key template after ``irmap/<session>/``; ``{field}`` is filled from the message.
     key_template: ClassVar[str]
+    #: A numbered stream (a ``seq`` field, one publisher per key, in order): its publisher keeps the
+    #: recent messages and answers ``ReplayRequest`` queries for them (framework/replay.py)
+    replayable: ClassVar[bool] = False
 
     def key(self, session: str) -> str:
         return session_key(session, self.key_template.format(**{k: getattr(self, k) for k in type(self).model_fields}))
@@ -99,6 +102,7 @@ class Scan(Message):
     schema_name: ClassVar[str] = "irmap.Scan"
     version: ClassVar[int] = 1
     key_template: ClassVar[str] = "{robot}/scan"
+    replayable: ClassVar[bool] = True
 
     robot: Name
     seq: Annotated[int, Field(ge=0)]
@@ -118,6 +122,7 @@ class IsmPatch(Message):
     schema_name: ClassVar[str] = "irmap.IsmPatch"
     version: ClassVar[int] = 1
     key_template: ClassVar[str] = "{robot}/ism/{learner}"
+    replayable: ClassVar[bool] = True
 
     robot: Name
     seq: Annotated[int, Field(ge=0)]
@@ -193,6 +198,22 @@ class Progress(Message):
     seq: Annotated[int, Field(ge=-1)]
 
 
+class ReplayRequest(Message):
+    """Asks the publisher of a numbered stream for the messages it still holds: the payload of a
+    query on ``irmap/<session>/@replay/<the stream's key after the session>`` (never published)."""
+
+    schema_name: ClassVar[str] = "irmap.ReplayRequest"
+    version: ClassVar[int] = 1
+    key_template: ClassVar[str] = "@replay/{stream}"
+
+    #: the stream's key after ``irmap/<session>/``, e.g. ``k3/scan`` or ``k3/ism/nn``
+    stream: Annotated[str, Field(min_length=1, max_length=256, pattern=r"^[a-z0-9_\-]+(/[a-z0-9_\-]+)*$")]
+    #: the first seq wanted
+    from_seq: Annotated[int, Field(ge=0)]
+    #: the last seq wanted, inclusive; -1: everything from ``from_seq`` on
+    to_seq: Annotated[int, Field(ge=-1)] = -1
+
+
 class RunState(Message):
     """The simulator's run: ``running`` while it drives, ``done`` once the last scan is out."""
 
@@ -227,12 +248,22 @@ class NodeStatus(Message):
     extra: dict[str, Finite] = Field(default_factory=dict)
 
 
+#: A prepared swap's token: 16 lowercase hex digits drawn by the node (docs/protocol.md, 5.7).
+SwapToken = Annotated[str, Field(pattern=r"^[0-9a-f]{16}$")]
+ModelHash = Annotated[str, Field(min_length=1, max_length=128)]
+Label = Annotated[str, Field(min_length=1, max_length=128)]
+
+
 class SwapRequest(Message):
-    """Asks a learner node to serve another model: the query payload of ``irmap swap`` (never published)."""
+    """Step 1 of a hot swap: asks a learner node to *prepare* a model (query payload, never published).
+
+    The node stores and checks the model and answers a :class:`SwapPrepared` with a token; nothing
+    changes until a :class:`SwapCommit` of that token.
+    """
 
     schema_name: ClassVar[str] = "irmap.SwapRequest"
-    version: ClassVar[int] = 1
-    key_template: ClassVar[str] = "{robot}/swap/{learner}"
+    version: ClassVar[int] = 2
+    key_template: ClassVar[str] = "{robot}/swap/{learner}/prepare"
 
     robot: Name
     #: the learner node asked (its node name, the ``learner`` of its patches)
@@ -243,24 +274,65 @@ class SwapRequest(Message):
     model: Annotated[bytes, Field(min_length=1)]
 
 
-class SwapReply(Message):
-    """A learner's answer to a ``SwapRequest`` it accepted (a refusal is an error reply saying why)."""
+class SwapPrepared(Message):
+    """The answer to a ``SwapRequest`` the node accepted: the model is stored, fits, and waits for its commit."""
 
-    schema_name: ClassVar[str] = "irmap.SwapReply"
+    schema_name: ClassVar[str] = "irmap.SwapPrepared"
     version: ClassVar[int] = 1
     #: the request's key: a reply must be on a key the query matches
     key_template: ClassVar[str] = SwapRequest.key_template
 
     robot: Name
     learner: Name
-    #: the first scan the new model answers (the last one processed + 1); every scan before it was
-    #: answered by the old model
+    #: what to commit; the node forgets it ``ttl_s`` seconds after answering unless it is committed
+    token: SwapToken
+    ttl_s: Annotated[Finite, Field(gt=0)]
+    #: the model the node serves now, and the one prepared
+    serving_hash: ModelHash
+    new_hash: ModelHash
+    #: the prepared model's ``irmap.learner``, feature set and version (learners_onnx/contract.py)
+    model_learner: Label
+    feature_set: Label
+    feature_version: Annotated[int, Field(ge=0)]
+    #: one scan's step (features + inference) measured by the node, and the budget it passed (ms)
+    step_ms: Annotated[Finite, Field(ge=0)]
+    max_step_ms: Annotated[Finite, Field(gt=0)]
+    #: where the node stored the file
+    path: Annotated[str, Field(min_length=1, max_length=4096)]
+
+
+class SwapCommit(Message):
+    """Step 2 of a hot swap: serve the model prepared under ``token`` (query payload; idempotent)."""
+
+    schema_name: ClassVar[str] = "irmap.SwapCommit"
+    version: ClassVar[int] = 1
+    key_template: ClassVar[str] = "{robot}/swap/{learner}/commit"
+
+    robot: Name
+    learner: Name
+    token: SwapToken
+
+
+class SwapReply(Message):
+    """The answer to a ``SwapCommit``: the same one however often it is asked (a refusal is an error reply)."""
+
+    schema_name: ClassVar[str] = "irmap.SwapReply"
+    version: ClassVar[int] = 2
+    #: the commit's key: a reply must be on a key the query matches
+    key_template: ClassVar[str] = SwapCommit.key_template
+
+    robot: Name
+    learner: Name
+    token: SwapToken
+    #: the first scan the new model answers (the highest seq the node had processed + 1); every scan
+    #: before it was answered by the old model
     takeover_seq: Annotated[int, Field(ge=0)]
-    old_hash: Annotated[str, Field(min_length=1, max_length=128)]
-    new_hash: Annotated[str, Field(min_length=1, max_length=128)]
+    #: equal when the node already served the model at the commit (nothing changed)
+    old_hash: ModelHash
+    new_hash: ModelHash
     #: the new model's ``irmap.learner``, feature set and version (learners_onnx/contract.py)
-    model_learner: Annotated[str, Field(min_length=1, max_length=128)]
-    feature_set: Annotated[str, Field(min_length=1, max_length=128)]
+    model_learner: Label
+    feature_set: Label
     feature_version: Annotated[int, Field(ge=0)]
     #: where the node stored the file it now serves
     path: Annotated[str, Field(min_length=1, max_length=4096)]
@@ -269,7 +341,8 @@ class SwapReply(Message):
 #: schema name -> message class: the registry the codec decodes with.
 MESSAGES: dict[str, type[Message]] = {
     m.schema_name: m
-    for m in (Scan, IsmPatch, MapSnapshot, MapQuality, Progress, RunState, NodeStatus, SwapRequest, SwapReply)
+    for m in (Scan, IsmPatch, MapSnapshot, MapQuality, Progress, ReplayRequest, RunState, NodeStatus, SwapRequest,
+              SwapPrepared, SwapCommit, SwapReply)
 }
 
 #: ``irmap/<session>/@node/<name>``: a node's liveliness token.

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 
@@ -48,3 +50,42 @@ def summary_line(metrics: dict[str, Any]) -> str:
             s += f", coverage {m['coverage']:.2f}"
         parts.append(s)
     return "; ".join(parts) or "no metrics"
+
+
+def balance(merged: dict[str, Any]) -> None:
+    """Make every stream's count add up: published = integrated + lost.
+
+    The simulator counts what it published, the grid what it integrated; the
+    difference is what was lost, whatever the grid could know of it (a grid
+    stopped before the simulator's last scans reached it undercounts).
+    """
+    published = merged.get("scans_published")
+    if not isinstance(published, int):
+        return
+    for m in (merged.get("streams") or {}).values():
+        if isinstance(m.get("scans_integrated"), int):
+            m["scans_lost"] = max(0, published - m["scans_integrated"])
+
+
+def merge_metrics(out_dir: Path, session: str, nodes: dict[str, Any] | None = None,
+                  warn: Callable[[str], None] = lambda line: None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Merge ``<out>/metrics/*.json`` (each node's part) into ``<out>/metrics.json`` and return it.
+
+    Used by the launcher at the end of a session, and by whoever finds the
+    registry entry of a launcher that was killed (framework.sessions): the
+    nodes still write their parts as they stop.
+    """
+    out_dir = Path(out_dir)
+    merged: dict[str, Any] = {"session": session}
+    for f in sorted((out_dir / "metrics").glob("*.json")):
+        try:
+            deep_merge(merged, json.loads(f.read_text()))
+        except (OSError, ValueError) as exc:
+            warn(f"cannot read {f}: {exc}")
+    deep_merge(merged.setdefault("nodes", {}), nodes or {})
+    deep_merge(merged, extra or {})
+    balance(merged)
+    from framework.statefile import write_atomic
+
+    write_atomic(out_dir / "metrics.json", json_text(merged))
+    return merged

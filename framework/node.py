@@ -13,11 +13,13 @@ is counted as rejected, logged and dropped; the node goes on.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -26,7 +28,8 @@ import pydantic
 from framework import codec
 from framework.bus import Bus, Received
 from framework.errors import BusError, DecodeError
-from framework.messages import Message
+from framework.messages import Message, Progress, ReplayRequest, session_key
+from framework.replay import OrderedStream, ReplayRing
 
 M = TypeVar("M", bound=Message)
 
@@ -48,12 +51,33 @@ class Counters:
         self.published = 0
         #: valid messages dropped because the node fell behind (``max_pending``)
         self.dropped = 0
+        #: rejected payloads by reason (``decode``, ``handler``, or a node's own: ``outside_extent``, ...)
+        self.rejected_by: dict[str, int] = {}
 
     def add(self, name: str, n: int = 1) -> int:
         with self._lock:
             value = getattr(self, name) + n
             setattr(self, name, value)
             return value
+
+    def add_rejected(self, reason: str, n: int = 1) -> int:
+        with self._lock:
+            self.rejected += n
+            self.rejected_by[reason] = self.rejected_by.get(reason, 0) + n
+            return self.rejected
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return {"received": self.received, "rejected": self.rejected, "published": self.published,
+                    "dropped": self.dropped, "rejected_by": dict(self.rejected_by)}
+
+    def restore(self, saved: dict[str, Any]) -> None:
+        """Counts of this node's previous process (a restart within the run), added to these."""
+        with self._lock:
+            for name in ("received", "rejected", "published", "dropped"):
+                setattr(self, name, getattr(self, name) + int(saved.get(name, 0)))
+            for reason, n in (saved.get("rejected_by") or {}).items():
+                self.rejected_by[reason] = self.rejected_by.get(reason, 0) + int(n)
 
 
 class NodeContext:
@@ -75,12 +99,55 @@ class NodeContext:
         # threading.Condition, which retries correctly.
         self._inbox: queue.Queue[tuple[Callable[[Any], None], Message]] = queue.Queue()
         self._last_reject_log: dict[str, float] = {}
+        #: what this node published of its numbered streams, for replay queries (framework/replay.py)
+        self.replay = ReplayRing()
+        self._replay_served: set[str] = set()
+        #: the last Progress per key, published again once a second (a restarted node learns where others are)
+        self._progress: dict[str, tuple[bytes, str]] = {}
+        self._progress_lock = threading.Lock()
+        self.streams: list[OrderedStream] = []
+        #: hang watchdog (framework.runner): when the node thread last dispatched or polled, and
+        #: how many operations that may take long on purpose (a swap) are under way
+        self.last_dispatch = time.monotonic()
+        self._exempt = 0
+        #: how many times this node was restarted within the run (0: a fresh start)
+        self.restart = int(os.environ.get("IRMAP_RESTART", "0") or 0)
 
     # -- publishing ------------------------------------------------------------
     def publish(self, msg: Message, *, lossless: bool = True) -> None:
         payload, encoding = codec.encode(msg)
-        self.bus.publish(msg.key(self.session), payload, encoding, lossless=lossless)
+        key = msg.key(self.session)
+        cls = type(msg)
+        if cls.replayable:
+            self.replay.add(key, msg.seq, payload, encoding)
+            if key not in self._replay_served:
+                self._serve_replay(key)
+        elif cls is Progress:
+            with self._progress_lock:
+                self._progress[key] = (payload, encoding)
+        self.bus.publish(key, payload, encoding, lossless=lossless)
         self.counters.add("published")
+
+    def republish_progress(self) -> None:
+        """Each Progress once more (the runner's status thread calls it every second)."""
+        with self._progress_lock:
+            items = list(self._progress.items())
+        for key, (payload, encoding) in items:
+            self.bus.publish(key, payload, encoding, lossless=False)
+
+    def _serve_replay(self, key: str) -> None:
+        """Answer ReplayRequest queries for ``key`` from the ring, on the bus thread (no node-thread wait)."""
+        self._replay_served.add(key)
+        stream = key[len(session_key(self.session)) + 1:]
+        rkey = ReplayRequest.key_pattern(self.session, stream=stream)
+
+        def on_query(qkey: str, payload: bytes) -> list[tuple[str, bytes, str]]:
+            req = codec.decode_as(ReplayRequest, payload)  # DecodeError: the error reply says why
+            if req.stream != stream:
+                raise DecodeError(f"replay query on {qkey} asks for stream {req.stream!r}")
+            return [(rkey, p, e) for _, p, e in self.replay.get(key, req.from_seq, req.to_seq)]
+
+        self.bus.serve(rkey, on_query)
 
     # -- subscribing ---------------------------------------------------------
     def subscribe(
@@ -122,9 +189,115 @@ class NodeContext:
 
         self.bus.subscribe(key, on_sample)
 
-    def reject(self, key: str, exc: Exception) -> None:
-        """Count, log (rate-limited) and drop one bad payload."""
-        rejected = self.counters.add("rejected")
+    def subscribe_stream(self, cls: type[M], handler: Callable[[M], None], key: str, start_seq: int = 0,
+                         gate: Callable[[M], str | None] | None = None) -> OrderedStream:
+        """Every ``cls`` message of the numbered stream ``key`` exactly once, in ``seq`` order, from ``start_seq``.
+
+        Gaps are filled from the publisher's replay ring; what it no longer
+        holds is counted lost (``stream.lost``). ``gate(msg)`` may refuse a
+        message before it takes its place in the stream: it returns the
+        reason (counted and logged as a rejection) or None.
+        """
+        if not cls.replayable:
+            raise TypeError(f"{cls.schema_name} is not a numbered stream")
+        stream_part = key[len(session_key(self.session)) + 1:]
+        rkey = ReplayRequest.key_pattern(self.session, stream=stream_part)
+
+        def fetch(from_seq: int, to_seq: int) -> None:
+            threading.Thread(target=self._fetch, args=(cls, stream, rkey, stream_part, from_seq, to_seq),
+                             name=f"replay {stream_part}", daemon=True).start()
+
+        def lost(first: int, n: int) -> None:
+            self.log.warning("%s: scans %d..%d are lost (no longer held by their publisher)", key, first, first + n - 1)
+
+        def offer(msg: M, replayed: bool = False) -> None:
+            reason = gate(msg) if gate is not None else None
+            if reason is not None:
+                self.reject(key, ValueError(f"seq {msg.seq}: {reason}"), reason=reason.split(":")[0])
+                return
+            stream.offer(msg, replayed)
+
+        stream = OrderedStream(key, start_seq, handler, fetch, lost)
+        stream.offer_gated = offer  # the replay fetch offers through the same gate
+        self.streams.append(stream)
+        self.subscribe(cls, offer, key)
+        stream.start()
+        return stream
+
+    def _fetch(self, cls: type[M], stream: OrderedStream, rkey: str, stream_part: str, from_seq: int,
+               to_seq: int) -> None:
+        """One replay query (a bus-side thread); its messages, then its end, go to the node thread."""
+        req = ReplayRequest(stream=stream_part, from_seq=from_seq, to_seq=to_seq)
+        payload, _ = codec.encode(req)
+        got = []
+        try:
+            replies = self.bus.query(rkey, payload, timeout=5.0, every_reply=True)
+        except Exception as exc:  # a closing bus: nothing came back
+            self.log.debug("replay query on %s failed: %s", rkey, exc)
+            replies = []
+        for r in replies:
+            if r.encoding == "error":
+                self.log.warning("replay query on %s refused: %s", rkey, r.payload[:200])
+                continue
+            try:
+                msg = codec.decode_as(codec.parse_encoding(r.encoding), r.payload)
+                if type(msg) is not cls or msg.key(self.session) != stream.key:
+                    raise DecodeError(f"a replay of {stream.key} answered with {type(msg).__name__} on {msg.key(self.session)}")
+            except DecodeError as exc:
+                self.reject(rkey, exc)
+                continue
+            got.append(msg)
+        got.sort(key=lambda m: m.seq)
+        for msg in got:
+            self._inbox.put((lambda m: stream.offer_gated(m, True), msg))
+        self._inbox.put((lambda _: stream.fetched(from_seq, to_seq, len(got)), None))
+
+    def resume_point(self, robot: str, wait_s: float = 2.5) -> int:
+        """Where a consumer of the robot's scans starts: 0 in a fresh run; after a restart, one past the
+        slowest Progress the other nodes report (their heartbeats come once a second), so that nothing
+        a downstream node has not yet integrated is skipped."""
+        if not self.restart:
+            return 0
+        heard: dict[str, int] = {}
+
+        def on_progress(sample: Received) -> None:
+            try:
+                msg = codec.decode_as(Progress, sample.payload)
+            except DecodeError:
+                return
+            if msg.node != self.name:
+                heard[msg.node] = max(heard.get(msg.node, -1), msg.seq)
+
+        sub = self.bus.subscribe(Progress.key_pattern(self.session, robot=robot), on_progress)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not self.stop_event.is_set():
+            time.sleep(0.05)
+        try:
+            sub.undeclare()
+        except Exception:
+            pass
+        start = min(heard.values()) + 1 if heard else 0
+        self.log.info("restarted: resuming at scan %d (progress heard: %s)", start,
+                      ", ".join(f"{k} {v}" for k, v in sorted(heard.items())) or "none")
+        return max(start, 0)
+
+    @contextlib.contextmanager
+    def no_hang_check(self) -> Iterator[None]:
+        """A handler that is slow on purpose (loading and checking a model) is not a hang."""
+        self._exempt += 1
+        try:
+            yield
+        finally:
+            self._exempt -= 1
+            self.last_dispatch = time.monotonic()
+
+    def hang_state(self) -> tuple[int, float, bool]:
+        """(messages waiting, when the node thread last dispatched, exempt now) for the watchdog."""
+        return self._inbox.qsize(), self.last_dispatch, self._exempt > 0
+
+    def reject(self, key: str, exc: Exception, reason: str = "decode") -> None:
+        """Count (by reason), log (rate-limited) and drop one bad payload."""
+        rejected = self.counters.add_rejected(reason)
         now = time.monotonic()
         if now - self._last_reject_log.get(key, -1e9) >= REJECT_LOG_PERIOD_S:
             self._last_reject_log[key] = now
@@ -182,9 +355,13 @@ class NodeContext:
         waited for), so a stream that outpaces its handler cannot keep it
         from returning, and the caller can see its stop flag.
         """
+        self.last_dispatch = time.monotonic()
+        for stream in self.streams:
+            stream.poke(self.last_dispatch)
         try:
             first = self._inbox.get(timeout=timeout) if timeout > 0 else self._inbox.get_nowait()
         except queue.Empty:
+            self.last_dispatch = time.monotonic()
             return 0
         budget = self._inbox.qsize()
         item, n = first, 0
@@ -193,8 +370,9 @@ class NodeContext:
             try:
                 handler(msg)
             except Exception:
-                self.counters.add("rejected")
+                self.counters.add_rejected("handler")
                 self.log.exception("handler failed on %s seq=%s; message dropped", type(msg).__name__, getattr(msg, "seq", "-"))
+            self.last_dispatch = time.monotonic()
             n += 1
             if n > budget or self.stop_event.is_set():
                 return n

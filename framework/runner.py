@@ -56,6 +56,26 @@ def _publish_status(ctx: NodeContext, node: Node, started: float) -> None:
     ctx.bus.publish(msg.key(ctx.session), payload, encoding, lossless=False)
 
 
+def heartbeat_path(out_dir: Path, name: str) -> Path:
+    """``<out>/.run/<node>.hb.json``: what the launcher's hang watchdog reads (same host, same clock)."""
+    return Path(out_dir) / ".run" / f"{name}.hb.json"
+
+
+def _beat(ctx: NodeContext, phase: str) -> None:
+    """Write the heartbeat: the node thread's last dispatch, its queue, whether a long operation is exempt.
+
+    CLOCK_MONOTONIC is one clock for every process of the machine, so the
+    launcher compares these times with its own.
+    """
+    from framework.statefile import node_state_dir, write_json
+
+    pending, last, exempt = ctx.hang_state()
+    write_json(heartbeat_path(ctx.out_dir, ctx.name),
+               {"pid": os.getpid(), "t": time.monotonic(), "phase": phase, "pending": pending,
+                "last_dispatch": last, "exempt": exempt})
+    write_json(node_state_dir(ctx.out_dir, ctx.name) / "counters.json", ctx.counters.snapshot())
+
+
 def _watch_signals(stop_event: threading.Event, log: logging.Logger) -> None:
     """SIGINT/SIGTERM set the stop event, a second one exits at once; SIGHUP
     (the launcher died, see :func:`_die_with_launcher`) sets the stop event.
@@ -113,7 +133,7 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
     config = node_cls.Config.model_validate(spec.config)
     out_dir = Path(spec.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    bus = Bus.client(spec.connect, Path(spec.zenoh_config) if spec.zenoh_config else None)
+    bus = Bus.client(spec.connect, Path(spec.zenoh_config) if spec.zenoh_config else None, auth_from_env=True)
     ctx = NodeContext(session=spec.session, name=spec.name, kind=spec.kind, bus=bus, out_dir=out_dir, log=log,
                       stop_event=stop_event)
 
@@ -121,15 +141,29 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
     node: Node | None = None
     status_thread: threading.Thread | None = None
     rc = 1
+    if ctx.restart:
+        from framework.statefile import node_state_dir, read_json
+
+        saved = read_json(node_state_dir(out_dir, spec.name) / "counters.json")
+        if isinstance(saved, dict):
+            ctx.counters.restore(saved)  # counts of the process before this restart
     try:
         node = node_cls(ctx, config)
         node.setup()
         bus.declare_token(liveliness_key(spec.session, spec.name))
+        ctx.last_dispatch = time.monotonic()
 
         def status_loop() -> None:
-            while not ctx.stop_event.wait(STATUS_PERIOD_S):
+            while True:
+                try:
+                    _beat(ctx, "run")
+                except Exception:
+                    log.debug("heartbeat failed", exc_info=True)
+                if ctx.stop_event.wait(STATUS_PERIOD_S):
+                    break
                 try:
                     _publish_status(ctx, node, started)
+                    ctx.republish_progress()
                 except Exception:
                     log.debug("status publish failed", exc_info=True)
 
@@ -147,6 +181,10 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
         ctx.stop_event.set()
         if status_thread is not None:
             status_thread.join(timeout=2 * STATUS_PERIOD_S)  # no publish may race the close below
+        try:
+            _beat(ctx, "closing")  # the watchdog leaves a stopping node alone
+        except Exception:
+            log.debug("heartbeat failed", exc_info=True)
         if node is not None:
             rc = _finish(ctx, node, started, out_dir, rc)
         bus.close()
@@ -163,11 +201,16 @@ def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int
         ctx.log.exception("close failed")
         rc = rc or 1
     try:
-        metrics = node.metrics()
-        if metrics:
-            mdir = out_dir / "metrics"
-            mdir.mkdir(parents=True, exist_ok=True)
-            (mdir / f"{ctx.name}.json").write_text(json_text(metrics))
+        from framework.metrics import deep_merge
+        from framework.statefile import write_atomic
+
+        counts = ctx.counters.snapshot()
+        metrics = deep_merge({"nodes": {ctx.name: {"rejected": counts["rejected_by"], "received": counts["received"],
+                                                   "published": counts["published"], "dropped": counts["dropped"]}}},
+                             node.metrics() or {})
+        mdir = out_dir / "metrics"
+        mdir.mkdir(parents=True, exist_ok=True)
+        write_atomic(mdir / f"{ctx.name}.json", json_text(metrics))
     except Exception:
         ctx.log.exception("writing metrics failed")
         rc = rc or 1
@@ -234,7 +277,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     handler = _LaunchPipeHandler(sys.stdout)
     handler.setFormatter(logging.Formatter("%(levelname)-7s %(message)s"))
-    logging.basicConfig(level=spec.log_level, handlers=[handler])
+    handlers: list[logging.Handler] = [handler]
+    try:  # the node's log in the output folder too, kept across its restarts
+        logs = Path(spec.out_dir) / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        to_file = logging.FileHandler(logs / f"{spec.name}.log", encoding="utf-8")
+        to_file.setFormatter(logging.Formatter("%(asctime)s pid %(process)d %(levelname)-7s %(message)s"))
+        handlers.append(to_file)
+    except OSError as exc:
+        print(f"runner: cannot write the log file: {exc}", file=sys.stderr)
+    logging.basicConfig(level=spec.log_level, handlers=handlers)
     try:
         rc = run_node(spec, stop_event)
     except IrmapError as exc:

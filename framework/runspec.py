@@ -1,4 +1,9 @@
-"""What the launcher tells one node process, as JSON (``<out>/.run/<node>.json``)."""
+"""What the launcher tells one node process, as JSON (``<out>/.run/<node>.json``).
+
+Never the bus credentials: that file lies in the output folder, which others
+may read. A node gets them in its environment (``framework.bus.AUTH_ENV``),
+set by the launcher for that child only.
+"""
 
 from __future__ import annotations
 

@@ -7,10 +7,21 @@ error reads ``deploy/demo.yaml:14 nodes.sim.config.rate_hz: must be > 0``.
 names the override instead of a line.
 
 Used by the manifest and by world files alike.
+
+Hostile files are refused before they cost anything: a file over
+:data:`MAX_BYTES`, more than :data:`MAX_NODES` values, nesting deeper than
+:data:`MAX_DEPTH`, and YAML aliases (``*name``, so also merge keys ``<<: *name``)
+are errors naming file:line. Aliases are refused outright rather than bounded:
+no irmap document needs them, and a few hundred bytes of nested aliases
+("billion laughs") expand to billions of values in any walk of the data. Every
+number must be finite: ``.inf``/``.nan``, and strings that pydantic would read
+as one (``inf``, ``nan``, ``1e999``), are refused at their field, in the file
+and in ``--set`` overrides alike.
 """
 
 from __future__ import annotations
 
+import math
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
@@ -22,6 +33,16 @@ from framework.errors import ManifestError
 
 M = TypeVar("M", bound=pydantic.BaseModel)
 Loc = tuple[Any, ...]
+
+#: Largest file read (bytes). The largest world within the limits of
+#: docs/worlds.md is about 100 KB; the shipped manifests are under 3 KB.
+MAX_BYTES = 1 << 20
+#: Most values (scalars, lists, mappings) in one document: bounds the time to
+#: read it (~0.5 s here) whatever the file holds. The largest world within the
+#: limits of docs/worlds.md has about 15,000.
+MAX_NODES = 20_000
+#: Deepest nesting of lists and mappings: the composer and the walks below recurse.
+MAX_DEPTH = 50
 
 
 class SourceMap:
@@ -48,6 +69,89 @@ def format_loc(loc: Loc) -> str:
     return ".".join(str(p) for p in loc) or "(top level)"
 
 
+class _Refused(yaml.MarkedYAMLError):
+    """A document that parses but that irmap will not read (see the module docstring)."""
+
+    def __init__(self, problem: str, mark: yaml.Mark):
+        super().__init__(problem=problem, problem_mark=mark)
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, counting as it composes: it stops at the first alias or limit.
+
+    Composing is on demand, so a refusal costs only what was read up to it.
+    """
+
+    def __init__(self, stream: str):
+        super().__init__(stream)
+        self._nodes = 0
+        self._depth = 0
+
+    def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node:
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            raise _Refused(f"YAML aliases (*{event.anchor[:40]}) are not supported, nor merge keys (<<) that use them: "
+                           "write the value out in full", event.start_mark)
+        self._nodes += 1
+        if self._nodes > MAX_NODES:
+            raise _Refused(f"more than {MAX_NODES} values in one document: irmap documents are far smaller "
+                           "(is this the right file?)", event.start_mark)
+        self._depth += 1
+        try:
+            if self._depth > MAX_DEPTH:
+                raise _Refused(f"nested more than {MAX_DEPTH} levels deep", event.start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep)
+        except (ValueError, OverflowError) as exc:  # e.g. an integer of 5000 digits, a date 2024-13-45
+            problem = str(exc).split(";")[0].split(": use ")[0]
+            raise _Refused(f"cannot read this value ({problem})", node.start_mark) from None
+
+
+def _load_text(text: str) -> tuple[yaml.Node | None, Any]:
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        return node, (loader.construct_document(node) if node is not None else None)
+    finally:
+        loader.dispose()
+
+
+def _not_finite(value: Any) -> str | None:
+    """Why ``value`` is not an acceptable number, or None.
+
+    Pydantic reads the strings ``inf``, ``nan``, ``1e999`` as floats, and YAML
+    leaves them strings (only ``.inf`` and ``.nan`` are YAML floats), so a
+    string that Python's ``float`` reads as non-finite is refused as well.
+    """
+    if isinstance(value, float) and not math.isfinite(value):
+        return "must be a finite number"
+    if isinstance(value, str):
+        try:
+            number = float(value)
+        except ValueError:
+            return None
+        if not math.isfinite(number):
+            return f"must be a finite number ({value!r} reads as {number})"
+    return None
+
+
+def _finite_problems(data: Any, loc: Loc, where, problems: list[str]) -> None:
+    why = _not_finite(data)
+    if why:
+        problems.append(f"{where(loc)} {format_loc(loc)}: {why}")
+    elif isinstance(data, dict):
+        for key, value in data.items():
+            _finite_problems(value, loc + (key,), where, problems)
+    elif isinstance(data, list):
+        for i, value in enumerate(data):
+            _finite_problems(value, loc + (i,), where, problems)
+
+
 def _walk(node: yaml.Node, loc: Loc, smap: SourceMap, problems: list[str]) -> None:
     smap.lines.setdefault(loc, node.start_mark.line + 1)
     if isinstance(node, yaml.MappingNode):
@@ -72,21 +176,30 @@ def load_yaml(path: str | Path, display: str | None = None) -> tuple[Any, Source
     """Read a YAML file into plain data plus its :class:`SourceMap`."""
     shown = display or str(path)
     try:
-        text = Path(path).read_text()
+        with open(path, "rb") as f:
+            raw = f.read(MAX_BYTES + 1)  # never more: the path may be /dev/zero
     except OSError as exc:
         raise ManifestError(f"{shown}: cannot read file", [exc.strerror or str(exc)]) from None
+    if len(raw) > MAX_BYTES:
+        raise ManifestError(f"{shown}: file too large", [f"irmap reads YAML files of at most {MAX_BYTES} bytes "
+                                                         "(is this the right file?)"])
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ManifestError(f"{shown}:{line}: not UTF-8 text", [str(exc)]) from None
     return parse_yaml(text, shown)
 
 
 def parse_yaml(text: str, file: str) -> tuple[Any, SourceMap]:
+    """Parse ``text`` (named ``file`` in errors) within the limits of this module."""
+    if len(text) > MAX_BYTES:
+        raise ManifestError(f"{file}: too large", [f"irmap reads YAML documents of at most {MAX_BYTES} bytes"])
     smap = SourceMap(file)
     try:
-        loader = yaml.SafeLoader(text)
-        try:
-            node = loader.get_single_node()
-            data = loader.construct_document(node) if node is not None else None
-        finally:
-            loader.dispose()
+        node, data = _load_text(text)
+    except _Refused as exc:
+        raise ManifestError(f"{file}: invalid", [f"{file}:{exc.problem_mark.line + 1}: {exc.problem}"]) from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         line = mark.line + 1 if mark else 1
@@ -96,17 +209,27 @@ def parse_yaml(text: str, file: str) -> tuple[Any, SourceMap]:
     problems: list[str] = []
     if node is not None:
         _walk(node, (), smap, problems)
+    _finite_problems(data, (), smap.where, problems)
     if problems:
         raise ManifestError(f"{file}: invalid", problems)
     return data, smap
 
 
 def apply_override(data: dict, smap: SourceMap, loc: Loc, raw_value: str, label: str) -> None:
-    """Set ``data[loc]`` to the YAML-parsed ``raw_value``, creating mappings on the way."""
+    """Set ``data[loc]`` to the YAML-parsed ``raw_value``, creating mappings on the way.
+
+    The value is read with the same limits as a file. One that YAML cannot
+    read, or that those limits refuse (an alias, say), stays the literal
+    string; a non-finite number is an error naming the override.
+    """
     try:
-        value = yaml.safe_load(raw_value) if raw_value != "" else ""
+        value = _load_text(raw_value)[1] if raw_value != "" else ""
     except yaml.YAMLError:
         value = raw_value
+    problems: list[str] = []
+    _finite_problems(value, tuple(loc), lambda _loc: label, problems)
+    if problems:
+        raise ManifestError(f"{label}: invalid", problems)
     cur = data
     for i, key in enumerate(loc[:-1]):
         nxt = cur.get(key) if isinstance(cur, dict) else None
@@ -164,6 +287,8 @@ def _message(err: dict, model: type[pydantic.BaseModel], loc: Loc) -> str:
         return "unknown key" + (f" (allowed: {', '.join(keys)})" if keys else "")
     if kind == "missing":
         return "required key is missing"
+    if kind == "finite_number":
+        return "must be a finite number"
     if kind == "greater_than":
         return f"must be > {ctx.get('gt')}"
     if kind == "greater_than_equal":

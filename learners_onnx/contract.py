@@ -34,6 +34,12 @@ The contract, version ``"1"``:
 * **Behaviour**: one test inference at load, on zero rows and on features the
   feature set computes for a synthetic scan, must return finite probabilities
   in [0, 1] whose rows sum to 1.
+* **Size and speed, for a model swapped into a running node**: at most
+  :data:`MAX_MODEL_BYTES` (the node's ``max_model_bytes``, ``irmap swap
+  --max-bytes``), and one scan's step (features + inference on the cells in
+  range of a synthetic scan, :func:`step_ms`) within the node's
+  ``max_step_ms``. A valid model can still be too slow to serve: a 57 MB one
+  at 2.7 s a scan brought the simulator to 0.3 scans/s (irmap issue 9).
 
 Serving needs ONNX Runtime and numpy only: no torch, no scikit-learn, not even
 the ``onnx`` package (metadata is read through ONNX Runtime).
@@ -80,6 +86,14 @@ RANGE_TOLERANCE = 1e-6
 _PROBE_IR = np.array([3983, 1426, 420, 138, 60, 23, 11, 10, 7], dtype=np.float32)
 #: Computed rows of the test inference (evenly picked among the cells in range).
 _PROBE_ROWS = 64
+#: The largest model file a running node takes by swap, by default (bytes). The
+#: shipped models are 5 to 66 kB and an MLP of a million weights is 4 MB; a
+#: file of tens of MB is not a model of nine IR readings, and it travels whole
+#: in one query and is held in memory by the node and the sender.
+MAX_MODEL_BYTES = 16 * 1024 * 1024
+#: Timed runs of :func:`step_ms`; the best one is the figure (the model's own
+#: cost: on a shared machine a run can be slowed by a neighbour, never sped up).
+STEP_PROBE_RUNS = 5
 _FIX = "export it again with `irmap train`"
 
 
@@ -291,6 +305,32 @@ def _probe(feature_set, params: dict, resolution: float) -> np.ndarray:
     if len(rows) > _PROBE_ROWS:
         rows = rows[np.linspace(0, len(rows) - 1, _PROBE_ROWS).astype(int)]
     return np.vstack([np.zeros((2, k), np.float32), rows])
+
+
+def step_ms(model: ServedModel, resolution: float = PAPER_RESOLUTION, *,
+            give_up_ms: float = float("inf")) -> tuple[float, int]:
+    """(ms, rows): the best of up to :data:`STEP_PROBE_RUNS` timed steps of one synthetic scan.
+
+    A step is what ``onnx_learner`` times per scan (its ``step_ms``):
+    ``cells_in_range`` + ``FeatureSet.compute`` + one ``predict`` on every cell
+    in range (636 at 2.5 cm). Runs stop early once they have taken
+    ``give_up_ms`` in all, so a model that needs seconds a scan costs one run.
+    """
+    import time
+
+    from learners_onnx.features import cells_in_range
+
+    pose = np.zeros(3, np.float64)
+    best, spent, rows = float("inf"), 0.0, 0
+    for _ in range(STEP_PROBE_RUNS):
+        t0 = time.perf_counter()
+        cells = cells_in_range(pose, resolution)
+        model.predict(model.feature_set.compute(_PROBE_IR, pose, cells, resolution, model.feature_params))
+        ms = (time.perf_counter() - t0) * 1e3
+        best, spent, rows = min(best, ms), spent + ms, len(cells)
+        if spent >= give_up_ms:
+            break
+    return best, rows
 
 
 def _check_inference(session, x: np.ndarray) -> list[str]:

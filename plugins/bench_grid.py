@@ -125,6 +125,14 @@ class GridNode:
         tail = self.log.read_text(errors="replace").strip().splitlines()[-15:]
         return LaunchError(f"bench grid: {what}", tail or ["(the launcher printed nothing)"])
 
+    def _entry(self):
+        from framework.sessions import find
+
+        try:
+            return find(self.session)
+        except LaunchError:
+            return None
+
     def connect(self, timeout: float) -> None:
         from framework import codec
         from framework.bus import Bus
@@ -141,10 +149,17 @@ class GridNode:
             if msg.node == "grid":
                 self.pid = msg.pid
 
-        self.bus = Bus.client([self.endpoint])
+        deadline = time.monotonic() + timeout
+        # the launcher's router accepts only its session's credentials: from its registry entry
+        while (entry := self._entry()) is None:
+            if self.proc.poll() is not None:
+                raise self._fail(f"the launcher exited with code {self.proc.returncode} before it registered")
+            if time.monotonic() > deadline:
+                raise self._fail(f"the launcher had not registered session {self.session!r} after {timeout:g} s")
+            time.sleep(0.1)
+        self.bus = Bus.client([self.endpoint], auth=entry.credentials)
         self.bus.subscribe(Progress.key_pattern(self.session, robot=ROBOT, node="grid"), on_progress)
         self.bus.subscribe(NodeStatus.key_pattern(self.session, node="grid"), on_status)
-        deadline = time.monotonic() + timeout
         while self.pid is None or not self.bus.alive(liveliness_key(self.session, "grid"), timeout=0.5):
             if self.proc.poll() is not None:
                 raise self._fail(f"the launcher exited with code {self.proc.returncode} before the grid was alive")

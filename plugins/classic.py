@@ -51,7 +51,9 @@ class ClassicNode(Node):
         cfg: Config = self.config
         self.ism, self.model_hash = build_ism(cfg)
         self.last_seq = -1
-        self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot))
+        # every scan once, in order; after a restart, from the slowest consumer's progress on (framework/replay.py)
+        self.ctx.subscribe_stream(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot),
+                                  start_seq=self.ctx.resume_point(cfg.robot))
 
     def _on_scan(self, scan: Scan) -> None:
         cfg: Config = self.config

@@ -8,22 +8,60 @@ and a ``Progress`` (the last scan integrated by every stream) for the
 simulator's flow control. When its run ends it writes
 ``<out>/maps/<learner>.npz`` and the ROS map_server pair, and, when it knows
 the world, scores each map with the paper's equation (10).
+
+**Nothing lost when it crashes.** Each learner stream is an ordered stream
+(framework/replay.py): patches come exactly once and in seq order, gaps are
+filled from the learner's replay ring. Every ``checkpoint_every`` scans the
+grid writes its whole state (tiles, each stream's next seq and counts, model
+spans, rejections) to ``<out>/state/<node>/checkpoint.npz`` in one rename, and
+it never reports progress more than ``CHECKPOINT_LEAD`` scans past that
+checkpoint, so that a restarted grid finds every later patch still held by
+the learners: it loads the checkpoint, replays from there, and its maps are
+bit for bit those of a run that never crashed.
+
+**Bounded input.** A patch is refused and counted by reason (``metrics.json``
+``streams.<learner>.rejected``) when: its resolution is not the grid's
+(``resolution``); a cell lies outside the extent (``outside_extent``: the
+world's ground truth plus ``margin_m``, or ``extent``, or without either
+:data:`DEFAULT_EXTENT`); it has more than ``max_cells`` cells
+(``too_many_cells``); its seq is more than ``max_ahead`` scans past the last
+scan the simulator is known to have published (``seq_ahead``: no honest
+learner can be there, the simulator's flow control forbids it) or past the
+last scan of a finished run (``after_end``). Refusal comes before a patch
+takes its seq's place in the stream, so a bad patch never displaces the good
+one of the same scan; a scan whose every copy is refused (replayed once, to
+be sure) is counted lost and the run goes on.
 """
 
 from __future__ import annotations
 
+import io
+import json
+import time
 from typing import Annotated
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from framework import codec
+from framework.errors import ManifestError
 from framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, Progress, RunState
 from framework.node import Node
+from framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
+from framework.statefile import node_state_dir, write_atomic
 from framework.png import write_png
 from plugins.map_image import map_rgb, side_by_side, truth_on
-from plugins.occupancy import DEFAULT_CLAMP, TiledGrid, map_fitness, save_npz, save_ros_map
+from plugins.occupancy import DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, map_fitness, save_npz, save_ros_map
 from sim_pybullet.khepera3 import PAPER_RESOLUTION
 from sim_pybullet.world import WorldFile
+
+#: the extent (x0, y0, x1, y1, m) without a world or an ``extent``: 50 m x 50 m around the origin,
+#: 2000 x 2000 cells at 2.5 cm, a 20 MB snapshot at most
+DEFAULT_EXTENT = (-25.0, -25.0, 25.0, 25.0)
+#: bytes per cell of a MapSnapshot: float32 log-odds + uint8 observed
+SNAPSHOT_BYTES_PER_CELL = 5
+#: checkpoint file format version
+CHECKPOINT_VERSION = 1
 
 
 class Config(BaseModel):
@@ -38,13 +76,43 @@ class Config(BaseModel):
     #: world file for live ground truth and fitness (optional)
     world: WorldFile | None = None
     #: map snapshots per second per stream (for viewers and late joiners)
-    snapshot_hz: Annotated[float, Field(gt=0)] = 1.0
+    snapshot_hz: Annotated[float, Field(gt=0, le=100)] = 1.0
+    #: cells may lie this far outside the world's ground truth (m)
+    margin_m: Annotated[float, Field(ge=0, le=100)] = 1.0
+    #: [x0, y0, x1, y1] (m): the cells a patch may touch; default the world's extent plus margin_m
+    extent: tuple[float, float, float, float] | None = None
+    #: cells in one patch at most (a scan's cells in range are ~640 at 2.5 cm)
+    max_cells: Annotated[int, Field(ge=1, le=10_000_000)] = 16384
+    #: bytes of one map snapshot at most: the extent must fit in it
+    max_snapshot_bytes: Annotated[int, Field(ge=1024, le=64 * 1024 * 1024)] = 32 * 1024 * 1024
+    #: a patch more than this many scans past the last scan known published is refused
+    max_ahead: Annotated[int, Field(ge=1, le=MAX_WINDOW)] = MAX_WINDOW
+    #: write the state to <out>/state/<node>/checkpoint.npz every this many scans (of the slowest stream)
+    checkpoint_every: Annotated[int, Field(ge=1, le=CHECKPOINT_LEAD)] = 128
 
     @model_validator(mode="after")
     def _clamp_order(self) -> Config:
         if not self.clamp[0] < 0 < self.clamp[1]:
             raise ValueError(f"clamp must be [low < 0 < high], got {list(self.clamp)}")
+        if self.extent is not None:
+            x0, y0, x1, y1 = self.extent
+            if not (x0 < x1 and y0 < y1):
+                raise ValueError(f"extent must be [x0, y0, x1, y1] with x0 < x1 and y0 < y1, got {list(self.extent)}")
+            size = snapshot_bytes(self.extent, self.resolution)
+            if size > self.max_snapshot_bytes:
+                raise ValueError(f"extent {list(self.extent)} m at {self.resolution} m makes snapshots of up to "
+                                 f"{size} bytes > max_snapshot_bytes {self.max_snapshot_bytes}: give a smaller "
+                                 f"extent or a coarser resolution")
         return self
+
+
+def snapshot_bytes(extent, resolution: float) -> int:
+    """The largest MapSnapshot an extent allows: whole tiles of the dense map, 5 bytes a cell."""
+    x0, y0, x1, y1 = extent
+    t = DEFAULT_TILE
+    rows = (int(np.ceil(y1 / resolution)) - int(np.floor(y0 / resolution))) // t + 2
+    cols = (int(np.ceil(x1 / resolution)) - int(np.floor(x0 / resolution))) // t + 2
+    return rows * t * cols * t * SNAPSHOT_BYTES_PER_CELL
 
 
 class Stream:
@@ -53,11 +121,25 @@ class Stream:
     def __init__(self, name: str, cfg: Config):
         self.name = name
         self.grid = TiledGrid(cfg.resolution, clamp=tuple(cfg.clamp))
-        self.integrated: set[int] = set()
-        self.duplicated = 0
-        self.rejected = 0
+        self.integrated = 0
+        self.rejected: dict[str, int] = {}
         self.last_seq = -1
         self.models: dict[str, list[int]] = {}  # model hash -> [first seq, last seq]
+        #: duplicates and lost of the ordered stream before this process (a restart)
+        self.base_duplicated = 0
+        self.base_lost = 0
+        self.ordered = None  # framework.replay.OrderedStream
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    @property
+    def duplicated(self) -> int:
+        return self.base_duplicated + (self.ordered.duplicates if self.ordered else 0)
+
+    @property
+    def gaps_lost(self) -> int:
+        return self.base_lost + (self.ordered.lost if self.ordered else 0)
 
 
 class GridNode(Node):
@@ -67,49 +149,166 @@ class GridNode(Node):
         cfg: Config = self.config
         self.streams = {name: Stream(name, cfg) for name in cfg.learners}
         self.run_last_seq: int | None = None
+        self.run_done = False
         self.truth = None
         if cfg.world is not None:
             from sim_pybullet.world import ground_truth, load_world
 
             self.truth = ground_truth(load_world(cfg.world), cfg.resolution)
-        for name in cfg.learners:
-            self.ctx.subscribe(IsmPatch, self._on_patch,
-                               IsmPatch.key_pattern(self.ctx.session, robot=cfg.robot, learner=name))
+        self.bounds = self._bounds()
+        self._progress_sent = -1
+        self._ckpt_seq = -1  # the slowest stream's last seq in the last checkpoint
+        self._ckpt_path = node_state_dir(self.ctx.out_dir, self.ctx.name) / "checkpoint.npz"
+        self.checkpoints = 0
+        self.restored_from: int | None = None
+        if self._ckpt_path.exists():
+            self._restore()
         self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(self.ctx.session, robot=cfg.robot))
+        self._ask_run_state()
+        for name in cfg.learners:
+            s = self.streams[name]
+            s.ordered = self.ctx.subscribe_stream(
+                IsmPatch, self._on_patch, IsmPatch.key_pattern(self.ctx.session, robot=cfg.robot, learner=name),
+                start_seq=s.last_seq + 1, gate=self._gate)
         # the current maps on request (`irmap map get|save`, a late-joining viewer)
         self.ctx.serve(MapSnapshot.key_pattern(self.ctx.session, robot=cfg.robot), self._on_map_query)
-        self._progress_sent = -1
+
+    def _bounds(self) -> tuple[int, int, int, int]:
+        """Cells (i0, j0, i1, j1), end-exclusive, that a patch may touch; refused if its snapshot cannot fit."""
+        cfg: Config = self.config
+        res = cfg.resolution
+        if cfg.extent is not None:
+            x0, y0, x1, y1 = cfg.extent
+        elif self.truth is not None:
+            h, w = self.truth.occupied.shape
+            ox, oy = self.truth.origin
+            x0, y0, x1, y1 = ox - cfg.margin_m, oy - cfg.margin_m, ox + w * res + cfg.margin_m, oy + h * res + cfg.margin_m
+        else:
+            x0, y0, x1, y1 = DEFAULT_EXTENT
+        b = (int(np.floor(y0 / res)), int(np.floor(x0 / res)), int(np.ceil(y1 / res)), int(np.ceil(x1 / res)))
+        size = snapshot_bytes((x0, y0, x1, y1), res)
+        if size > cfg.max_snapshot_bytes:
+            raise ManifestError(
+                f"{self.ctx.name}: the extent {[round(v, 3) for v in (x0, y0, x1, y1)]} m at {res} m makes snapshots "
+                f"of up to {size} bytes > max_snapshot_bytes {cfg.max_snapshot_bytes}",
+                ["give a smaller extent (grid.extent) or world, a coarser resolution, or raise max_snapshot_bytes"])
+        return b
+
+    def _ask_run_state(self) -> None:
+        """The simulator's run so far (it answers a query on its RunState key): a restarted grid learns
+        how far the run got before any patch arrives."""
+        key = RunState.key_pattern(self.ctx.session, robot=self.config.robot)
+        try:
+            replies = self.ctx.bus.query(key, timeout=2.0)
+        except Exception:
+            return
+        for r in replies:
+            try:
+                self._on_run(codec.decode_as(RunState, r.payload))
+            except Exception:
+                continue
 
     def _on_run(self, msg: RunState) -> None:
         # "running" states carry the last scan so far, "done" the last of all:
         # either bounds what should have been integrated if the run is cut short
         self.run_last_seq = max(self.run_last_seq if self.run_last_seq is not None else -1, msg.last_seq)
+        self.run_done = self.run_done or msg.state == "done"
+
+    def _gate(self, patch: IsmPatch) -> str | None:
+        """Refuse a patch that no honest learner sends, before it takes its seq's place in its stream.
+
+        So a bad patch never displaces the good one of the same scan: that one
+        is integrated when it comes. A seq whose every copy is refused (a
+        learner that sends cells beyond the extent) is replayed once, refused
+        again, and counted lost.
+        """
+        cfg: Config = self.config
+        s = self.streams[patch.learner]
+        known = max(self.run_last_seq if self.run_last_seq is not None else -1, self._progress_sent)
+        reason = None
+        if self.run_done and patch.seq > known:
+            reason = f"after_end: the run ended at scan {known}"
+        elif patch.seq > known + cfg.max_ahead:
+            reason = f"seq_ahead: more than {cfg.max_ahead} scans past the last scan known published ({known})"
+        elif abs(patch.resolution - cfg.resolution) > 1e-12:
+            reason = (f"resolution: {patch.resolution} != grid resolution {cfg.resolution}: "
+                      f"set the same resolution on {patch.learner} and {self.ctx.name}")
+        elif len(patch.cells) > cfg.max_cells:
+            reason = f"too_many_cells: {len(patch.cells)} cells > max_cells {cfg.max_cells}"
+        elif len(patch.cells):
+            i0, j0, i1, j1 = self.bounds
+            lo, hi = patch.cells.min(axis=0), patch.cells.max(axis=0)
+            if lo[0] < i0 or lo[1] < j0 or hi[0] >= i1 or hi[1] >= j1:
+                reason = (f"outside_extent: cells span rows {lo[0]}..{hi[0]}, columns {lo[1]}..{hi[1]}, beyond "
+                          f"the grid's extent (rows {i0}..{i1 - 1}, columns {j0}..{j1 - 1})")
+        if reason is not None:
+            s.reject(reason.split(":")[0])
+        return reason
 
     def _on_patch(self, patch: IsmPatch) -> None:
         s = self.streams[patch.learner]
-        if abs(patch.resolution - self.config.resolution) > 1e-12:
-            s.rejected += 1
-            self.ctx.reject(patch.key(self.ctx.session),
-                            ValueError(f"resolution {patch.resolution} != grid resolution {self.config.resolution}: "
-                                       f"set the same resolution on {patch.learner} and {self.ctx.name}"))
-            self._progress(s, patch.seq)  # refused is processed too: the run must not stall on it
-            return
-        if patch.seq in s.integrated:
-            s.duplicated += 1
-            return
         s.grid.integrate(patch.cells, patch.logodds)
-        s.integrated.add(patch.seq)
+        s.integrated += 1
         span = s.models.setdefault(patch.model_hash, [patch.seq, patch.seq])
         span[0], span[1] = min(span[0], patch.seq), max(span[1], patch.seq)
         self._progress(s, patch.seq)
 
     def _progress(self, s: Stream, seq: int) -> None:
-        """Tell the simulator the last scan every stream has processed."""
+        """Tell the simulator the last scan every stream has processed (at most CHECKPOINT_LEAD past the checkpoint)."""
         s.last_seq = max(s.last_seq, seq)
-        done = min(st.last_seq for st in self.streams.values())
+        slowest = min(st.last_seq for st in self.streams.values())
+        if slowest >= self._ckpt_seq + self.config.checkpoint_every:
+            self.checkpoint()
+        done = min(slowest, self._ckpt_seq + CHECKPOINT_LEAD)
         if done > self._progress_sent:
             self._progress_sent = done
             self.ctx.publish(Progress(robot=self.config.robot, node=self.ctx.name, seq=done))
+
+    # -- checkpoints -------------------------------------------------------------
+    def checkpoint(self) -> None:
+        """Write the whole state in one rename (framework.statefile); a SIGKILL leaves the previous one."""
+        streams, arrays = {}, {}
+        for n, (name, s) in enumerate(self.streams.items()):
+            streams[name] = {"last_seq": s.last_seq, "integrated": s.integrated, "rejected": s.rejected,
+                             "models": s.models, "duplicated": s.duplicated, "lost": s.gaps_lost}
+            for k, v in s.grid.to_arrays().items():
+                arrays[f"s{n}_{k}"] = v
+        meta = {"version": CHECKPOINT_VERSION, "streams": streams, "order": list(self.streams),
+                "run_last_seq": self.run_last_seq, "run_done": self.run_done, "checkpoints": self.checkpoints + 1,
+                "rejected_by": self.ctx.counters.snapshot()["rejected_by"]}
+        buf = io.BytesIO()
+        np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
+        try:
+            write_atomic(self._ckpt_path, buf.getvalue())
+        except OSError as exc:
+            # no progress beyond CHECKPOINT_LEAD past the last good one: the run stalls and fails
+            # (stall_timeout_s) rather than go on unprotected
+            self.checkpoint_errors = getattr(self, "checkpoint_errors", 0) + 1
+            if self.checkpoint_errors == 1:
+                self.ctx.log.error("cannot write the checkpoint %s: %s (is the output folder full or read-only?)",
+                                   self._ckpt_path, exc.strerror or exc)
+            return
+        self.checkpoints += 1
+        self._ckpt_seq = min(s.last_seq for s in self.streams.values())
+
+    def _restore(self) -> None:
+        with np.load(self._ckpt_path, allow_pickle=False) as z:
+            meta = json.loads(z["meta"].tobytes().decode())
+            if meta.get("version") != CHECKPOINT_VERSION or meta.get("order") != list(self.streams):
+                self.ctx.log.warning("checkpoint %s is of another version or stream list: starting empty", self._ckpt_path)
+                return
+            for n, name in enumerate(meta["order"]):
+                s, m = self.streams[name], meta["streams"][name]
+                s.grid.load_arrays(z[f"s{n}_keys"], z[f"s{n}_logodds"], z[f"s{n}_observed"])
+                s.last_seq, s.integrated, s.rejected = int(m["last_seq"]), int(m["integrated"]), dict(m["rejected"])
+                s.models = {h: list(v) for h, v in m["models"].items()}
+                s.base_duplicated, s.base_lost = int(m["duplicated"]), int(m["lost"])
+        self.run_last_seq, self.run_done = meta["run_last_seq"], bool(meta["run_done"])
+        self.checkpoints = int(meta["checkpoints"])
+        self._ckpt_seq = min(s.last_seq for s in self.streams.values())
+        self.restored_from = self._ckpt_seq
+        self.ctx.log.info("restored checkpoint %d: every stream up to scan %d, %s", self.checkpoints, self._ckpt_seq,
+                          ", ".join(f"{s.name} {s.integrated} integrated" for s in self.streams.values()))
 
     def _dense(self, s: Stream) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
         """The stream's map cropped to its observed cells (tiles are coarser than that)."""
@@ -138,7 +337,7 @@ class GridNode(Node):
             q = self._fitness(s, dense)
             if q and np.isfinite(q["fitness_all"]) and np.isfinite(q["fitness_occupied"]):
                 self.ctx.publish(MapQuality(robot=self.config.robot, learner=s.name, seq=s.last_seq,
-                                            scans_integrated=len(s.integrated), fitness_all=q["fitness_all"],
+                                            scans_integrated=s.integrated, fitness_all=q["fitness_all"],
                                             fitness_occupied=q["fitness_occupied"], coverage=q["coverage"]),
                                  lossless=False)
 
@@ -161,6 +360,8 @@ class GridNode(Node):
         return out
 
     def close(self) -> None:
+        if getattr(self, "streams", None) and hasattr(self, "_ckpt_path"):
+            self.checkpoint()  # a restart after a clean stop (a later crash of the session) loses nothing either
         maps = self.ctx.out_dir / "maps"
         maps.mkdir(parents=True, exist_ok=True)
         for s in getattr(self, "streams", {}).values():
@@ -182,19 +383,22 @@ class GridNode(Node):
             # a lower bound when the run is cut short (the last second's RunState)
             expected = max(self.run_last_seq if self.run_last_seq is not None else -1, s.last_seq) + 1
             m = {
-                "scans_integrated": len(s.integrated),
-                "scans_lost": max(0, expected - len(s.integrated)),
+                "scans_integrated": s.integrated,
+                "scans_lost": max(0, expected - s.integrated),
                 "scans_duplicated": s.duplicated,
-                "patches_rejected": s.rejected,
+                "scans_replayed": s.ordered.replayed if s.ordered else 0,
+                "patches_rejected": sum(s.rejected.values()),
+                "rejected": dict(s.rejected),
                 "cells_observed": int(s.grid.n_observed),
                 "models": {h: {"first_seq": a, "last_seq": b} for h, (a, b) in s.models.items()},
             }
             m.update(self._fitness(s))
             out[s.name] = m
-        return {"streams": out}
+        return {"streams": out, "grids": {self.ctx.name: {"checkpoints": getattr(self, "checkpoints", 0),
+                                                          "restored_from_seq": getattr(self, "restored_from", None)}}}
 
     def status_extra(self) -> dict[str, float]:
-        return {f"{s.name}.integrated": float(len(s.integrated)) for s in self.streams.values()}
+        return {f"{s.name}.integrated": float(s.integrated) for s in self.streams.values()}
 
 
 NODE = GridNode

@@ -21,7 +21,7 @@ from plugins.occupancy import save_npz, save_ros_map
 
 def fetch(session: str | None, robot: str, learner: str, timeout: float) -> tuple[str, list[MapSnapshot]]:
     entry = find(session)
-    with Bus.client(entry.endpoints) as bus:
+    with Bus.client(entry.endpoints, auth=entry.credentials) as bus:
         replies = bus.query(MapSnapshot.key_pattern(entry.session, robot=robot, learner=learner), timeout=timeout)
     maps = []
     for r in replies:

@@ -161,6 +161,24 @@ class TiledGrid:
             np.clip(tile, lo, hi, out=tile)
             self._observed[key][r, c] = True
 
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The tiles as three arrays (keys int64[N, 2], logodds float32[N, T, T], observed bool[N, T, T]): a checkpoint."""
+        keys = self.tiles()
+        s = self.tile
+        return {
+            "keys": np.asarray(keys, dtype=np.int64).reshape(-1, 2),
+            "logodds": np.stack([self._logodds[k] for k in keys]) if keys else np.zeros((0, s, s), np.float32),
+            "observed": np.stack([self._observed[k] for k in keys]) if keys else np.zeros((0, s, s), bool),
+        }
+
+    def load_arrays(self, keys: np.ndarray, logodds: np.ndarray, observed: np.ndarray) -> None:
+        """Replace the tiles with those of :meth:`to_arrays` (bit for bit)."""
+        s = self.tile
+        if logodds.shape != (len(keys), s, s) or observed.shape != (len(keys), s, s):
+            raise ValueError(f"tiles of shape {logodds.shape} / {observed.shape} for {len(keys)} keys of {s} x {s}")
+        self._logodds = {(int(a), int(b)): logodds[n].astype(np.float32, copy=True) for n, (a, b) in enumerate(keys)}
+        self._observed = {(int(a), int(b)): observed[n].astype(bool, copy=True) for n, (a, b) in enumerate(keys)}
+
     def values(self, cells) -> np.ndarray:
         """Log-odds of each cell; 0 (p = 0.5) where never observed."""
         cells = self._check(cells)

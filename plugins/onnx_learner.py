@@ -64,20 +64,15 @@ counted (``nonfinite_cells`` in the metrics): the map never receives NaN and
 the scan still counts as processed. Timing of each scan's step (features + inference)
 is in ``metrics.json`` (``learners.<node>``) and the status ``extra``.
 
-**Hot swap.** The node answers ``SwapRequest`` queries on
-``<robot>/swap/<node name>`` (``irmap swap``, :mod:`plugins.swap_cli`): it
-stores the file sent under ``<out>/models/<node>/<hash>.onnx``, checks it
-with :func:`~learners_onnx.contract.load_model` and, if it fits, serves it
-from the next scan on; if not, the error reply says why and the old model
-goes on. Queries are answered in the node thread (``NodeContext.serve``),
-between two scans, so every scan is answered by exactly one model, and the
-reply's ``takeover_seq`` (last scan processed + 1) is the first the new one
-answers. ``swap:`` in the config schedules swaps in *simulated* time: each
-model takes over at the first scan whose ``t`` is ``>= at_s``, so a manifest
-and seed give the same map on any machine; every scheduled model is checked
-in ``setup()``, so a bad one fails the node before it is alive. A scheduled
-swap happens at its time whatever was swapped in by query before it. Each
-swap is listed in ``metrics.json`` (``learners.<node>.swaps``).
+**Hot swap and restarts** (:mod:`plugins.onnx_swap`): a running node serves
+another model when asked in two steps, prepare then commit (``irmap swap``,
+``docs/protocol.md`` 5.7 and 5.8), or at the simulated times of its
+``swap:`` schedule; a swapped-in model must be at most ``max_model_bytes``
+and do one scan's step within ``max_step_ms``. The history of the run's
+models, by the seq each took over at, is kept in the node's state file, so
+a restarted process serves the model in service and answers every scan with
+the model that answered that seq. Each swap is listed in ``metrics.json``
+(``learners.<node>.swaps``).
 """
 
 from __future__ import annotations
@@ -90,22 +85,30 @@ from typing import TYPE_CHECKING, Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FilePath, field_validator
 
-from framework import codec
-from framework.errors import ModelError
-from framework.messages import IsmPatch, Name, Progress, Scan, SwapReply, SwapRequest
+from framework.messages import IsmPatch, Name, Progress, Scan, SwapCommit, SwapRequest
 from framework.node import Node
+from learners_onnx.contract import MAX_MODEL_BYTES
 from learners_onnx.ism import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
+from plugins.onnx_swap import ModelHistory, Serving
 from sim_pybullet.khepera3 import PAPER_RESOLUTION
 
 if TYPE_CHECKING:
     from learners_onnx.contract import ServedModel
 
-__all__ = ["DEFAULT_GAIN", "DEFAULT_MAX_ABS_LOGODDS", "Config", "OnnxLearnerNode", "scan_logodds"]
+__all__ = ["DEFAULT_GAIN", "DEFAULT_MAX_ABS_LOGODDS", "DEFAULT_MAX_STEP_MS", "Config", "OnnxLearnerNode",
+           "scan_logodds"]
 #: Step times kept for the once-a-second status (the metrics use every one).
 _RECENT_STEPS = 500
 #: How long a swap query may wait for the node thread: longer than ``irmap swap``'s
 #: default wait, so the CLI gives up first (flow control keeps the wait to a few scans).
 SWAP_ANSWER_TIMEOUT_S = 60.0
+#: The default budget of one scan's step for a swapped-in model (ms). The shipped models
+#: take 0.4 to 1.7 ms (median, ``irmap bench learners``; AdaBoost the slowest, p99 up to
+#: 7 ms on a loaded 2-core machine); 10 ms leaves them 6x, and is still under the 16 ms
+#: control step, so a model within it keeps up with the simulator (sim_pybullet/khepera3.py).
+DEFAULT_MAX_STEP_MS = 10.0
+#: How long a prepared swap waits for its commit by default (s): ``irmap swap`` commits at once.
+DEFAULT_PREPARE_TTL_S = 60.0
 
 
 class ScheduledSwap(BaseModel):
@@ -142,6 +145,13 @@ class Config(BaseModel):
     min_abs_logodds: Annotated[float, Field(ge=0)] = 0.0
     #: models to serve from given simulated times on, at_s strictly ascending
     swap: list[ScheduledSwap] = Field(default_factory=list)
+    #: a model swapped in (by query or schedule) must do one scan's step (features + inference on the
+    #: cells in range) within this many ms (learners_onnx.contract.step_ms), or it is refused
+    max_step_ms: Annotated[float, Field(gt=0, allow_inf_nan=False)] = DEFAULT_MAX_STEP_MS
+    #: the largest model file a swap may send (bytes); a bigger one is refused before it is stored
+    max_model_bytes: Annotated[int, Field(gt=0)] = MAX_MODEL_BYTES
+    #: how long a prepared swap waits for its commit (s, wall clock)
+    prepare_ttl_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = DEFAULT_PREPARE_TTL_S
 
     @field_validator("dead_zone")
     @classmethod
@@ -169,44 +179,28 @@ class OnnxLearnerNode(Node):
         from learners_onnx.features import cells_in_range
 
         cfg: Config = self.config
-        model = load_model(cfg.model, resolution=cfg.resolution)  # ModelError: the node does not start
-        self.schedule = self._load_schedule()  # the same, for every scheduled model
-        self.model = model
-        self._next_swap = 0
-        #: every model change: {seq, from, to, path, source} (metrics.json)
-        self.swaps: list[dict] = []
-        self.swaps_refused = 0
+        first = load_model(cfg.model, resolution=cfg.resolution)  # ModelError: the node does not start
+        # its swaps and schedule; restored when this process is a restart within the run (ModelError: a
+        # scheduled model that does not fit, or a state file that cannot be served)
+        self.models = ModelHistory(self.ctx, cfg, first, self._serving_of)
         self._cells_in_range = cells_in_range
-        self.prior, self.ism = self._prior_of(self.model), self._ism_of(self.model)
         self.last_seq = -1
         self.steps_ms: list[float] = []
         # the status thread reads what the node thread appends
         self._recent: collections.deque[float] = collections.deque(maxlen=_RECENT_STEPS)
         self._recent_lock = threading.Lock()
         self.nonfinite_cells = 0
+        s = self.models.current
         self.ctx.log.info("serving %s (hash %s, %s features v%d, class prior %.4f); prior %s, %s",
-                          cfg.model, self.model.hash, self.model.feature_set.name, self.model.feature_set.version,
-                          self.model.class_prior, "none" if self.prior is None else f"{self.prior:.4f}", self.ism)
-        for at_s, m in self.schedule:
+                          s.model.path, s.model.hash, s.model.feature_set.name, s.model.feature_set.version,
+                          s.model.class_prior, "none" if s.prior is None else f"{s.prior:.4f}", s.ism)
+        for at_s, m in self.models.schedule:
             self.ctx.log.info("scheduled: %s (hash %s) from simulated t = %g s", m.path, m.hash, at_s)
-        self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot))
-        self.ctx.serve(SwapRequest.key_pattern(self.ctx.session, robot=cfg.robot, learner=self.ctx.name),
-                       self._on_swap, timeout=SWAP_ANSWER_TIMEOUT_S)
-
-    def _load_schedule(self) -> list[tuple[float, ServedModel]]:
-        """Every scheduled model, loaded and checked now; one ModelError listing all that do not fit."""
-        from learners_onnx.contract import load_model
-
-        cfg: Config = self.config
-        out, problems = [], []
-        for i, entry in enumerate(cfg.swap):
-            try:
-                out.append((entry.at_s, load_model(entry.model, resolution=cfg.resolution)))
-            except ModelError as exc:
-                problems += [f"swap[{i}] (at_s {entry.at_s:g}): {exc.headline}", *(f"  {p}" for p in exc.problems)]
-        if problems:
-            raise ModelError(f"{self.ctx.name}: the swap schedule names models that cannot be served", problems)
-        return out
+        # every scan once, in order; after a restart, from the slowest consumer's progress on (framework/replay.py)
+        self.ctx.subscribe_stream(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot),
+                                  start_seq=self.ctx.resume_point(cfg.robot))
+        self.ctx.serve(self.models.key(SwapRequest), self.models.prepare, timeout=SWAP_ANSWER_TIMEOUT_S)
+        self.ctx.serve(self.models.key(SwapCommit), self.models.commit, timeout=SWAP_ANSWER_TIMEOUT_S)
 
     def _prior_of(self, model: ServedModel) -> float | None:
         return model.class_prior if self.config.prior == "training" else self.config.prior
@@ -222,53 +216,13 @@ class OnnxLearnerNode(Node):
                          max_abs_logodds=base.max_abs_logodds if cfg.max_abs_logodds == "model" else cfg.max_abs_logodds,
                          free_below=lo, occupied_above=hi)
 
-    def _take(self, model: ServedModel, seq: int, source: str) -> None:
-        """Serve ``model`` from scan ``seq`` on (called in the node thread, between two scans)."""
-        old = self.model
-        self.swaps.append({"seq": seq, "from": old.hash, "to": model.hash, "path": str(model.path),
-                           "source": source})
-        self.model, self.prior, self.ism = model, self._prior_of(model), self._ism_of(model)
-        self.ctx.log.info("swap (%s): from scan %d, %s (hash %s, %s on %s v%d) replaces hash %s", source, seq,
-                          model.path, model.hash, model.learner, model.feature_set.name, model.feature_set.version,
-                          old.hash)
-
-    def _on_swap(self, key: str, payload: bytes) -> list[SwapReply]:
-        """Check the model sent, then serve it from the next scan; a refusal raises (an error reply saying why)."""
-        from learners_onnx.contract import file_hash, load_model
-
-        cfg: Config = self.config
-        req = codec.decode_as(SwapRequest, payload)  # DecodeError: the reply says what is wrong with it
-        if req.key(self.ctx.session) != SwapRequest.key_pattern(self.ctx.session, robot=cfg.robot,
-                                                                learner=self.ctx.name):
-            return []  # a wildcard query meant for another learner
-        digest = file_hash(req.model)
-        old, seq = self.model, self.last_seq + 1
-        if digest != old.hash:
-            path = self.ctx.out_dir / "models" / self.ctx.name / f"{digest}.onnx"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(req.model)
-            try:
-                model = load_model(path, resolution=cfg.resolution)
-            except ModelError as exc:
-                self.swaps_refused += 1
-                path.unlink(missing_ok=True)  # the stored copy's name would only mislead: name the sender's
-                refusal = ModelError(f"{self.ctx.name} refused {req.name} ({len(req.model)} bytes, hash {digest}): "
-                                     f"not a usable irmap model; it goes on serving {old.hash} ({old.path.name})",
-                                     exc.problems)
-                self.ctx.log.warning("%s", refusal)
-                raise refusal from None
-            self._take(model, seq, "query")
-        m = self.model
-        return [SwapReply(robot=cfg.robot, learner=self.ctx.name, takeover_seq=seq, old_hash=old.hash,
-                          new_hash=m.hash, model_learner=m.learner, feature_set=m.feature_set.name,
-                          feature_version=m.feature_set.version, path=str(m.path))]
+    def _serving_of(self, model: ServedModel) -> Serving:
+        return Serving(model, self._prior_of(model), self._ism_of(model))
 
     def _on_scan(self, scan: Scan) -> None:
         cfg: Config = self.config
-        while self._next_swap < len(self.schedule) and scan.t >= self.schedule[self._next_swap][0]:
-            self._take(self.schedule[self._next_swap][1], scan.seq, "schedule")
-            self._next_swap += 1
-        m = self.model
+        s = self.models.for_scan(scan)  # a swap due by the schedule happens here
+        m = s.model
         pose = scan.pose_true if cfg.pose == "true" else scan.pose_odom
         t0 = time.perf_counter()
         cells = self._cells_in_range(pose, cfg.resolution)
@@ -277,7 +231,7 @@ class OnnxLearnerNode(Node):
         self.steps_ms.append(step_ms)
         with self._recent_lock:
             self._recent.append(step_ms)
-        l, keep, bad = scan_logodds(p, self.prior, self.ism)
+        l, keep, bad = scan_logodds(p, s.prior, s.ism)
         if bad:
             if not self.nonfinite_cells:
                 self.ctx.log.warning("%s gave non-finite P(occupied) for %d cells of scan %d: left out "
@@ -300,20 +254,23 @@ class OnnxLearnerNode(Node):
         return float(np.median(a)), float(np.percentile(a, 99))
 
     def metrics(self) -> dict:
-        if not hasattr(self, "model"):
+        if not hasattr(self, "models"):
             return {}
         med, p99 = self._stats(self.steps_ms)
-        m = self.model
+        s = self.models.current
+        m, ism = s.model, s.ism
         return {"learners": {self.ctx.name: {
             "model": m.hash, "model_path": str(m.path), "learner": m.learner,
             "feature_set": f"{m.feature_set.name} v{m.feature_set.version}",
-            "class_prior": m.class_prior, "prior": self.prior, "gain": self.ism.gain,
-            "max_abs_logodds": self.ism.max_abs_logodds,
-            "dead_zone": None if self.ism.free_below is None else [self.ism.free_below, self.ism.occupied_above],
+            "class_prior": m.class_prior, "prior": s.prior, "gain": ism.gain,
+            "max_abs_logodds": ism.max_abs_logodds,
+            "dead_zone": None if ism.free_below is None else [ism.free_below, ism.occupied_above],
             "ism_tuned": m.ism is not None,
             "scans": len(self.steps_ms), "nonfinite_cells": self.nonfinite_cells,
-            "step_ms_median": med, "step_ms_p99": p99,
-            "swaps": self.swaps, "swaps_refused": self.swaps_refused,
+            "step_ms_median": med, "step_ms_p99": p99, "max_step_ms": self.config.max_step_ms,
+            # every turn of the run, those of a previous process of this node included
+            "swaps": self.models.swaps(),
+            "swaps_refused": self.models.swaps_refused, "swaps_expired": self.models.swaps_expired,
         }}}
 
     def status_extra(self) -> dict[str, float]:

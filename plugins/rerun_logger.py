@@ -13,29 +13,72 @@ It never slows the pipeline: it is not a flow-control consumer; when it falls
 behind it drops messages and counts them (``max_pending``); maps, the large
 messages, are logged at most ``map_hz`` times a second per learner (the latest
 one wins, and the last of the run is logged when the node closes).
+
+**A recording that survives its logger** (docs/architecture.md, "The
+recording across logger restarts"). The recording id is the launch's run id
+(``IRMAP_RUN_ID``; a fresh uuid outside the launcher), its name the session.
+The first process writes ``session.rrd``. A restarted one (``IRMAP_RESTART``
+= k > 0) first repairs what the dead one left without a footer: ``rerun rrd
+merge`` of ``session.rrd`` and any ``session.segment<j>.rrd`` (it reads a
+footerless file, and one cut inside a message, up to its last whole message;
+``--continue-on-error`` is the fallback), ``rerun rrd verify`` of the result,
+which replaces ``session.rrd``; the segments go. It then records to
+``session.segment<k>.rrd``, merged the same way when it closes.
+
+**The gap**: the restarted process reads the last scan the repaired file
+holds (``world/robot`` on the ``scan`` timeline), and at the first scan it
+receives counts those in between it would have logged (``rerun.gap_scans``,
+and an event). Its state file (``<out>/state/rerun/recording.json``, written
+at most once a second and at close) carries the recording id, the gap and
+the counters of earlier processes over, and the last scan logged: the
+fallback when the file cannot be read.
+
+**Listeners bind** ``bind`` (127.0.0.1 unless the manifest says otherwise):
+the SDK's gRPC server, and the web viewer, a ``rerun --serve-web --bind``
+child process that the kernel kills with the node (``PR_SET_PDEATHSIG``; the
+executable itself, not pip's Python wrapper, whose own child would survive).
+Rerun's gRPC server has no authentication. The ``rerun`` command runs with
+``CI=1``: like the SDK, it then sends no usage analytics.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import os
+import signal
 import socket
+import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 from typing import Annotated
 from urllib.parse import quote
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from framework.bus import LOOPBACK, free_port
 from framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, NodeStatus, RunState, Scan
 from framework.node import Node
+from framework.statefile import node_state_dir, read_json, write_json
 from sim_pybullet.khepera3 import PAPER_RESOLUTION
 from sim_pybullet.world import WorldFile
 
 Port = Annotated[int, Field(ge=0, le=65535)]
 #: at most this long (s) after a stop, messages still queued are recorded (well within a node's grace_s)
 DRAIN_S = 3.0
+#: the state file is written at most this often (s), and at close
+STATE_PERIOD_S = 1.0
+#: how long (s) the web viewer's process gets to listen, and a merge of the segments to finish
+VIEWER_START_S = 10.0
+MERGE_TIMEOUT_S = 120.0
+#: counters this node sums over its processes (a restarted one adds its predecessors'; the runner does the
+#: same for its own counters, ``dropped`` among them)
+COUNTERS = ("maps_logged", "log_errors")
+
+
+def _ip(value: str) -> str:
+    return str(ipaddress.ip_address(value))  # raises ValueError: the manifest's error names the field
 
 
 class Config(BaseModel):
@@ -51,11 +94,13 @@ class Config(BaseModel):
     file: str = "session.rrd"
     #: also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
     connect: str | None = None
-    #: also serve the recording (gRPC, loopback) and the web viewer, for a browser on this machine
+    #: also serve the recording (gRPC) and the web viewer, for a browser on this machine
     serve: bool = False
     #: ports of the gRPC server and the web viewer (Rerun's defaults; 0: a free one)
     grpc_port: Port = 9876
     web_port: Port = 9090
+    #: address both listen on; anything but loopback exposes a server without authentication
+    bind: Annotated[str, AfterValidator(_ip)] = LOOPBACK
     #: what the gRPC server keeps for late viewers (oldest data dropped beyond it)
     server_memory_limit: str = "1GiB"
     #: a viewer that connects late gets the newest data first (the current maps at once), then the rest
@@ -78,33 +123,53 @@ class RerunLoggerNode(Node):
         from plugins.rerun_view import RerunView
 
         cfg: Config = self.config
-        self.rec = rr.RecordingStream("irmap", recording_id=self.ctx.session)
-        self.view = RerunView(self.rec)
-        self.learners = list(cfg.learners)
+        self.restart = int(os.environ.get("IRMAP_RESTART", "0"))
+        self.state_dir = node_state_dir(self.ctx.out_dir, self.ctx.name)
+        self.state_path = self.state_dir / "recording.json"
+        prev = (read_json(self.state_path) or {}) if self.restart else {}
+        self.recording_id = os.environ.get("IRMAP_RUN_ID") or prev.get("recording_id") or uuid.uuid4().hex
         self.path = self.ctx.out_dir / cfg.file
-        restart = int(os.environ.get("IRMAP_RESTART", "0"))
-        if restart:
-            # a restarted logger must not truncate what its previous run recorded
-            self.path = self.path.with_name(f"{self.path.stem}.restart{restart}{self.path.suffix}")
+        self.earlier = {k: int(prev.get("earlier", {}).get(k, 0)) + int(prev.get(k, 0)) for k in COUNTERS}
+        self.gap_scans = int(prev.get("gap_scans", 0))
+        self.segments = int(prev.get("segments", 0))
+        self.unmerged: list[str] = []
+        self.last_seq = -1  # the last scan this process logged
+        self._gap_from: int | None = None  # restarted: the last scan the recording holds, until the first new one
+        self._run_last_seq: int | None = None
+        if self.restart:
+            self._gap_from = self._repair(prev)
+            self.segment = self.path.with_name(f"{self.path.stem}.segment{self.restart}{self.path.suffix}")
+        else:
+            for stale in self._segment_files():  # an earlier run's, whose session.rrd is overwritten now
+                self.ctx.log.info("removing %s, left by an earlier run", stale)
+                stale.unlink()
+            self.segment = self.path
+            self.segments = 1
+        self.learners = list(cfg.learners)
         self.viewer_url: str | None = None
         self.grpc_url: str | None = None
+        self.viewer: subprocess.Popen | None = None
         self._models: dict[str, str] = {}
         self._maps_due: dict[str, tuple[float, MapSnapshot | None]] = {}  # learner: (next log time, pending)
         self.maps_logged = 0
+        self._state_due = 0.0
+        self.rec = rr.RecordingStream("irmap", recording_id=self.recording_id)
+        self.rec.send_recording_name(self.ctx.session)
+        self.view = RerunView(self.rec)
         # one set_sinks call: each of save, connect_grpc and serve_grpc replaces the sinks before it
-        sinks = [rr.FileSink(str(self.path))]
+        sinks = [rr.FileSink(str(self.segment))]
         if cfg.connect:
             sinks.append(rr.GrpcSink(cfg.connect))
-        port = (cfg.grpc_port or free_port(LOOPBACK)) if cfg.serve else None
-        if port is not None and not _port_free(port):
+        port = (cfg.grpc_port or free_port(cfg.bind)) if cfg.serve else None
+        if port is not None and not _port_free(cfg.bind, port):
             # Rerun would fail in its server thread and then complain at every message
             self.ctx.log.error("cannot serve on port %d, it is in use: recording to the file only "
                                "(set rerun.grpc_port, 0 for a free one)", port)
         elif port is not None:
-            server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=port, server_memory_limit=cfg.server_memory_limit,
+            server = rr.GrpcServerSink(bind_ip=cfg.bind, port=port, server_memory_limit=cfg.server_memory_limit,
                                       newest_first=cfg.newest_first)
             sinks.append(server)
-            self.grpc_url = server.uri
+            self.grpc_url = f"rerun+http://{_host(cfg.bind)}:{port}/proxy"
         self.rec.set_sinks(*sinks)
         if cfg.world is not None:
             from sim_pybullet.world import ground_truth, load_world
@@ -113,7 +178,8 @@ class RerunLoggerNode(Node):
             self.view.log_world(truth.occupied, truth.origin, truth.resolution)
         self.view.send_blueprint(self.learners)  # after the world: it frames the top-down view on the arena
         if self.grpc_url is not None:
-            self._serve_web_viewer(cfg.web_port or free_port(LOOPBACK))
+            self._serve_web_viewer(cfg.web_port or free_port(cfg.bind))
+        self._save_state()
         s, r, mp = self.ctx.session, cfg.robot, cfg.max_pending
         self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(s, robot=r), max_pending=mp)
         self.ctx.subscribe(IsmPatch, self._on_patch, IsmPatch.key_pattern(s, robot=r), max_pending=mp)
@@ -122,21 +188,107 @@ class RerunLoggerNode(Node):
         self.ctx.subscribe(NodeStatus, self.view.log_status, NodeStatus.key_pattern(s), max_pending=mp)
         self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(s, robot=r))
 
-    def _serve_web_viewer(self, web_port: int) -> None:
-        import rerun as rr
+    # -- the recording's segments ------------------------------------------------
+    def _segment_files(self) -> list[Path]:
+        """``session.segment<k>.rrd`` files, in the order of ``k``."""
+        prefix, suffix = f"{self.path.stem}.segment", self.path.suffix
+        found = {p: p.name[len(prefix):len(p.name) - len(suffix)] for p in self.path.parent.glob(f"{prefix}*{suffix}")}
+        return sorted((p for p, k in found.items() if k.isdigit()), key=lambda p: int(found[p]))
 
+    def _repair(self, prev: dict) -> int:
+        """Merge what earlier processes wrote into the file; return the last scan it holds (-1: none)."""
+        parts = self._segment_files()
+        inputs = [p for p in (self.path, *parts) if p.exists()]
+        if inputs and self._merge(inputs):
+            self.segments += len(parts)
         try:
-            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=self.grpc_url)
-        except Exception as exc:  # a port in use, say: the recording goes on without the web viewer
-            self.ctx.log.error("cannot serve the web viewer on port %d (%s); native viewer: rerun %s",
-                               web_port, exc, self.grpc_url)
+            last = _last_scan(self.path, self.recording_id) if self.path.exists() else -1
+        except Exception as exc:  # unreadable: the state's last scan, up to a second old (the gap may be larger)
+            last = int(prev.get("last_seq", -1))
+            self.ctx.log.warning("cannot read the last scan of %s (%s): counting the gap from scan %d, "
+                                 "the last the state file holds", self.path, exc, last)
+        merged = f" and merged {', '.join(p.name for p in parts)} into it" if parts else ""
+        self.ctx.log.info("restart %d: repaired %s%s; the last scan it holds: %d", self.restart, self.path.name,
+                          merged, last)
+        return last
+
+    def _merge(self, inputs: list[Path]) -> bool:
+        """``rerun rrd merge inputs`` into the file (checked with ``rerun rrd verify``); the other inputs go."""
+        tmp = self.state_dir / "merging.rrd.tmp"
+        for extra in ([], ["--continue-on-error"]):
+            done = _run_cli("rrd", "merge", *extra, *map(str, inputs), "-o", str(tmp))
+            if done.returncode == 0:
+                done = _run_cli("rrd", "verify", str(tmp))
+            if done.returncode == 0:
+                if extra:
+                    self.ctx.log.warning("%s: damaged, merged what could be read", " ".join(map(str, inputs)))
+                os.replace(tmp, self.path)
+                for p in inputs:
+                    if p != self.path:
+                        p.unlink()
+                return True
+        tmp.unlink(missing_ok=True)
+        self.unmerged = [str(p) for p in inputs if p != self.path]
+        why = ((done.stderr or done.stdout).strip().splitlines() or ["no output"])[-1]
+        self.ctx.log.error("cannot merge %s into %s (%s): they stay as they are; try by hand: %s rrd merge "
+                           "--continue-on-error %s -o merged.rrd", ", ".join(map(str, inputs)), self.path, why,
+                           _rerun_cli(), " ".join(map(str, inputs)))
+        return False
+
+    def _count_gap(self, first: int) -> None:
+        """Scans the recording lacks between the last the old process recorded and ``first``, the new one's first."""
+        a, b, n = self._gap_from + 1, first - 1, self.config.scan_every
+        missing = max(0, b // n - (a - 1) // n) if b >= a else 0
+        self._gap_from = None
+        self.gap_scans += missing
+        text = (f"rerun logger restart {self.restart}: scans {a}..{b} not recorded ({missing})" if missing
+                else f"rerun logger restart {self.restart}: no scan missed")
+        self.ctx.log.warning("%s", text)
+        self.view.log_text(text, level="WARN", seq=first)
+
+    def _save_state(self) -> None:
+        write_json(self.state_path, {
+            "recording_id": self.recording_id, "restart": self.restart, "last_seq": self.last_seq,
+            "gap_scans": self.gap_scans, "segments": self.segments, "earlier": self.earlier,
+            **self._counters()})
+        self._state_due = time.monotonic() + STATE_PERIOD_S
+
+    def _counters(self) -> dict[str, int]:
+        return {"maps_logged": self.maps_logged, "log_errors": getattr(self.view, "errors", 0)}
+
+    # -- the web viewer ----------------------------------------------------------
+    def _serve_web_viewer(self, web_port: int) -> None:
+        bind = self.config.bind
+        if not _port_free(bind, web_port):
+            self.ctx.log.error("cannot serve the web viewer on port %d, it is in use (set rerun.web_port, 0 for a "
+                               "free one); native viewer: %s %s", web_port, _rerun_cli(), self.grpc_url)
             return
-        self.viewer_url = f"http://{LOOPBACK}:{web_port}/?url={quote(self.grpc_url, safe='')}"
+        log_path = self.state_dir / "web_viewer.log"
+        cmd = [_rerun_binary(), "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), self.grpc_url]
+        try:
+            with open(log_path, "wb") as out:
+                proc = _spawn(cmd, out)
+        except OSError as exc:
+            self.ctx.log.error("cannot start the web viewer (%s): install rerun-sdk, which puts `rerun` beside "
+                               "python; native viewer: rerun %s", exc, self.grpc_url)
+            return
+        deadline = time.monotonic() + VIEWER_START_S
+        while not _listening(_host(bind), web_port):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                _end(proc)
+                last = log_path.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
+                self.ctx.log.error("the web viewer did not start on port %d (%s; its log: %s); native viewer: "
+                                   "%s %s", web_port, last[0], log_path, _rerun_cli(), self.grpc_url)
+                return
+            time.sleep(0.05)
+        self.viewer = proc
+        self.viewer_url = f"http://{_host(bind)}:{web_port}/?url={quote(self.grpc_url, safe='')}"
         self.ctx.log.info("watch live in a browser on this machine: %s", self.viewer_url)
         self.ctx.log.info("or with the native viewer: %s %s", _rerun_cli(), self.grpc_url)
 
+    # -- the node ----------------------------------------------------------------
     def run(self) -> int:
-        self.ctx.spin(period=0.1, tick=self._log_due_maps)
+        self.ctx.spin(period=0.1, tick=self._tick)
         # Stopped (the session ends as soon as the simulator is done): what is still queued, the
         # run's last scans and its "done", is recorded too, for a bounded time.
         deadline = time.monotonic() + DRAIN_S
@@ -144,9 +296,17 @@ class RerunLoggerNode(Node):
             pass
         return 0
 
+    def _tick(self) -> None:
+        self._log_due_maps()
+        if time.monotonic() >= self._state_due:
+            self._save_state()
+
     def _on_scan(self, scan: Scan) -> None:
         if scan.seq % self.config.scan_every == 0:
             self.view.log_scan(scan)
+            self.last_seq = max(self.last_seq, scan.seq)
+        if self._gap_from is not None:  # after the scan: the event gets its time
+            self._count_gap(scan.seq)
 
     def _on_patch(self, patch: IsmPatch) -> None:
         old = self._models.get(patch.learner)
@@ -178,6 +338,7 @@ class RerunLoggerNode(Node):
                 self._maps_due[learner] = (now + 1.0 / self.config.map_hz, None)
 
     def _on_run(self, msg: RunState) -> None:
+        self._run_last_seq = max(self._run_last_seq or -1, msg.last_seq)
         if msg.state != getattr(self, "_run_state", None):  # state changes, not the per-second beat
             self._run_state = msg.state
             self.view.log_text(f"run {msg.state}: last scan {msg.last_seq} at t={msg.t:.2f} s", seq=msg.last_seq)
@@ -187,36 +348,147 @@ class RerunLoggerNode(Node):
         if rec is None:
             return
         self._log_due_maps(all_pending=True)  # the run's last maps
+        if self._gap_from is not None and self._run_last_seq is not None:  # restarted after the run's last scan
+            self._count_gap(self._run_last_seq + 1)
         try:
             rec.flush()
         except RuntimeError as exc:  # a sink that died (a viewer gone, a server that could not listen)
             self.ctx.log.warning("a Rerun sink failed: %s", exc)
         rec.disconnect()  # writes the file's footer; stops the gRPC server
+        if self.viewer is not None:
+            _end(self.viewer)
+        if self.segment != self.path:
+            if self._merge([p for p in (self.path, self.segment) if p.exists()]):
+                self.segments += 1
+        self._save_state()
         self.ctx.log.info("recording written to %s; watch it: %s %s", self.path, _rerun_cli(), self.path)
 
     def metrics(self) -> dict:
-        if not hasattr(self, "path"):
+        if not hasattr(self, "rec"):
             return {}
-        return {"rerun": {"file": str(self.path), "viewer": self.viewer_url, "grpc": self.grpc_url,
-                          "dropped": self.ctx.counters.dropped, "maps_logged": self.maps_logged,
-                          "log_errors": getattr(self.view, "errors", 0)}}
+        counters = {k: self.earlier[k] + v for k, v in self._counters().items()}
+        return {"rerun": {"file": str(self.path), "recording_id": self.recording_id, "segments": self.segments,
+                          "restarts": self.restart, "gap_scans": self.gap_scans, "unmerged": self.unmerged,
+                          "viewer": self.viewer_url, "grpc": self.grpc_url,
+                          "dropped": self.ctx.counters.dropped, **counters}}
 
     def status_extra(self) -> dict[str, float]:
         return {"dropped": float(self.ctx.counters.dropped)}
 
 
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def _last_scan(path: Path, recording_id: str) -> int:
+    """The highest ``scan`` at which the recording ``recording_id`` in ``path`` holds a scan; -1 if none."""
+    import pyarrow.compute as pc
+    from rerun.chunk import RrdReader
+
+    from plugins.rerun_view import ROBOT_ENTITY, SCAN_SEQ
+
+    reader = RrdReader(str(path))
+    stores = [s for s in reader.recordings() if s.recording_id == recording_id]
+    last = -1
+    for store in stores[:1]:
+        chunks = reader.stream(store=store).filter(content=f"/{ROBOT_ENTITY}", has_timeline=SCAN_SEQ, is_static=False)
+        for chunk in chunks.to_chunks():
+            seqs = chunk.to_record_batch().column(SCAN_SEQ)
+            if len(seqs):
+                last = max(last, int(pc.max(seqs).as_py()))
+    return last
+
+
+def _host(bind: str) -> str:
+    """Where a client on this machine reaches a listener bound to ``bind``."""
+    ip = ipaddress.ip_address(bind)
+    if ip.is_unspecified:
+        return LOOPBACK
+    return f"[{ip}]" if ip.version == 6 else str(ip)
+
+
+def _port_free(host: str, port: int) -> bool:
+    family = socket.AF_INET6 if ipaddress.ip_address(host).version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
         try:
-            s.bind((LOOPBACK, port))
+            s.bind((host, port))
         except OSError:
             return False
     return True
 
 
+def _listening(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host.strip("[]"), port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
 def _rerun_cli() -> str:
+    """The ``rerun`` command a user types (a Python wrapper, when pip installed it)."""
     viewer = Path(sys.executable).parent / "rerun"
     return str(viewer) if viewer.exists() else "rerun"
+
+
+def _rerun_binary() -> str:
+    """The executable the wrapper runs as its own child: this node runs it directly, since a signal to the
+    wrapper, or its death, would leave that child running (and listening)."""
+    if os.environ.get("RERUN_CLI_PATH"):  # the wrapper's own override
+        return os.environ["RERUN_CLI_PATH"]
+    try:
+        import rerun_cli
+    except ImportError:
+        return _rerun_cli()
+    exe = Path(rerun_cli.__file__).parent / "rerun"
+    return str(exe) if exe.is_file() else _rerun_cli()
+
+
+def _cli_env() -> dict[str, str]:
+    # the rerun command reports usage unless CI is set (to anything); the SDK reports none: neither does this node
+    return dict(os.environ, CI=os.environ.get("CI", "1"))
+
+
+def _die_with_us():
+    """A ``preexec_fn``: the child gets SIGKILL when this process dies, however it dies (Linux)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    prctl, parent = ctypes.CDLL(None, use_errno=True).prctl, os.getpid()  # resolved before the fork
+
+    def preexec() -> None:
+        prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # it died before we asked
+            os._exit(1)
+
+    return preexec
+
+
+def _spawn(cmd: list[str], out) -> subprocess.Popen:
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=_cli_env(),
+                            preexec_fn=_die_with_us())
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    try:
+        with subprocess.Popen([_rerun_binary(), *args], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=_cli_env(), preexec_fn=_die_with_us()) as proc:
+            try:
+                out, err = proc.communicate(timeout=MERGE_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, err = proc.communicate()
+                err += f"\ntimed out after {MERGE_TIMEOUT_S:g} s"
+            return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    except OSError as exc:  # no rerun command
+        return subprocess.CompletedProcess([_rerun_binary(), *args], 127, "", str(exc))
+
+
+def _end(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 NODE = RerunLoggerNode

@@ -2,7 +2,8 @@
 
 No bus here: the node decodes messages and hands them to :class:`RerunView`,
 which turns each into Rerun archetypes. Entity paths mirror the key expressions
-(``irmap/<session>/`` dropped; the recording id is the session):
+(``irmap/<session>/`` dropped; the recording's name is the session, its id
+the launch's run id, see :mod:`plugins.rerun_logger`):
 
 ================================  =============================================
 bus key expression                Rerun entity path
@@ -62,6 +63,8 @@ log = logging.getLogger(__name__)
 
 SIM_TIME = "sim_time"
 SCAN_SEQ = "scan"
+#: The entity of the robot's pose: one row per scan logged (the logger counts a crash's gap on it).
+ROBOT_ENTITY = "world/robot"
 #: Map image colour of a cell no scan has observed (distinct from p = 0.5).
 UNOBSERVED_RGB = (150, 170, 200)
 #: ISM point colours at p = 0 (free), 0.5 and 1 (occupied).
@@ -129,7 +132,7 @@ def _never_raises(method: _F) -> _F:
 
 
 class RerunView:
-    """Logs irmap messages into ``stream`` (application id ``irmap``, recording id = the session).
+    """Logs irmap messages into ``stream`` (application id ``irmap``; its recording id is the caller's).
 
     ``ir_every`` thins the raw IR scalars (one scan in ``ir_every``); ``seq_memory``
     bounds how many scans' times are kept to stamp patches and maps with.
@@ -232,7 +235,7 @@ class RerunView:
         self._at(seq, t)
         x, y, yaw = (float(v) for v in scan.pose_true)
         self._log(
-            "world/robot",
+            ROBOT_ENTITY,
             rr.Transform3D(translation=[x, y, 0.0], rotation_axis_angle=rr.RotationAxisAngle([0, 0, 1], radians=yaw)),
         )
         rng = ir_range(scan.ir)

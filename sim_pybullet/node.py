@@ -7,6 +7,14 @@ simulator never runs more than ``window`` scans ahead of the slowest of them
 (their ``Progress`` messages), so no scan is lost and the same seed gives the
 same map on a fast machine or a slow one. ``realtime: true`` additionally
 paces to the wall clock.
+
+**Restarts.** Every scan published is kept for replay (framework/replay.py),
+and the current ``RunState`` is answered on query. A simulator restarted
+within a run continues the same drive: it hears where its consumers are
+(their ``Progress`` heartbeats), re-simulates deterministically from the seed
+up to the slowest one without publishing, and publishes again from there, so
+the scans after the crash are those of a run that never crashed (a consumer
+that already has one drops it as a duplicate).
 """
 
 from __future__ import annotations
@@ -16,10 +24,15 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from framework import codec
 from framework.errors import LaunchError
 from framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
 from framework.node import Node
+from framework.replay import MAX_WINDOW
 from sim_pybullet.khepera3 import STEP_S
+
+#: the longest drive a config may ask for: a year of simulated time
+MAX_DURATION_S = 365 * 24 * 3600.0
 
 #: a "running" RunState (with the last scan's number) once per simulated second
 RUN_STATE_EVERY = int(round(1.0 / STEP_S))
@@ -52,7 +65,7 @@ class Config(BaseModel):
     world: WorldFile
     robot: Name = "k3"
     #: simulated seconds to drive
-    duration_s: Annotated[float, Field(gt=0)] = 60.0
+    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S, allow_inf_nan=False)] = 60.0
     #: pace to the wall clock instead of running as fast as the consumers allow
     realtime: bool = False
     seed: int = 0
@@ -63,7 +76,7 @@ class Config(BaseModel):
     #: nodes that must be alive before the first scan but do not pace it (the logger)
     wait_for: list[Name] = Field(default_factory=list)
     #: at most this many scans published and not yet processed by the slowest consumer
-    window: Annotated[int, Field(ge=1)] = 16
+    window: Annotated[int, Field(ge=1, le=MAX_WINDOW)] = 16
     #: seconds to wait for the nodes to come up, and to finish the last scans
     start_timeout_s: Annotated[float, Field(gt=0)] = 60.0
     drain_timeout_s: Annotated[float, Field(gt=0)] = 60.0
@@ -92,6 +105,11 @@ class SimNode(Node):
         self.ctx.subscribe(Progress, self._on_progress, Progress.key_pattern(self.ctx.session, robot=cfg.robot))
         self.done_sent = False
         self.ctx.watch(liveliness_key(self.ctx.session), self._on_liveliness)
+        # a restarted simulator publishes again from the slowest consumer's progress on
+        self.resume_seq = self.ctx.resume_point(cfg.robot) if self.ctx.restart else 0
+        for name in self.progress:
+            self.progress[name] = self.resume_seq - 1
+        self.ctx.serve(RunState.key_pattern(self.ctx.session, robot=cfg.robot), lambda _k, _p: [self._state("running")])
 
     def _on_progress(self, msg: Progress) -> None:
         if msg.node in self.progress:
@@ -106,14 +124,9 @@ class SimNode(Node):
             return
         self.alive.add(name)
         if name in self.progress and self.seq >= 0:
-            # A consumer that restarted mid-run has lost the scans it held, and
-            # so has every consumer downstream of it (the grid never gets their
-            # patches): waiting for them would stall the run for good. Count
-            # them lost (the grid's scans_lost says how many) and pace on what
-            # every consumer does from now on.
-            self.ctx.log.warning("%s (re)joined at scan %d: scans in flight are lost; pacing from here", name, self.seq)
-            for c in self.progress:
-                self.progress[c] = max(self.progress[c], self.seq)
+            # A consumer that restarted mid-run catches up from the replay ring
+            # (framework/replay.py): the run waits for it, nothing is lost.
+            self.ctx.log.info("%s (re)joined at scan %d: it catches up from the replay", name, self.seq)
 
     def _slowest(self) -> int:
         return min(self.progress.values()) if self.progress else self.seq
@@ -142,16 +155,22 @@ class SimNode(Node):
                 raise LaunchError(f"sim: no progress from the consumers for {cfg.stall_timeout_s:g} s "
                                   f"at scan {seq}: {self.progress}")
 
+    def _state(self, state: str) -> RunState:
+        return RunState(robot=self.config.robot, state="done" if self.done_sent else state, last_seq=self.seq,
+                        t=self.t, world=str(self.config.world))
+
     def _run_state(self, state: str) -> None:
+        msg = self._state(state)
         self.done_sent = self.done_sent or state == "done"
-        self.ctx.publish(RunState(robot=self.config.robot, state=state, last_seq=self.seq, t=self.t,
-                                  world=str(self.config.world)))
+        self.ctx.publish(msg)
 
     def run(self) -> int:
         cfg: Config = self.config
         self._wait_alive()
         n_steps = int(round(cfg.duration_s / STEP_S))
         wall0 = time.monotonic()
+        if self.resume_seq:
+            self.ctx.log.info("restarted: re-simulating up to scan %d, then publishing from it", self.resume_seq)
         for step in range(n_steps):
             if self.ctx.stop_event.is_set():
                 break
@@ -159,13 +178,20 @@ class SimNode(Node):
             self.t = s.t
             if step % cfg.publish_every == 0:
                 self.ctx.poll()
+                if self.seq + 1 < self.resume_seq:
+                    # before the restart: published already; kept for replay, not sent again
+                    self.seq += 1
+                    scan = Scan(robot=cfg.robot, seq=self.seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
+                    self.ctx.replay.add(scan.key(self.ctx.session), self.seq, *codec.encode(scan))
+                    wall0 = time.monotonic() - s.t
+                    continue
                 self._wait_window(self.seq + 1)
                 if self.ctx.stop_event.is_set():
                     break
                 self.seq += 1
                 self.ctx.publish(Scan(robot=cfg.robot, seq=self.seq, t=s.t, ir=s.ir,
                                       pose_true=s.pose_true, pose_odom=s.pose_odom))
-            if step % RUN_STATE_EVERY == 0:
+            if step % RUN_STATE_EVERY == 0 and self.seq + 1 >= self.resume_seq:
                 self._run_state("running")  # the grid counts lost scans against it if the run is cut short
             if cfg.realtime:
                 ahead = s.t - (time.monotonic() - wall0)

@@ -22,18 +22,78 @@ from pydantic import BaseModel, ConfigDict, Field, PlainValidator
 from pydantic_core import PydanticCustomError
 
 from framework.errors import ManifestError
-from framework.yamlconf import load_model
+from framework.yamlconf import SourceMap, load_model, validate
 from sim_pybullet.geometry import cells_overlapping_polygon, disc_polygon_distance, is_simple, rect, signed_area
 from sim_pybullet.khepera3 import BODY_RADIUS
 
-Vec2 = tuple[float, float]
-Red = Annotated[float, Field(ge=0.0, le=1.0)]
-Pos = Annotated[float, Field(gt=0.0)]
+# Limits: beyond them a world would not load within about a second and a few
+# tens of MB (ground truth at khepera3.PAPER_RESOLUTION, the simulator's two
+# scenes), so it is refused. Measured as docs/worlds.md ("Limits") describes.
+MAX_ARENA_SIDE = 20.0  # m
+MAX_OBSTACLES = 250
+MAX_POLYGON_POINTS = 16
+#: The obstacles' axis-aligned bounding boxes, summed (m^2): the raster tests
+#: every cell of each box against each vertex.
+MAX_OBSTACLE_AREA = 100.0
+#: The obstacles' outlines, summed (m): the raster clips each cell along them
+#: one by one, and a cylinder's IR outline has more vertices the larger it is.
+MAX_OBSTACLE_PERIMETER = 150.0
+MAX_WALL_THICKNESS = 1.0  # m
+MAX_HEIGHT = 2.0  # m; a Khepera III is 0.07 m tall
+#: Smallest length (m): well below the 2.5 cm cells and the IR sensors'
+#: resolution, and keeps a cylinder's IR outline (simulation.CIRCLE_TOLERANCE) defined.
+MIN_LENGTH = 0.001
+#: Largest |x| or |y| of a centre, point or start position (m); the
+#: placement rules then keep everything inside the arena.
+MAX_COORD = 100.0
+MAX_YAW = 360.0  # deg
 
+_LIMITS = "docs/worlds.md, Limits"
+
+
+def _within(lo: float, hi: float, unit: str, why: str = ""):
+    def check(v: float) -> float:
+        if lo == MIN_LENGTH and v <= 0:
+            raise ValueError("must be > 0")
+        if lo < 0 and not lo <= v <= hi:
+            raise ValueError(f"must be between {lo:g} and {hi:g} {unit}")
+        if v < lo:
+            raise ValueError(f"must be at least {lo:g} {unit}")
+        if v > hi:
+            raise ValueError(f"must be at most {hi:g} {unit}{why}")
+        return v
+
+    return pydantic.AfterValidator(check)
+
+
+def _length(hi: float, why: str = ""):
+    return _within(MIN_LENGTH, hi, "m", why)
+
+
+Coord = Annotated[float, _within(-MAX_COORD, MAX_COORD, "m")]
+Vec2 = tuple[Coord, Coord]
+Yaw = Annotated[float, _within(-MAX_YAW, MAX_YAW, "degrees")]
+Red = Annotated[float, Field(ge=0.0, le=1.0)]
+Pos = Annotated[float, _length(MAX_ARENA_SIDE)]
+Side = Annotated[float, _length(MAX_ARENA_SIDE, f" (a larger arena would not load within ~1 s; {_LIMITS})")]
+Height = Annotated[float, _length(MAX_HEIGHT)]
+Thickness = Annotated[float, _length(MAX_WALL_THICKNESS)]
+
+
+def _at_most(n: int, what: str):
+    """Refuse a list over ``n`` items before its items are validated, so the refusal is quick."""
+    def check(value: Any) -> Any:
+        if isinstance(value, list) and len(value) > n:
+            raise ValueError(f"at most {n} {what} ({len(value)} given; more would not load within ~1 s; {_LIMITS})")
+        return value
+
+    return pydantic.BeforeValidator(check)
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # No inf or nan anywhere, also when a model is built from data that did
+    # not come through framework.yamlconf (which refuses them in files).
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 @dataclass(frozen=True)
@@ -52,6 +112,11 @@ class Shape:
         (cx, cy), r = self.circle
         return cx - r, cy - r, cx + r, cy + r
 
+    def perimeter(self) -> float:
+        if self.polygon is not None:
+            return float(np.hypot(*(np.roll(self.polygon, -1, axis=0) - self.polygon).T).sum())
+        return 2 * math.pi * self.circle[1]
+
     def disc_overlaps(self, centre: np.ndarray, radius: float) -> bool:
         """Whether an open disc overlaps this footprint with positive area."""
         if self.polygon is not None:
@@ -61,7 +126,7 @@ class Shape:
 
 
 class _Obstacle(_Model):
-    height: Pos | None = None  # None: the arena's height
+    height: Height | None = None  # None: the arena's height
     red: Red = 1.0
 
     def shape(self, default_height: float) -> Shape:
@@ -72,7 +137,7 @@ class Box(_Obstacle):
     type: Literal["box"]
     center: Vec2
     size: tuple[Pos, Pos]
-    yaw_deg: float = 0.0
+    yaw_deg: Yaw = 0.0
 
     def shape(self, default_height: float) -> Shape:
         hx, hy = self.size[0] / 2, self.size[1] / 2
@@ -94,7 +159,7 @@ class Cylinder(_Obstacle):
 
 class Polygon(_Obstacle):
     type: Literal["polygon"]
-    points: list[Vec2] = Field(min_length=3)
+    points: Annotated[list[Vec2], _at_most(MAX_POLYGON_POINTS, "points"), Field(min_length=3)]
 
     @pydantic.field_validator("points")
     @classmethod
@@ -140,19 +205,19 @@ def _error(loc: tuple, msg: str, value: Any) -> pydantic.ValidationError:
 
 
 class Arena(_Model):
-    size: tuple[Pos, Pos]
-    wall_thickness: Pos = 0.02
-    height: Pos = 0.10
+    size: tuple[Side, Side]
+    wall_thickness: Thickness = 0.02
+    height: Height = 0.10
 
 
 class Start(_Model):
-    pose: tuple[float, float, float]  # x (m), y (m), yaw (deg)
+    pose: tuple[Coord, Coord, Yaw]  # x (m), y (m), yaw (deg)
 
 
 class World(_Model):
     name: str
     arena: Arena
-    obstacles: list[Obstacle] = []
+    obstacles: Annotated[list[Obstacle], _at_most(MAX_OBSTACLES, "obstacles")] = []
     start: Start
 
     @pydantic.model_validator(mode="after")
@@ -176,6 +241,14 @@ class World(_Model):
         if not (BODY_RADIUS <= centre[0] <= sx - BODY_RADIUS and BODY_RADIUS <= centre[1] <= sy - BODY_RADIUS):
             errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps a wall", {"r": BODY_RADIUS}),
                            "loc": ("start", "pose"), "input": None})
+        area = sum((b[2] - b[0]) * (b[3] - b[1]) for b in (sh.bounds() for sh in shapes))
+        perimeter = sum(sh.perimeter() for sh in shapes)
+        for total, limit, what in ((area, MAX_OBSTACLE_AREA, f"bounding boxes cover {area:.1f} m^2"),
+                                   (perimeter, MAX_OBSTACLE_PERIMETER, f"outlines add up to {perimeter:.1f} m")):
+            if total > limit:
+                msg = (f"the obstacles' {what}, over the limit of {limit:g} "
+                       f"(the world would not load within ~1 s; {_LIMITS})")
+                errors.append({"type": PydanticCustomError("world", msg), "loc": ("obstacles",), "input": None})
         if errors:
             raise pydantic.ValidationError.from_exception_data("World", errors)
         return self
@@ -247,6 +320,10 @@ class GroundTruth:
         return out
 
 
+#: Cells x vertices per band of :func:`ground_truth` (about 2 MB per float array).
+_GT_BAND = 1 << 18
+
+
 def ground_truth(world: World, resolution: float) -> GroundTruth:
     """Rasterise walls and obstacles: a cell is occupied if it overlaps one with positive area."""
     res = float(resolution)
@@ -263,15 +340,20 @@ def ground_truth(world: World, resolution: float) -> GroundTruth:
         ia, ib = max(math.floor(y0 / res), i0), min(math.ceil(y1 / res), i1)
         if ja >= jb or ia >= ib:
             continue
-        jj, ii = np.meshgrid(np.arange(ja, jb), np.arange(ia, ib))
-        if sh.circle is not None:
-            (cx, cy), r = sh.circle
-            dx = np.maximum(np.maximum(jj * res - cx, cx - (jj + 1) * res), 0.0)
-            dy = np.maximum(np.maximum(ii * res - cy, cy - (ii + 1) * res), 0.0)
-            hit = np.hypot(dx, dy) < r
-        else:
-            hit = cells_overlapping_polygon(sh.polygon, ii, jj, res)
-        occ[ii[hit] - i0, jj[hit] - j0] = True
+        # Bands of rows: the polygon test holds a (cells x vertices) array, so a
+        # large obstacle in one piece would cost memory in proportion to its area.
+        per_cell = 1 if sh.circle is not None else len(sh.polygon)
+        rows = max(1, _GT_BAND // ((jb - ja) * per_cell))
+        for ra in range(ia, ib, rows):
+            jj, ii = np.meshgrid(np.arange(ja, jb), np.arange(ra, min(ra + rows, ib)))
+            if sh.circle is not None:
+                (cx, cy), r = sh.circle
+                dx = np.maximum(np.maximum(jj * res - cx, cx - (jj + 1) * res), 0.0)
+                dy = np.maximum(np.maximum(ii * res - cy, cy - (ii + 1) * res), 0.0)
+                hit = np.hypot(dx, dy) < r
+            else:
+                hit = cells_overlapping_polygon(sh.polygon, ii, jj, res)
+            occ[ii[hit] - i0, jj[hit] - j0] = True
     return GroundTruth(occ, (j0 * res, i0 * res), res, i0, j0)
 
 
@@ -280,6 +362,18 @@ def random_world(seed: int, size: Vec2 = (1.6, 1.2), n: int = 8, name: str | Non
     rng = np.random.default_rng(seed)
     sx, sy = size
     arena = {"size": [sx, sy], "wall_thickness": 0.02, "height": 0.10}
+    # A user's mistake (irmap world random --size / --obstacles) is an error message, not a traceback.
+    smap = SourceMap("world random")
+    smap.overrides[()] = f"world random (--size {sx:g} {sy:g}, --obstacles {n})"
+    validate(Arena, arena, smap, ("arena",), what="irmap world random: no such world can be made")
+    problems = [f"{smap.where(())} arena.size: at least 0.3 m each (the start lies 0.15 m or more from the walls)"
+                ] if min(sx, sy) < 0.3 else []
+    if n > MAX_OBSTACLES:
+        problems.append(f"{smap.where(())} obstacles: at most {MAX_OBSTACLES} obstacles ({_LIMITS})")
+    if problems:
+        raise ManifestError("irmap world random: no such world can be made", problems)
+    area = perimeter = 0.0
+
     def r4(v):  # 0.1 mm / 0.0001 deg: what the file says is exactly what was validated
         return round(float(v), 4)
 
@@ -311,6 +405,10 @@ def random_world(seed: int, size: Vec2 = (1.6, 1.2), n: int = 8, name: str | Non
         sh = cand.obstacles[0].shape(0.1)
         if sh.disc_overlaps(np.array(start[:2]), clearance):
             continue
+        x0, y0, x1, y1 = sh.bounds()
+        if area + (x1 - x0) * (y1 - y0) > MAX_OBSTACLE_AREA or perimeter + sh.perimeter() > MAX_OBSTACLE_PERIMETER:
+            continue
+        area, perimeter = area + (x1 - x0) * (y1 - y0), perimeter + sh.perimeter()
         obstacles.append(ob)
-    return World.model_validate({"name": name or f"random_{seed}", "arena": arena,
-                                 "obstacles": obstacles, "start": {"pose": start}})
+    return validate(World, {"name": name or f"random_{seed}", "arena": arena, "obstacles": obstacles,
+                            "start": {"pose": start}}, smap, what="irmap world random: no such world can be made")

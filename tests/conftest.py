@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -32,3 +33,18 @@ def router():
     bus = Bus.router(endpoints)
     yield endpoints
     bus.close()
+
+
+def wait_until(pred, timeout: float = 30.0, what: str = "condition"):
+    """``pred()``'s first truthy value, polled every 50 ms; AssertionError naming ``what`` after ``timeout`` s.
+
+    Test modules import it (``from conftest import wait_until``): pytest puts
+    this folder on ``sys.path`` to import this file.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")

@@ -88,44 +88,4 @@ def test_same_seed_same_map_whatever_the_pacing(tmp_path):
     assert mc.logodds.shape != ma.logodds.shape or not np.array_equal(mc.logodds, ma.logodds)
 
 
-def test_a_consumer_killed_mid_run_is_restarted_and_the_run_completes(tmp_path):
-    """classic (restart: on-failure) is SIGKILLed mid-run: the run goes on, and the scans lost are counted."""
-    import os
-    import signal
-    import time
-
-    from framework import codec
-    from framework.bus import Bus
-    from framework.messages import NodeStatus
-    from framework.sessions import find
-
-    out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out",
-                             str(out), "--session", "kill-classic", "--set", "sim.duration_s=8",
-                             "--set", "sim.realtime=true"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, cwd=REPO)
-    try:
-        deadline = time.monotonic() + 60
-        entry = None
-        while entry is None and time.monotonic() < deadline:
-            try:
-                entry = find("kill-classic")
-            except Exception:
-                time.sleep(0.1)
-        statuses: dict[str, NodeStatus] = {}
-        with Bus.client(entry.endpoints) as bus:
-            bus.subscribe(NodeStatus.key_pattern("kill-classic"),
-                          lambda s: statuses.__setitem__(*(lambda m: (m.node, m))(codec.decode(s.payload, s.encoding))))
-            while time.monotonic() < deadline and not (statuses.get("classic") and statuses["classic"].received > 20):
-                time.sleep(0.05)
-            os.kill(statuses["classic"].pid, signal.SIGKILL)
-        output, _ = proc.communicate(timeout=200)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, output
-    m = json.loads((out / "metrics.json").read_text())
-    s = m["streams"]["classic"]
-    assert m["nodes"]["classic"]["restarts"] == 1
-    assert s["scans_lost"] == m["scans_published"] - s["scans_integrated"] > 0
-    assert "scans in flight are lost" in output
+# A node killed mid-run, with exact counts and maps compared bit for bit: tests/deploy/test_crash_recovery.py

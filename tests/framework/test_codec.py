@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 
 from framework import codec
 from framework.errors import DecodeError
-from framework.messages import (MESSAGES, IsmPatch, MapSnapshot, NodeStatus, Progress, RunState, Scan, SwapReply,
-                                SwapRequest)
+from framework.messages import (MESSAGES, IsmPatch, MapSnapshot, NodeStatus, Progress, RunState, Scan, SwapCommit,
+                                SwapPrepared, SwapReply, SwapRequest)
 
 
 def scan(seq=3):
@@ -30,9 +30,13 @@ def samples():
         RunState(robot="k3", state="done", last_seq=99, t=1.6, world="deploy/worlds/demo.yaml"),
         NodeStatus(node="grid", kind="grid", pid=12, uptime_s=1.5, received=3, rejected=1, published=2,
                    extra={"classic.integrated": 3.0}),
+        SwapPrepared(robot="k3", learner="nn", token="3f9c0a5e7d21b864", ttl_s=60.0, serving_hash="1a4f5e7730d63aa2",
+                     new_hash="9602a45d152e01b7", model_learner="nn_plus", feature_set="beams", feature_version=1,
+                     step_ms=0.42, max_step_ms=10.0, path="out/demo/models/nn/9602a45d152e01b7.onnx"),
+        SwapCommit(robot="k3", learner="nn", token="3f9c0a5e7d21b864"),
         SwapRequest(robot="k3", learner="nn", name="nn_plus.onnx", model=b"\x08\x07\x00onnx bytes\xff"),
-        SwapReply(robot="k3", learner="nn", takeover_seq=412, old_hash="1a4f5e7730d63aa2", new_hash="9602a45d152e01b7",
-                  model_learner="nn_plus", feature_set="beams", feature_version=1,
+        SwapReply(robot="k3", learner="nn", token="3f9c0a5e7d21b864", takeover_seq=412, old_hash="1a4f5e7730d63aa2",
+                  new_hash="9602a45d152e01b7", model_learner="nn_plus", feature_set="beams", feature_version=1,
                   path="out/demo/models/nn/9602a45d152e01b7.onnx"),
     ]
 
@@ -62,7 +66,7 @@ def test_arrays_are_raw_little_endian_bytes():
 def test_every_message_has_a_distinct_schema_and_key():
     assert len({m.schema_name for m in MESSAGES.values()}) == len(MESSAGES)
     # a query's reply must be on a key the query matches: a request and its reply share one (never published)
-    replies = {SwapReply: SwapRequest}
+    replies = {SwapPrepared: SwapRequest, SwapReply: SwapCommit}
     assert all(r.key_template == q.key_template for r, q in replies.items())
     published = [m for m in MESSAGES.values() if m not in replies]
     assert len({m.key_template for m in published}) == len(published)

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import wait_until
 
 from framework import codec
 from framework.bus import Bus
@@ -47,16 +48,6 @@ def launch(tmp_path: Path, manifest: str, *args: str, name: str = "m",
     return proc, out, tmp_path / f"{name}.log"
 
 
-def wait_until(pred, timeout=30.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def running(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -71,7 +62,7 @@ class Watcher:
     def __init__(self, session: str):
         entry = wait_until(lambda: _try_find(session), what=f"session {session} registered")
         self.session = session
-        self.bus = Bus.client(entry.endpoints)
+        self.bus = Bus.client(entry.endpoints, auth=entry.credentials)
         self.status: dict[str, NodeStatus] = {}
         self.bus.subscribe(NodeStatus.key_pattern(session), self._on)
 
@@ -226,6 +217,15 @@ def test_stopping_the_launcher_leaves_no_process_behind(tmp_path, sig):
         assert rc == 0, log.read_text()
         assert json.loads((out / "metrics.json").read_text())["counted"]["counter"]["ticker"] > 0
         assert "SIGINT: stopping the session" in log.read_text()
+    else:
+        # the nodes wrote their parts as they stopped; the next irmap call reaps the stale entry and merges them
+        assert not (out / "metrics.json").exists()
+        from framework.sessions import running as live
+
+        assert live() == []
+        merged = json.loads((out / "metrics.json").read_text())
+        assert merged["launcher"] == {"pid": proc.pid, "killed": True}
+        assert merged["counted"]["counter"]["ticker"] > 0
 
 
 def test_bad_payloads_are_counted_and_dropped_while_the_node_goes_on(tmp_path):
@@ -245,7 +245,7 @@ def test_bad_payloads_are_counted_and_dropped_while_the_node_goes_on(tmp_path):
         for i in range(10):
             for p, e in bad:
                 w.bus.publish(key, p, e)
-            w.bus.publish(key, payload, encoding)
+            w.bus.publish(key, codec.encode(Progress(robot="t", node="evil", seq=i))[0], encoding)
         st = wait_until(lambda: w.status.get("counter") if w.status.get("counter") and
                         w.status["counter"].received + w.status["counter"].rejected >= 60 else None,
                         what="counter status")
@@ -277,6 +277,11 @@ def test_cli_nodes_and_echo_find_the_running_session(tmp_path):
         assert nodes.returncode == 0, nodes.stderr
         assert "session intro: 2 live node(s)" in nodes.stdout
         assert [line.split()[0] for line in nodes.stdout.splitlines()[2:]] == ["counter", "ticker"]
+        as_json = subprocess.run([sys.executable, "-m", "framework.cli", "nodes", "--json"], capture_output=True,
+                                 text=True, timeout=60, env=env())
+        listed = json.loads(as_json.stdout)
+        assert listed["session"] == "intro" and [n["node"] for n in listed["nodes"]] == ["counter", "ticker"]
+        assert {n["node"]: n["pid"] for n in listed["nodes"]}["counter"] == w.pid("counter")
         echo = subprocess.run([sys.executable, "-m", "framework.cli", "echo", "t/progress/ticker", "--count", "3",
                                "--timeout", "30"], capture_output=True, text=True, timeout=60, env=env())
         assert echo.returncode == 0, echo.stderr
@@ -305,7 +310,7 @@ def test_only_splits_a_session_across_two_launchers(tmp_path, monkeypatch):
     a, out_a, log_a = launch(tmp_path, manifest, "--only", "counter", "--set", f"bus.listen=[tcp/127.0.0.1:{port}]",
                              name="a")
     wait_until(lambda: _try_find("split"), what="launcher A")
-    monkeypatch.setenv("IRMAP_STATE_DIR", str(tmp_path / "machine-b"))  # the other machine's registry
+    # one registry: B takes A's credentials from it (across machines: credential files, a later issue)
     b, out_b, log_b = launch(tmp_path, manifest, "--only", "ticker", "--set", f"bus.connect=[tcp/127.0.0.1:{port}]",
                              name="b")
     assert b.wait(timeout=90) == 0, log_b.read_text()

@@ -79,6 +79,17 @@ BROKEN = [
     (GOOD, ["sim.config.seed=x"], "--set sim.config.seed=x", "nodes.sim.config.seed", "valid integer"),
     (GOOD.replace(f"world: {WORLD}", "world: BADWORLD"), [], 7, "nodes.sim.config.world", "obstacles.0.radius: must be > 0"),
     (GOOD.replace("ends_session: true", "ends_session: maybe"), [], 5, "nodes.sim.ends_session", "valid boolean"),
+    # every number finite, in the file and in overrides (pydantic reads the string "inf" as a float)
+    (GOOD.replace("duration_s: 5", "duration_s: .inf"), [], 8, "nodes.sim.config.duration_s", "must be a finite number"),
+    (GOOD.replace("duration_s: 5", "duration_s: inf"), [], 8, "nodes.sim.config.duration_s",
+     "must be a finite number ('inf' reads as inf)"),
+    (GOOD.replace("learners: [classic]", "learners: [classic]\n      clamp: [-2, .nan]"), [], 13,
+     "nodes.grid.config.clamp.1", "must be a finite number"),
+    (GOOD, ["sim.duration_s=.inf"], "--set sim.duration_s=.inf", "nodes.sim.config.duration_s", "must be a finite number"),
+    (GOOD, ["sim.duration_s=nan"], "--set sim.duration_s=nan", "nodes.sim.config.duration_s",
+     "must be a finite number ('nan' reads as nan)"),
+    (GOOD.replace("grid:\n    kind: grid", "grid: &g\n    kind: grid") + "  grid2: *g\n", [], None, None,
+     "13: YAML aliases (*g) are not supported"),
 ]
 
 
@@ -123,3 +134,14 @@ def test_launch_of_broken_manifest_starts_nothing(tmp_path):
     assert f"{path}:10 nodes.grid.kind: unknown node kind 'nope'" in proc.stderr
     assert "known kinds:" in proc.stderr and "Traceback" not in proc.stderr
     assert not out.exists()  # no output folder, hence no node was started
+
+
+def test_world_files_named_in_a_manifest_get_the_same_limits(tmp_path):
+    world = tmp_path / "w.yaml"
+    world.write_text("name: w\narena: {size: [1.0, 0.8]}\nobstacles:\n"
+                     "  - {type: box, center: [0.5, 0.5], size: [0.1, 0.1], yaw_deg: .nan}\nstart: {pose: [0.2, 0.2, 0]}\n")
+    path = write(tmp_path, GOOD.replace(f"world: {WORLD}", f"world: {world}"))
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path)
+    assert err.value.problems == [f"{path}:7 nodes.sim.config.world: world file {world} is invalid:\n"
+                                  f"      {world}:4 obstacles.0.yaw_deg: must be a finite number"]

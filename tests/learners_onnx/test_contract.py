@@ -201,3 +201,38 @@ def test_metadata_refuses_what_load_model_would_refuse():
     with pytest.raises(ValueError, match="class_prior"):
         metadata(learner="x", feature_set="paper", feature_version=1, feature_params={}, class_prior=0.0,
                  heldout_mse=0.1, dataset_sha256="a", trained_on="b")
+
+
+# -- size and speed: what a swapped-in model must also meet (plugins/onnx_learner.py checks them) ----------------
+
+
+class _Counting:
+    """A served model whose predict counts its calls and the rows it was given."""
+
+    def __init__(self, served):
+        self.served, self.calls, self.rows = served, 0, []
+        self.feature_set, self.feature_params = served.feature_set, served.feature_params
+
+    def predict(self, x):
+        self.calls += 1
+        self.rows.append(len(x))
+        return self.served.predict(x)
+
+
+def test_step_ms_times_one_scans_cells_in_range_and_keeps_the_best_of_its_runs(tmp_path):
+    from learners_onnx.contract import STEP_PROBE_RUNS, step_ms
+    from learners_onnx.features import cells_in_range
+
+    served = load_model(save(gaussian_nb()[1], tmp_path / "nb.onnx", meta()))
+    n_cells = len(cells_in_range(np.zeros(3), 0.025))
+    model = _Counting(served)
+    ms, rows = step_ms(model, 0.025)
+    assert (model.calls, rows, model.rows) == (STEP_PROBE_RUNS, n_cells, [n_cells] * STEP_PROBE_RUNS)
+    assert STEP_PROBE_RUNS == 5 and ms > 0
+    # a model that has taken give_up_ms in all is timed no further: a slow one costs one run, not five
+    model = _Counting(served)
+    step_ms(model, 0.025, give_up_ms=0.0)
+    assert model.calls == 1
+    coarse = _Counting(served)
+    assert step_ms(coarse, 0.05)[1] == len(cells_in_range(np.zeros(3), 0.05)) < n_cells
+

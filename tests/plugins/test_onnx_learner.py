@@ -31,9 +31,13 @@ def test_config_refuses_out_of_range_calibration(tmp_path):
     assert Config(model=model, prior=None).prior is None and Config(model=model, prior=0.2).prior == 0.2
     assert Config(model=model).dead_zone == "model" and Config(model=model, dead_zone=None).dead_zone is None
     assert Config(model=model, dead_zone=[0.05, 0.5]).dead_zone == (0.05, 0.5)
+    # a swapped-in model's limits: 10 ms a scan, 16 MiB, a minute to commit
+    c = Config(model=model)
+    assert (c.max_step_ms, c.max_model_bytes, c.prepare_ttl_s) == (10.0, 16 * 1024 * 1024, 60.0)
     for bad in ({"gain": 0}, {"gain": 1.5}, {"prior": 1.0}, {"prior": "uniform"}, {"max_abs_logodds": 0},
                 {"model": tmp_path / "missing.onnx"}, {"threads": 2}, {"dead_zone": [0.5, 0.2]},
-                {"dead_zone": [0.1, 1.5]}, {"dead_zone": "none"}):
+                {"dead_zone": [0.1, 1.5]}, {"dead_zone": "none"}, {"max_step_ms": 0}, {"max_step_ms": float("inf")},
+                {"max_model_bytes": 0}, {"max_model_bytes": 1.5}, {"prepare_ttl_s": -1}, {"prepare_ttl_s": float("nan")}):
         with pytest.raises(ValueError):
             Config(**{"model": model, **bad})
 

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import math
+import resource
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import pydantic
 import pytest
 
 from framework.errors import ManifestError
+from sim_pybullet import world as world_mod
 from sim_pybullet.world import Arena, Box, Start, World, ground_truth, load_world, random_world
 
-WORLDS = Path(__file__).resolve().parents[2] / "deploy" / "worlds"
+REPO = Path(__file__).resolve().parents[2]
+WORLDS = REPO / "deploy" / "worlds"
 
 
 def _world(obstacles, size=(0.1, 0.1), start=(0.05, 0.05, 0), t=0.025):
@@ -122,3 +129,134 @@ def test_start_inside_obstacle_points_at_start(tmp_path):
     with pytest.raises(ManifestError) as err:
         load_world(path)
     assert err.value.problems == [f"{path}:6 start.pose: robot (radius 0.064 m) overlaps obstacles.0"]
+
+
+# -- hostile and oversized worlds ---------------------------------------------------------------
+
+def _text(arena="{size: [1.0, 0.8]}", obstacles="  - {type: box, center: [0.7, 0.6], size: [0.1, 0.1]}\n",
+          start="[0.2, 0.2, 0]") -> str:
+    return f"name: w\narena: {arena}\nobstacles:\n{obstacles}start: {{pose: {start}}}\n"
+
+
+def _problems(tmp_path, text) -> list[str]:
+    path = tmp_path / "w.yaml"
+    path.write_text(text)
+    with pytest.raises(ManifestError) as err:
+        load_world(path)
+    return [p.replace(str(path), "w.yaml") for p in err.value.problems]
+
+
+LIMITS = "docs/worlds.md, Limits"
+HOSTILE = {
+    "inf_size": (_text(arena="{size: [.inf, 0.8]}"), ["w.yaml:2 arena.size.0: must be a finite number"]),
+    "huge_size": (_text(arena="{size: [1e308, 0.8]}"),
+                  [f"w.yaml:2 arena.size.0: must be at most 20 m (a larger arena would not load within ~1 s; {LIMITS})"]),
+    "nan_yaw": (_text(obstacles="  - {type: box, center: [0.7, 0.6], size: [0.1, 0.1], yaw_deg: .nan}\n"),
+                ["w.yaml:4 obstacles.0.yaw_deg: must be a finite number"]),
+    "inf_yaw": (_text(obstacles="  - {type: box, center: [0.7, 0.6], size: [0.1, 0.1], yaw_deg: .inf}\n"),
+                ["w.yaml:4 obstacles.0.yaw_deg: must be a finite number"]),
+    "big_yaw": (_text(start="[0.2, 0.2, 1e300]"), ["w.yaml:5 start.pose.2: must be between -360 and 360 degrees"]),
+    "far_centre": (_text(obstacles="  - {type: cylinder, center: [-1e200, 0.6], radius: 0.05}\n"),
+                   ["w.yaml:4 obstacles.0.center.0: must be between -100 and 100 m"]),
+    "far_point": (_text(obstacles="  - {type: polygon, points: [[0.1, 0.1], [1e9, 0.1], [0.1, 0.3]]}\n"),
+                  ["w.yaml:4 obstacles.0.points.1.0: must be between -100 and 100 m"]),
+    "tiny_radius": (_text(obstacles="  - {type: cylinder, center: [0.7, 0.6], radius: 1e-300}\n"),
+                    ["w.yaml:4 obstacles.0.radius: must be at least 0.001 m"]),
+    "thick_walls": (_text(arena="{size: [1.0, 0.8], wall_thickness: 1e6}"),
+                    ["w.yaml:2 arena.wall_thickness: must be at most 1 m"]),
+    "tall": (_text(obstacles="  - {type: box, center: [0.7, 0.6], size: [0.1, 0.1], height: 1e9}\n"),
+             ["w.yaml:4 obstacles.0.height: must be at most 2 m"]),
+    "too_many": (_text(obstacles="  - {type: cylinder, center: [0.7, 0.6], radius: 0.01}\n" * 251),
+                 [f"w.yaml:3 obstacles: at most 250 obstacles (251 given; more would not load within ~1 s; {LIMITS})"]),
+    "ten_thousand": (_text(obstacles="  - {type: cylinder, center: [0.7, 0.6], radius: 0.01}\n" * 10_000),
+                     ["w.yaml:2225: more than 20000 values in one document: irmap documents are far smaller "
+                      "(is this the right file?)"]),
+    "many_points": (_text(obstacles="  - {type: polygon, points: [" + ", ".join(
+                        f"[{0.5 + 0.1 * math.cos(k * math.pi / 8.5):.4f}, {0.4 + 0.1 * math.sin(k * math.pi / 8.5):.4f}]"
+                        for k in range(17)) + "]}\n"),
+                    [f"w.yaml:4 obstacles.0.points: at most 16 points (17 given; more would not load within ~1 s; {LIMITS})"]),
+    "area": (_text(arena="{size: [20, 20]}", obstacles="  - {type: box, center: [10, 10], size: [8, 8]}\n" * 2),
+             [f"w.yaml:3 obstacles: the obstacles' bounding boxes cover 128.0 m^2, over the limit of 100 "
+              f"(the world would not load within ~1 s; {LIMITS})"]),
+    "perimeter": (_text(arena="{size: [20, 20]}",
+                        obstacles="".join(f"  - {{type: box, center: [10, {1 + k}], size: [7.6, 0.01]}}\n"
+                                          for k in range(10))),
+                  [f"w.yaml:3 obstacles: the obstacles' outlines add up to 152.2 m, over the limit of 150 "
+                   f"(the world would not load within ~1 s; {LIMITS})"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE))
+def test_hostile_world_is_refused_naming_line_field_and_limit(tmp_path, case):
+    text, expected = HOSTILE[case]
+    assert _problems(tmp_path, text) == expected
+
+
+def test_limits_are_inclusive():
+    side = world_mod.MAX_ARENA_SIDE
+    star = [[10 + 0.5 * math.cos(k * math.pi / 8), 10 + 0.5 * math.sin(k * math.pi / 8)] for k in range(16)]
+    obstacles = [{"type": "polygon", "points": star}] + [
+        {"type": "cylinder", "center": [1 + (k % 15), 3 + k // 15], "radius": 0.01} for k in range(249)]
+    w = _world(obstacles, size=(side, side), start=(0.5, 0.5, -360), t=world_mod.MAX_WALL_THICKNESS)
+    assert len(w.obstacles) == world_mod.MAX_OBSTACLES and len(w.obstacles[0].points) == world_mod.MAX_POLYGON_POINTS
+    with pytest.raises(pydantic.ValidationError, match="at most 250 obstacles"):
+        _world(obstacles + obstacles[-1:], size=(side, side), start=(0.5, 0.5, 0))
+    with pytest.raises(pydantic.ValidationError, match="must be at most 20 m"):
+        _world([], size=(side + 1e-9, 1.0), start=(0.5, 0.5, 0))
+
+
+def test_models_built_in_code_refuse_non_finite_numbers_too():
+    with pytest.raises(pydantic.ValidationError) as err:
+        _world([{"type": "cylinder", "center": [0.5, float("nan")], "radius": 0.05}], size=(1, 1), start=(0.2, 0.2, 0))
+    assert [(e["loc"], e["type"]) for e in err.value.errors()] == [(("obstacles", 0, "center", 1), "finite_number")]
+
+
+def test_ground_truth_in_bands_is_the_same_raster(monkeypatch):
+    w = random_world(3, size=(2.0, 1.5), n=12)
+    whole = ground_truth(w, 0.025).occupied
+    monkeypatch.setattr(world_mod, "_GT_BAND", 1)  # one row of cells per band
+    np.testing.assert_array_equal(ground_truth(w, 0.025).occupied, whole)
+
+
+def _limited() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (1536 << 20, 1536 << 20))
+
+
+def _check_peak_mb(path: Path) -> tuple[int, str, float]:
+    """``irmap world check PATH`` in a fresh process under a 1.5 GB address-space limit: rc, stderr, peak RSS."""
+    code = ("import resource, sys\nfrom framework.cli import main\nrc = main(['world', 'check', sys.argv[1]])\n"
+            "print(f'peak={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}', file=sys.stderr)\nsys.exit(rc)\n")
+    # the timeout is a safety net against a hang, not a measurement
+    proc = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=60,
+                          preexec_fn=_limited, cwd=REPO)
+    err, _, peak = proc.stderr.rpartition("peak=")
+    return proc.returncode, err, int(peak) / 1024
+
+
+def test_refusals_cost_little_memory(tmp_path):
+    base_rc, _, base_mb = _check_peak_mb(WORLDS / "demo.yaml")
+    assert base_rc == 0
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("name: &a [x,x,x,x,x,x,x,x,x]\n" + "".join(
+        f"l{k}: &{chr(98 + k)} [" + ",".join([f"*{chr(97 + k)}"] * 9) + "]\n" for k in range(8)))
+    big = tmp_path / "big.yaml"
+    big.write_text(HOSTILE["ten_thousand"][0])
+    for path, message in ((bomb, f"{bomb}:2: YAML aliases (*a) are not supported"),
+                          (big, f"{big}:2225: more than 20000 values")):
+        rc, err, peak_mb = _check_peak_mb(path)
+        assert rc == 2 and message in err and "Traceback" not in err, err
+        # reading all of it would take hundreds of MB (the bomb: gigabytes, past the limit)
+        assert peak_mb < base_mb + 25, (path.name, peak_mb, base_mb)
+
+
+def test_random_world_refuses_what_it_cannot_make():
+    with pytest.raises(ManifestError) as err:
+        random_world(1, size=(30.0, 1.0))
+    assert err.value.problems == ["world random (--size 30 1, --obstacles 8) arena.size.0: must be at most 20 m "
+                                  f"(a larger arena would not load within ~1 s; {LIMITS})"]
+    with pytest.raises(ManifestError) as err:
+        random_world(1, size=(0.2, 1.0), n=251)
+    assert err.value.problems == [
+        "world random (--size 0.2 1, --obstacles 251) arena.size: at least 0.3 m each "
+        "(the start lies 0.15 m or more from the walls)",
+        f"world random (--size 0.2 1, --obstacles 251) obstacles: at most 250 obstacles ({LIMITS})"]

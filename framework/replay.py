@@ -1,0 +1,164 @@
+"""Replay: a numbered stream survives the restart of its consumer, or of its publisher.
+
+Scans and ISM patches are numbered streams (``Message.replayable``): one
+publisher per key, ``seq`` rising by one. Two halves, both defined by the
+protocol itself (docs/protocol.md, "Replay") rather than by one transport, so
+that a second transport carries them over unchanged:
+
+* **publisher**: every replayable message a node publishes is also kept in a
+  :class:`ReplayRing` of the last :data:`REPLAY_DEPTH` messages of its key,
+  and the node answers ``ReplayRequest`` queries on
+  ``irmap/<session>/@replay/<stream key>`` with the messages it holds in the
+  range asked, oldest first, each as its original payload and encoding;
+* **consumer**: :class:`OrderedStream` hands a node's handler every message
+  of one stream exactly once and in ``seq`` order. Duplicates (a restarted
+  publisher resends, a replay overlaps the live stream) are dropped and
+  counted; a gap (a message ahead of the next expected one) is filled by a
+  replay query; what the publisher no longer holds is counted lost and
+  skipped. A stream starts at a given seq: 0 in a fresh run, the checkpoint
+  of a restarted grid, or the progress of the slowest consumer for a
+  restarted learner (:meth:`framework.node.NodeContext.resume_point`).
+
+Why the depth suffices: the simulator never runs more than its ``window``
+(at most :data:`MAX_WINDOW`) scans ahead of its slowest consumer, and the grid
+never reports progress more than :data:`CHECKPOINT_LEAD` scans past its last
+checkpoint; so whatever a restarted consumer needs is within the last
+``REPLAY_DEPTH`` messages of every publisher.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable
+
+#: messages kept per replayable key by its publisher (scans ~0.2 kB, patches up to ~10 kB: at most ~10 MB a stream)
+REPLAY_DEPTH = 1024
+#: the most scans the simulator may publish ahead of its slowest consumer (its ``window`` is bounded by it)
+MAX_WINDOW = 256
+#: the grid reports progress at most this far past its last checkpoint, so that a restarted grid
+#: finds every patch since that checkpoint still held by the learners: REPLAY_DEPTH - MAX_WINDOW - margin
+CHECKPOINT_LEAD = REPLAY_DEPTH - MAX_WINDOW - 64
+#: tries of a gap replay that gets no answer at all before the gap is counted lost (the publisher may be restarting)
+GAP_TRIES = 3
+#: a stream holds at most this many messages ahead of a gap; beyond, the gap is given up as lost
+MAX_PENDING = REPLAY_DEPTH
+#: a stream silent for this long asks its publisher for anything after the last seq it has (s): a
+#: message published while the subscription was still travelling to the router is otherwise noticed
+#: only when a later one arrives, and the last one of a run never is
+IDLE_FETCH_S = 1.0
+
+
+class ReplayRing:
+    """The last ``depth`` messages published on each key, as (seq, payload, encoding); thread-safe."""
+
+    def __init__(self, depth: int = REPLAY_DEPTH):
+        self.depth = depth
+        self._lock = threading.Lock()
+        self._rings: dict[str, collections.deque] = {}
+
+    def add(self, key: str, seq: int, payload: bytes, encoding: str) -> None:
+        with self._lock:
+            ring = self._rings.get(key)
+            if ring is None:
+                ring = self._rings[key] = collections.deque(maxlen=self.depth)
+            if ring and seq <= ring[-1][0]:
+                # a restarted publisher goes over old ground again: keep the ring in seq order
+                while ring and ring[-1][0] >= seq:
+                    ring.pop()
+            ring.append((seq, payload, encoding))
+
+    def get(self, key: str, from_seq: int, to_seq: int = -1) -> list[tuple[int, bytes, str]]:
+        """What the ring holds of ``key`` in ``[from_seq, to_seq]`` (``to_seq`` -1: no end), oldest first."""
+        with self._lock:
+            ring = list(self._rings.get(key, ()))
+        return [e for e in ring if e[0] >= from_seq and (to_seq < 0 or e[0] <= to_seq)]
+
+    def keys(self) -> list[str]:
+        with self._lock:
+            return list(self._rings)
+
+
+class OrderedStream:
+    """One numbered stream delivered exactly once, in order. Runs in the node thread only.
+
+    ``fetch(from_seq, to_seq)`` starts a replay query in the background; its
+    results come back through :meth:`offer` and then :meth:`fetched`, both
+    called in the node thread like every handler.
+    """
+
+    def __init__(self, key: str, start_seq: int, deliver: Callable[[object], None],
+                 fetch: Callable[[int, int], None], on_lost: Callable[[int, int], None] | None = None):
+        self.key = key
+        self.next_seq = start_seq
+        self._deliver = deliver
+        self._fetch = fetch
+        self._on_lost = on_lost
+        self.pending: dict[int, object] = {}
+        self.fetching = False
+        self._empty_tries = 0
+        self.delivered = 0
+        self.duplicates = 0
+        self.lost = 0
+        self.replayed = 0
+        self.last_activity = time.monotonic()
+
+    def start(self) -> None:
+        """Ask for everything from the start seq on: a restarted consumer catches up without waiting for a gap."""
+        self.fetching = True
+        self._fetch(self.next_seq, -1)
+
+    def poke(self, now: float) -> None:
+        """Called now and then by the node thread: a silent stream asks for what may have slipped by."""
+        if not self.fetching and now - self.last_activity > IDLE_FETCH_S:
+            self.last_activity = now
+            self.fetching = True
+            self._fetch(self.next_seq, -1)
+
+    def offer(self, msg, replayed: bool = False) -> None:
+        seq = msg.seq
+        self.last_activity = time.monotonic()
+        if seq < self.next_seq or seq in self.pending:
+            self.duplicates += 1
+            return
+        if replayed:
+            self.replayed += 1
+        self.pending[seq] = msg
+        self._drain()
+        if self.pending and not self.fetching:
+            self.fetching = True
+            self._fetch(self.next_seq, min(self.pending) - 1)
+        if len(self.pending) > MAX_PENDING:
+            self._skip_to(min(self.pending))
+
+    def fetched(self, from_seq: int, to_seq: int, n_replies: int) -> None:
+        """A replay query is over (its replies were offered before this)."""
+        self.fetching = False
+        if not self.pending:
+            return  # nothing ahead is waiting: no gap to judge (the start query, or a gap already filled)
+        if n_replies == 0 and self._empty_tries + 1 < GAP_TRIES:
+            self._empty_tries += 1  # nobody answered: the publisher may be coming back
+            self.fetching = True
+            self._fetch(self.next_seq, min(self.pending) - 1)
+            return
+        # the publisher answered with what it holds: anything still missing before the first
+        # message waiting is gone (evicted from its ring, or never published)
+        self._empty_tries = 0
+        self._skip_to(min(self.pending))
+
+    def _skip_to(self, seq: int) -> None:
+        if seq > self.next_seq:
+            n = seq - self.next_seq
+            self.lost += n
+            if self._on_lost is not None:
+                self._on_lost(self.next_seq, n)
+            self.next_seq = seq
+        self._drain()
+
+    def _drain(self) -> None:
+        while self.next_seq in self.pending:
+            msg = self.pending.pop(self.next_seq)
+            self.next_seq += 1
+            self.delivered += 1
+            self._deliver(msg)

@@ -1,0 +1,163 @@
+"""No scan lost when any one node crashes or hangs: real sessions, real SIGKILL and SIGSTOP.
+
+Each disturbed run is compared with an undisturbed one of the same manifest
+and seed: the session ends 0, every stream integrates each of the 1250
+published scans exactly once, and every map is bit for bit the same. The
+victim is hit mid-run (after the grid's first checkpoint, at 128 scans, and
+its log says where it resumed). docs/reliability.md lists the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import wait_until
+
+REPO = Path(__file__).resolve().parents[2]
+SCANS = 1250  # 20 simulated s, one scan per 16 ms step
+
+MANIFEST = """\
+session: {session}
+nodes:
+  sim:
+    kind: sim
+    ends_session: true
+    restart: {{policy: on-failure}}
+    config:
+      world: {repo}/deploy/worlds/demo.yaml
+      duration_s: 20
+      seed: 1
+      realtime: {realtime}
+      consumers: [classic, nn, grid]
+  classic:
+    kind: classic
+    restart: {{policy: on-failure}}
+    config: {{range_model: {repo}/deploy/range_model.json}}
+  nn:
+    kind: onnx_learner
+    restart: {{policy: on-failure}}
+    config: {{model: {repo}/learners_onnx/models/nn.onnx}}
+  grid:
+    kind: grid
+    restart: {{policy: on-failure}}
+    config:
+      learners: [classic, nn]
+      world: {repo}/deploy/worlds/demo.yaml
+"""
+
+
+def start(tmp: Path, session: str, realtime: bool = False) -> tuple[subprocess.Popen, Path, Path]:
+    manifest = tmp / f"{session}.yaml"
+    manifest.write_text(MANIFEST.format(session=session, repo=REPO, realtime=str(realtime).lower()))
+    out = tmp / session
+    log = tmp / f"{session}.log"
+    # a registry of its own: a module-scoped fixture runs before the autouse one that sets it
+    env = dict(os.environ, IRMAP_STATE_DIR=str(tmp / f"state-{session}"))
+    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(out)],
+                            stdout=open(log, "w"), stderr=subprocess.STDOUT, cwd=REPO, env=env)
+    return proc, out, log
+
+
+def pid_of(out: Path, node: str) -> int:
+    hb = out / ".run" / f"{node}.hb.json"
+    return wait_until(lambda: hb.exists() and json.loads(hb.read_text() or "{}").get("pid"), 60, f"{node} alive")
+
+
+def maps(out: Path) -> dict[str, dict[str, np.ndarray]]:
+    got = {}
+    for learner in ("classic", "nn"):
+        with np.load(out / "maps" / f"{learner}.npz") as z:
+            got[learner] = {k: z[k] for k in z.files}
+    return got
+
+
+@pytest.fixture(scope="module")
+def undisturbed(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("undisturbed")
+    proc, out, log = start(tmp, "calm")
+    assert proc.wait(timeout=300) == 0, log.read_text()
+    return maps(out)
+
+
+def disturbed(tmp: Path, victim: str, sig: int, realtime: bool = False) -> tuple[Path, str]:
+    proc, out, log = start(tmp, f"hit-{victim}", realtime)
+    try:
+        pid = pid_of(out, victim)
+        # mid-run: once the grid has checkpointed (128 scans), well before the 1250th
+        wait_until(lambda: (out / "state" / "grid" / "checkpoint.npz").exists(), 120, "the grid's first checkpoint")
+        os.kill(pid, sig)
+        rc = proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if sig == signal.SIGSTOP:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+    text = log.read_text()
+    assert rc == 0, text
+    return out, text
+
+
+def assert_nothing_lost(out: Path, undisturbed, victim: str, reason: str) -> None:
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scans_published"] == SCANS
+    for name in ("classic", "nn"):
+        s = m["streams"][name]
+        assert (s["scans_integrated"], s["scans_lost"]) == (SCANS, 0), s
+    assert m["nodes"][victim]["restarts"] == 1 and m["nodes"][victim]["restart_reasons"] == [reason]
+    got = maps(out)
+    for learner, arrays in undisturbed.items():
+        for key, want in arrays.items():
+            assert np.array_equal(got[learner][key], want), f"{learner}.{key} differs from the undisturbed run"
+
+
+@pytest.mark.parametrize("victim", ["grid", "nn", "classic", "sim"])
+def test_sigkill_of_any_one_node_loses_nothing_and_changes_no_bit(tmp_path, undisturbed, victim):
+    out, text = disturbed(tmp_path, victim, signal.SIGKILL)
+    assert f"{victim} exited (signal 9); restarting" in text
+    assert_nothing_lost(out, undisturbed, victim, "signal 9")
+    log = (out / "logs" / f"{victim}.log").read_text()  # the node's own log file, both processes in it
+    if victim == "grid":
+        seq = int(re.search(r"restored checkpoint \d+: every stream up to scan (\d+)", log).group(1))
+    else:
+        seq = int(re.search(r"restarted: resuming at scan (\d+)", log).group(1))
+    assert 0 < seq < SCANS - 1
+
+
+def test_a_hung_learner_is_killed_restarted_and_loses_nothing(tmp_path, undisturbed):
+    out, text = disturbed(tmp_path, "nn", signal.SIGSTOP)
+    assert "WARNING nn is hung (no heartbeat for" in text
+    assert_nothing_lost(out, undisturbed, "nn", "hung")
+
+
+def test_at_live_pace_a_killed_grid_loses_nothing_either(tmp_path, undisturbed):
+    out, text = disturbed(tmp_path, "grid", signal.SIGKILL, realtime=True)
+    assert_nothing_lost(out, undisturbed, "grid", "signal 9")
+
+
+def test_ctrl_c_mid_run_leaves_a_summary_that_adds_up(tmp_path):
+    proc, out, log = start(tmp_path, "interrupted")
+    wait_until(lambda: (out / "state" / "grid" / "checkpoint.npz").exists(), 120, "the grid's first checkpoint")
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=120)
+    text = log.read_text()
+    m = json.loads((out / "metrics.json").read_text())
+    published = m["scans_published"]
+    assert 128 <= published < SCANS
+    for name in ("classic", "nn"):
+        s = m["streams"][name]
+        assert s["scans_integrated"] + s["scans_lost"] == published
+    lost = sum(m["streams"][n]["scans_lost"] for n in ("classic", "nn"))
+    # the launcher lets the nodes finish the scans in flight: normally none is lost; if one is, it says so
+    assert (rc, "WARNING scans lost" in text) == ((3, True) if lost else (0, False)), text

@@ -1,0 +1,101 @@
+"""The grid node's bounded input and its checkpoint: real sessions, and a hostile member that does not import irmap."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+HOSTILE = Path(__file__).parent / "hostile_client.py"
+
+MANIFEST = """\
+session: {session}
+nodes:
+  sim:
+    kind: sim
+    ends_session: true
+    config:
+      world: {repo}/deploy/worlds/demo.yaml
+      duration_s: {duration}
+      seed: 1
+      realtime: true
+      consumers: [classic, grid]
+  classic:
+    kind: classic
+  grid:
+    kind: grid
+    config:
+      learners: [classic]
+      world: {repo}/deploy/worlds/demo.yaml
+"""
+
+
+def test_hostile_patches_are_refused_by_reason_and_lose_no_real_scan(tmp_path):
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(MANIFEST.format(session="hostile", repo=REPO, duration=6))
+    state = tmp_path / "registry"
+    env = dict(os.environ, IRMAP_STATE_DIR=str(state))
+    out = tmp_path / "out"
+    launcher = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(out)],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env)
+    try:
+        entry = state / "hostile.json"
+        deadline = time.monotonic() + 60
+        while not entry.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        # a process that does not import irmap: the bytes come from docs/protocol.md
+        client = subprocess.run([sys.executable, str(HOSTILE), str(entry)], capture_output=True, text=True,
+                                timeout=120, env=dict(env, PYTHONPATH=""), cwd=tmp_path)
+        assert client.returncode == 0, client.stdout + client.stderr
+        sent = json.loads(client.stdout.strip().splitlines()[-1])
+        output, _ = launcher.communicate(timeout=200)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert sent == {"outside_extent": 3, "seq_ahead": 2, "too_many_cells": 1, "resolution": 1, "decode": 2}
+    assert launcher.returncode == 0, output
+    m = json.loads((out / "metrics.json").read_text())
+    s = m["streams"]["classic"]
+    assert s["rejected"] == {"outside_extent": 3, "seq_ahead": 2, "too_many_cells": 1, "resolution": 1}
+    assert s["patches_rejected"] == 7
+    # every reason of the node, the undecodable two included
+    assert m["nodes"]["grid"]["rejected"] == {"outside_extent": 3, "seq_ahead": 2, "too_many_cells": 1,
+                                              "resolution": 1, "decode": 2}
+    # nothing displaced a real patch: every scan published is integrated once
+    assert (s["scans_integrated"], s["scans_lost"]) == (m["scans_published"], 0)
+    assert list(s["models"]) == [next(iter(s["models"]))] and "hostile" not in s["models"]
+    with np.load(out / "maps" / "classic.npz") as z:
+        assert z["logodds"].size * 5 < 1_000_000  # the map stayed the arena's size
+    assert "Traceback" not in output
+
+
+def test_an_extent_whose_snapshots_cannot_fit_is_refused_at_check(tmp_path):
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(MANIFEST.format(session="big", repo=REPO, duration=1))
+    proc = subprocess.run([sys.executable, "-m", "framework.cli", "check", str(manifest),
+                           "--set", "grid.extent=[-100, -100, 100, 100]"], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 2
+    assert "m.yaml:16 nodes.grid.config: extent [-100.0, -100.0, 100.0, 100.0] m at 0.025 m makes snapshots of " \
+           "up to 325140480 bytes > max_snapshot_bytes 33554432" in proc.stderr
+
+
+def test_the_checkpoint_round_trips_every_tile_bit_for_bit(tmp_path):
+    from plugins.occupancy import TiledGrid
+
+    rng = np.random.default_rng(3)
+    g = TiledGrid(0.025)
+    cells = rng.integers(-200, 200, size=(5000, 2))
+    g.integrate(cells, rng.normal(size=5000).astype(np.float32))
+    h = TiledGrid(0.025)
+    h.load_arrays(**g.to_arrays())
+    a, b = g.dense(), h.dense()
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
+    with pytest.raises(ValueError, match="tiles of shape"):
+        h.load_arrays(np.zeros((2, 2), np.int64), np.zeros((1, 32, 32), np.float32), np.zeros((1, 32, 32), bool))
