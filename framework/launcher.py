@@ -114,6 +114,14 @@ class Launcher:
         #: the last Progress of each node (the drain after a stop waits on them)
         self.progress: dict[str, int] = {}
 
+    @property
+    def shown_out(self) -> Path:
+        """The output folder as the user would type it: relative when it lies under the current one."""
+        try:
+            return self.out_dir.resolve().relative_to(Path.cwd())
+        except ValueError:
+            return self.out_dir
+
     # -- children --------------------------------------------------------------
     def _start(self, child: Child) -> None:
         # IRMAP_RESTART: how many times this node was restarted (0 the first time), so
@@ -365,7 +373,7 @@ class Launcher:
                 path = run_dir / f"{name}.json"
                 path.write_text(run.model_dump_json(indent=2))
                 self.children.append(Child(name, spec, path))
-            say("launch", f"session {m.session!r} on {', '.join(self.endpoints)}; outputs in {self.out_dir}")
+            say("launch", f"session {m.session!r} on {', '.join(self.endpoints)}; outputs in {self.shown_out}")
             for child in self.children:
                 self._start(child)
             try:
@@ -399,11 +407,11 @@ class Launcher:
             say("launch", f"session failed: {', '.join(self.failed_nodes)}")
         elif lost:
             rc = EXIT_LOST
-        say("launch", f"done ({self.end_reason or 'stopped'}). Outputs in {self.out_dir}")
+        say("launch", f"done ({self.end_reason or 'stopped'}). Outputs in {self.shown_out}")
         say("launch", summary_line(metrics))
         if lost:
             say("launch", "WARNING scans lost: " + ", ".join(f"{n} {k}" for n, k in sorted(lost.items()))
-                + f" (exit code {rc}; see {self.out_dir / 'logs'})")
+                + f" (exit code {rc}; see {self.shown_out / 'logs'})")
         return rc
 
     def _merge_metrics(self) -> dict[str, Any]:

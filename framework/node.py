@@ -190,13 +190,16 @@ class NodeContext:
         self.bus.subscribe(key, on_sample)
 
     def subscribe_stream(self, cls: type[M], handler: Callable[[M], None], key: str, start_seq: int = 0,
-                         gate: Callable[[M], str | None] | None = None) -> OrderedStream:
+                         gate: Callable[[M], str | None] | None = None,
+                         on_lost: Callable[[int, int], None] | None = None) -> OrderedStream:
         """Every ``cls`` message of the numbered stream ``key`` exactly once, in ``seq`` order, from ``start_seq``.
 
         Gaps are filled from the publisher's replay ring; what it no longer
         holds is counted lost (``stream.lost``). ``gate(msg)`` may refuse a
         message before it takes its place in the stream: it returns the
-        reason (counted and logged as a rejection) or None.
+        reason (counted and logged as a rejection) or None; the publisher is
+        then asked for its own copy of that seq, and if that is refused too
+        the seq is lost. ``on_lost(first, n)`` is told of every seq lost.
         """
         if not cls.replayable:
             raise TypeError(f"{cls.schema_name} is not a numbered stream")
@@ -207,13 +210,23 @@ class NodeContext:
             threading.Thread(target=self._fetch, args=(cls, stream, rkey, stream_part, from_seq, to_seq),
                              name=f"replay {stream_part}", daemon=True).start()
 
+        unlogged = [0, -1e9]  # lost since the last line, when that line was
+
         def lost(first: int, n: int) -> None:
-            self.log.warning("%s: scans %d..%d are lost (no longer held by their publisher)", key, first, first + n - 1)
+            unlogged[0] += n
+            now = time.monotonic()
+            if now - unlogged[1] >= REJECT_LOG_PERIOD_S:
+                self.log.warning("%s: %d scan(s) lost up to scan %d (%d in all): refused, or no longer held by "
+                                 "their publisher", key, unlogged[0], first + n - 1, stream.lost)
+                unlogged[:] = [0, now]
+            if on_lost is not None:
+                on_lost(first, n)
 
         def offer(msg: M, replayed: bool = False) -> None:
             reason = gate(msg) if gate is not None else None
             if reason is not None:
                 self.reject(key, ValueError(f"seq {msg.seq}: {reason}"), reason=reason.split(":")[0])
+                stream.refused(msg.seq, replayed)
                 return
             stream.offer(msg, replayed)
 

@@ -50,6 +50,10 @@ MAX_PENDING = REPLAY_DEPTH
 IDLE_FETCH_S = 1.0
 
 
+#: the place of a seq whose publisher's own copy was refused: counted lost when the stream reaches it
+TOMBSTONE = object()
+
+
 class ReplayRing:
     """The last ``depth`` messages published on each key, as (seq, payload, encoding); thread-safe."""
 
@@ -103,6 +107,8 @@ class OrderedStream:
         self.lost = 0
         self.replayed = 0
         self.last_activity = time.monotonic()
+        #: seqs refused live, whose publisher's copy is still to be asked for
+        self._verify: set[int] = set()
 
     def start(self) -> None:
         """Ask for everything from the start seq on: a restarted consumer catches up without waiting for a gap."""
@@ -132,20 +138,50 @@ class OrderedStream:
         if len(self.pending) > MAX_PENDING:
             self._skip_to(min(self.pending))
 
+    def refused(self, seq: int, replayed: bool) -> None:
+        """A message the node's gate refused. Live, it may be an impostor's: the publisher is asked for
+        its own copy of that seq. Replayed, it is the publisher's own copy: the seq is counted lost
+        (a tombstone takes its place), so the stream goes on instead of waiting for ever."""
+        if seq < self.next_seq or seq in self.pending:
+            return
+        if replayed:
+            self.pending[seq] = TOMBSTONE
+            self._drain()
+            if self.pending and not self.fetching:
+                self.fetching = True
+                self._fetch(self.next_seq, min(self.pending) - 1)
+            return
+        self._verify.add(seq)
+        self._next_verify()
+
+    def _next_verify(self) -> None:
+        self._verify = {s for s in self._verify if s >= self.next_seq and s not in self.pending}
+        if self._verify and not self.fetching:
+            seq = min(self._verify)
+            self._verify.discard(seq)
+            self.fetching = True
+            self._fetch(seq, seq)
+
     def fetched(self, from_seq: int, to_seq: int, n_replies: int) -> None:
         """A replay query is over (its replies were offered before this)."""
         self.fetching = False
-        if not self.pending:
-            return  # nothing ahead is waiting: no gap to judge (the start query, or a gap already filled)
-        if n_replies == 0 and self._empty_tries + 1 < GAP_TRIES:
-            self._empty_tries += 1  # nobody answered: the publisher may be coming back
-            self.fetching = True
-            self._fetch(self.next_seq, min(self.pending) - 1)
-            return
-        # the publisher answered with what it holds: anything still missing before the first
-        # message waiting is gone (evicted from its ring, or never published)
-        self._empty_tries = 0
-        self._skip_to(min(self.pending))
+        if self.pending:
+            gap_end = min(self.pending) - 1
+            if gap_end >= self.next_seq and not (from_seq <= self.next_seq and (to_seq < 0 or to_seq >= gap_end)):
+                # this query did not ask for the whole gap (it verified one seq): ask for the gap itself
+                self.fetching = True
+                self._fetch(self.next_seq, gap_end)
+                return
+            if n_replies == 0 and self._empty_tries + 1 < GAP_TRIES:
+                self._empty_tries += 1  # nobody answered: the publisher may be coming back
+                self.fetching = True
+                self._fetch(self.next_seq, gap_end)
+                return
+            # the publisher answered with what it holds: anything still missing before the first
+            # message waiting is gone (evicted from its ring, or never published)
+            self._empty_tries = 0
+            self._skip_to(min(self.pending))
+        self._next_verify()
 
     def _skip_to(self, seq: int) -> None:
         if seq > self.next_seq:
@@ -160,5 +196,10 @@ class OrderedStream:
         while self.next_seq in self.pending:
             msg = self.pending.pop(self.next_seq)
             self.next_seq += 1
+            if msg is TOMBSTONE:
+                self.lost += 1
+                if self._on_lost is not None:
+                    self._on_lost(self.next_seq - 1, 1)
+                continue
             self.delivered += 1
             self._deliver(msg)

@@ -169,7 +169,8 @@ class GridNode(Node):
             s = self.streams[name]
             s.ordered = self.ctx.subscribe_stream(
                 IsmPatch, self._on_patch, IsmPatch.key_pattern(self.ctx.session, robot=cfg.robot, learner=name),
-                start_seq=s.last_seq + 1, gate=self._gate)
+                start_seq=s.last_seq + 1, gate=self._gate,
+                on_lost=lambda first, n, s=s: self._progress(s, first + n - 1))  # lost is processed too
         # the current maps on request (`irmap map get|save`, a late-joining viewer)
         self.ctx.serve(MapSnapshot.key_pattern(self.ctx.session, robot=cfg.robot), self._on_map_query)
 

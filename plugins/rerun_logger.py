@@ -45,10 +45,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
-import signal
-import socket
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -61,6 +58,7 @@ from framework.bus import LOOPBACK, free_port
 from framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, NodeStatus, RunState, Scan
 from framework.node import Node
 from framework.statefile import node_state_dir, read_json, write_json
+from plugins import rerun_cli
 from sim_pybullet.khepera3 import PAPER_RESOLUTION
 from sim_pybullet.world import WorldFile
 
@@ -69,9 +67,8 @@ Port = Annotated[int, Field(ge=0, le=65535)]
 DRAIN_S = 3.0
 #: the state file is written at most this often (s), and at close
 STATE_PERIOD_S = 1.0
-#: how long (s) the web viewer's process gets to listen, and a merge of the segments to finish
+#: how long (s) the web viewer's process gets to listen
 VIEWER_START_S = 10.0
-MERGE_TIMEOUT_S = 120.0
 #: counters this node sums over its processes (a restarted one adds its predecessors'; the runner does the
 #: same for its own counters, ``dropped`` among them)
 COUNTERS = ("maps_logged", "log_errors")
@@ -161,7 +158,7 @@ class RerunLoggerNode(Node):
         if cfg.connect:
             sinks.append(rr.GrpcSink(cfg.connect))
         port = (cfg.grpc_port or free_port(cfg.bind)) if cfg.serve else None
-        if port is not None and not _port_free(cfg.bind, port):
+        if port is not None and not rerun_cli.port_free(cfg.bind, port):
             # Rerun would fail in its server thread and then complain at every message
             self.ctx.log.error("cannot serve on port %d, it is in use: recording to the file only "
                                "(set rerun.grpc_port, 0 for a free one)", port)
@@ -169,7 +166,7 @@ class RerunLoggerNode(Node):
             server = rr.GrpcServerSink(bind_ip=cfg.bind, port=port, server_memory_limit=cfg.server_memory_limit,
                                       newest_first=cfg.newest_first)
             sinks.append(server)
-            self.grpc_url = f"rerun+http://{_host(cfg.bind)}:{port}/proxy"
+            self.grpc_url = f"rerun+http://{rerun_cli.host(cfg.bind)}:{port}/proxy"
         self.rec.set_sinks(*sinks)
         if cfg.world is not None:
             from sim_pybullet.world import ground_truth, load_world
@@ -202,7 +199,7 @@ class RerunLoggerNode(Node):
         if inputs and self._merge(inputs):
             self.segments += len(parts)
         try:
-            last = _last_scan(self.path, self.recording_id) if self.path.exists() else -1
+            last = rerun_cli.last_scan(self.path, self.recording_id) if self.path.exists() else -1
         except Exception as exc:  # unreadable: the state's last scan, up to a second old (the gap may be larger)
             last = int(prev.get("last_seq", -1))
             self.ctx.log.warning("cannot read the last scan of %s (%s): counting the gap from scan %d, "
@@ -216,9 +213,9 @@ class RerunLoggerNode(Node):
         """``rerun rrd merge inputs`` into the file (checked with ``rerun rrd verify``); the other inputs go."""
         tmp = self.state_dir / "merging.rrd.tmp"
         for extra in ([], ["--continue-on-error"]):
-            done = _run_cli("rrd", "merge", *extra, *map(str, inputs), "-o", str(tmp))
+            done = rerun_cli.run_cli("rrd", "merge", *extra, *map(str, inputs), "-o", str(tmp))
             if done.returncode == 0:
-                done = _run_cli("rrd", "verify", str(tmp))
+                done = rerun_cli.run_cli("rrd", "verify", str(tmp))
             if done.returncode == 0:
                 if extra:
                     self.ctx.log.warning("%s: damaged, merged what could be read", " ".join(map(str, inputs)))
@@ -232,7 +229,7 @@ class RerunLoggerNode(Node):
         why = ((done.stderr or done.stdout).strip().splitlines() or ["no output"])[-1]
         self.ctx.log.error("cannot merge %s into %s (%s): they stay as they are; try by hand: %s rrd merge "
                            "--continue-on-error %s -o merged.rrd", ", ".join(map(str, inputs)), self.path, why,
-                           _rerun_cli(), " ".join(map(str, inputs)))
+                           rerun_cli.rerun_cli(), " ".join(map(str, inputs)))
         return False
 
     def _count_gap(self, first: int) -> None:
@@ -259,32 +256,32 @@ class RerunLoggerNode(Node):
     # -- the web viewer ----------------------------------------------------------
     def _serve_web_viewer(self, web_port: int) -> None:
         bind = self.config.bind
-        if not _port_free(bind, web_port):
+        if not rerun_cli.port_free(bind, web_port):
             self.ctx.log.error("cannot serve the web viewer on port %d, it is in use (set rerun.web_port, 0 for a "
-                               "free one); native viewer: %s %s", web_port, _rerun_cli(), self.grpc_url)
+                               "free one); native viewer: %s %s", web_port, rerun_cli.rerun_cli(), self.grpc_url)
             return
         log_path = self.state_dir / "web_viewer.log"
-        cmd = [_rerun_binary(), "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), self.grpc_url]
+        cmd = [rerun_cli.rerun_binary(), "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), self.grpc_url]
         try:
             with open(log_path, "wb") as out:
-                proc = _spawn(cmd, out)
+                proc = rerun_cli.spawn(cmd, out)
         except OSError as exc:
             self.ctx.log.error("cannot start the web viewer (%s): install rerun-sdk, which puts `rerun` beside "
                                "python; native viewer: rerun %s", exc, self.grpc_url)
             return
         deadline = time.monotonic() + VIEWER_START_S
-        while not _listening(_host(bind), web_port):
+        while not rerun_cli.listening(rerun_cli.host(bind), web_port):
             if proc.poll() is not None or time.monotonic() > deadline:
-                _end(proc)
+                rerun_cli.end(proc)
                 last = log_path.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
                 self.ctx.log.error("the web viewer did not start on port %d (%s; its log: %s); native viewer: "
-                                   "%s %s", web_port, last[0], log_path, _rerun_cli(), self.grpc_url)
+                                   "%s %s", web_port, last[0], log_path, rerun_cli.rerun_cli(), self.grpc_url)
                 return
             time.sleep(0.05)
         self.viewer = proc
-        self.viewer_url = f"http://{_host(bind)}:{web_port}/?url={quote(self.grpc_url, safe='')}"
+        self.viewer_url = f"http://{rerun_cli.host(bind)}:{web_port}/?url={quote(self.grpc_url, safe='')}"
         self.ctx.log.info("watch live in a browser on this machine: %s", self.viewer_url)
-        self.ctx.log.info("or with the native viewer: %s %s", _rerun_cli(), self.grpc_url)
+        self.ctx.log.info("or with the native viewer: %s %s", rerun_cli.rerun_cli(), self.grpc_url)
 
     # -- the node ----------------------------------------------------------------
     def run(self) -> int:
@@ -356,12 +353,12 @@ class RerunLoggerNode(Node):
             self.ctx.log.warning("a Rerun sink failed: %s", exc)
         rec.disconnect()  # writes the file's footer; stops the gRPC server
         if self.viewer is not None:
-            _end(self.viewer)
+            rerun_cli.end(self.viewer)
         if self.segment != self.path:
             if self._merge([p for p in (self.path, self.segment) if p.exists()]):
                 self.segments += 1
         self._save_state()
-        self.ctx.log.info("recording written to %s; watch it: %s %s", self.path, _rerun_cli(), self.path)
+        self.ctx.log.info("recording written to %s; watch it: %s %s", self.path, rerun_cli.rerun_cli(), self.path)
 
     def metrics(self) -> dict:
         if not hasattr(self, "rec"):
@@ -374,121 +371,6 @@ class RerunLoggerNode(Node):
 
     def status_extra(self) -> dict[str, float]:
         return {"dropped": float(self.ctx.counters.dropped)}
-
-
-def _last_scan(path: Path, recording_id: str) -> int:
-    """The highest ``scan`` at which the recording ``recording_id`` in ``path`` holds a scan; -1 if none."""
-    import pyarrow.compute as pc
-    from rerun.chunk import RrdReader
-
-    from plugins.rerun_view import ROBOT_ENTITY, SCAN_SEQ
-
-    reader = RrdReader(str(path))
-    stores = [s for s in reader.recordings() if s.recording_id == recording_id]
-    last = -1
-    for store in stores[:1]:
-        chunks = reader.stream(store=store).filter(content=f"/{ROBOT_ENTITY}", has_timeline=SCAN_SEQ, is_static=False)
-        for chunk in chunks.to_chunks():
-            seqs = chunk.to_record_batch().column(SCAN_SEQ)
-            if len(seqs):
-                last = max(last, int(pc.max(seqs).as_py()))
-    return last
-
-
-def _host(bind: str) -> str:
-    """Where a client on this machine reaches a listener bound to ``bind``."""
-    ip = ipaddress.ip_address(bind)
-    if ip.is_unspecified:
-        return LOOPBACK
-    return f"[{ip}]" if ip.version == 6 else str(ip)
-
-
-def _port_free(host: str, port: int) -> bool:
-    family = socket.AF_INET6 if ipaddress.ip_address(host).version == 6 else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-    return True
-
-
-def _listening(host: str, port: int) -> bool:
-    try:
-        with socket.create_connection((host.strip("[]"), port), timeout=0.5):
-            return True
-    except OSError:
-        return False
-
-
-def _rerun_cli() -> str:
-    """The ``rerun`` command a user types (a Python wrapper, when pip installed it)."""
-    viewer = Path(sys.executable).parent / "rerun"
-    return str(viewer) if viewer.exists() else "rerun"
-
-
-def _rerun_binary() -> str:
-    """The executable the wrapper runs as its own child: this node runs it directly, since a signal to the
-    wrapper, or its death, would leave that child running (and listening)."""
-    if os.environ.get("RERUN_CLI_PATH"):  # the wrapper's own override
-        return os.environ["RERUN_CLI_PATH"]
-    try:
-        import rerun_cli
-    except ImportError:
-        return _rerun_cli()
-    exe = Path(rerun_cli.__file__).parent / "rerun"
-    return str(exe) if exe.is_file() else _rerun_cli()
-
-
-def _cli_env() -> dict[str, str]:
-    # the rerun command reports usage unless CI is set (to anything); the SDK reports none: neither does this node
-    return dict(os.environ, CI=os.environ.get("CI", "1"))
-
-
-def _die_with_us():
-    """A ``preexec_fn``: the child gets SIGKILL when this process dies, however it dies (Linux)."""
-    if not sys.platform.startswith("linux"):
-        return None
-    import ctypes
-
-    prctl, parent = ctypes.CDLL(None, use_errno=True).prctl, os.getpid()  # resolved before the fork
-
-    def preexec() -> None:
-        prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # it died before we asked
-            os._exit(1)
-
-    return preexec
-
-
-def _spawn(cmd: list[str], out) -> subprocess.Popen:
-    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=_cli_env(),
-                            preexec_fn=_die_with_us())
-
-
-def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    try:
-        with subprocess.Popen([_rerun_binary(), *args], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, env=_cli_env(), preexec_fn=_die_with_us()) as proc:
-            try:
-                out, err = proc.communicate(timeout=MERGE_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, err = proc.communicate()
-                err += f"\ntimed out after {MERGE_TIMEOUT_S:g} s"
-            return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
-    except OSError as exc:  # no rerun command
-        return subprocess.CompletedProcess([_rerun_binary(), *args], 127, "", str(exc))
-
-
-def _end(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 NODE = RerunLoggerNode

@@ -161,3 +161,29 @@ def test_ctrl_c_mid_run_leaves_a_summary_that_adds_up(tmp_path):
     lost = sum(m["streams"][n]["scans_lost"] for n in ("classic", "nn"))
     # the launcher lets the nodes finish the scans in flight: normally none is lost; if one is, it says so
     assert (rc, "WARNING scans lost" in text) == ((3, True) if lost else (0, False)), text
+
+
+def test_sigkill_of_the_launcher_leaves_parts_the_next_command_merges_into_a_summary_that_adds_up(tmp_path):
+    from framework.sessions import pid_alive
+
+    proc, out, log = start(tmp_path, "orphaned")
+    wait_until(lambda: (out / "state" / "grid" / "checkpoint.npz").exists(), 120, "the grid's first checkpoint")
+    pids = [json.loads((out / ".run" / f"{n}.hb.json").read_text())["pid"] for n in ("sim", "classic", "nn", "grid")]
+    proc.kill()
+    proc.wait(timeout=30)
+    # the nodes notice (SIGHUP from the kernel, or their parent gone) and stop, each writing its part
+    wait_until(lambda: not any(pid_alive(p) for p in pids), 60, "every node stopped")
+    assert not (out / "metrics.json").exists()
+    env = dict(os.environ, IRMAP_STATE_DIR=str(tmp_path / "state-orphaned"))
+    nodes = subprocess.run([sys.executable, "-m", "framework.cli", "nodes"], capture_output=True, text=True,
+                           cwd=REPO, env=env, timeout=60)
+    assert nodes.returncode == 2 and "no irmap session is running" in nodes.stderr  # the stale entry is gone
+    assert list((tmp_path / "state-orphaned").glob("*.json")) == []
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["launcher"] == {"pid": proc.pid, "killed": True}
+    published = m["scans_published"]
+    assert 128 <= published < SCANS
+    for name in ("classic", "nn"):
+        s = m["streams"][name]
+        assert s["scans_integrated"] + s["scans_lost"] == published, s
+    assert (out / "maps" / "classic.npz").exists()  # the grid wrote its maps as it stopped

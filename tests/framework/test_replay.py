@@ -200,3 +200,19 @@ def test_a_silent_stream_asks_for_what_may_have_slipped_by_once_a_second():
     h.s.offer(scan(7), replayed=True)  # the scan a subscription still travelling missed
     h.s.fetched(7, -1, 1)
     assert h.delivered == [7] and h.s.lost == 0
+
+
+def test_a_refused_live_copy_asks_for_the_publishers_and_a_refused_replay_is_lost():
+    h = Harness(start=5)
+    h.s.refused(5, replayed=False)  # an impostor's bad copy of 5: the publisher is asked for its own
+    assert h.fetches == [(5, 5)] and h.delivered == [] and h.s.lost == 0
+    h.s.offer(scan(5), replayed=True)  # the publisher's copy is good: it takes the place
+    h.s.fetched(5, 5, 1)
+    assert h.delivered == [5] and h.s.lost == 0
+    h.s.refused(6, replayed=False)
+    h.s.offer(scan(7))  # a later one arrives while 6 is being verified
+    h.s.refused(6, replayed=True)  # the publisher's own copy is refused too: 6 is lost, the stream goes on
+    h.s.fetched(6, 6, 1)
+    assert h.delivered == [5, 7] and h.s.lost == 1 and h.lost == [(6, 1)]
+    h.s.refused(3, replayed=False)  # older than the stream: nothing to ask
+    assert h.fetches == [(5, 5), (6, 6)]

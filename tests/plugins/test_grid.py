@@ -99,3 +99,21 @@ def test_the_checkpoint_round_trips_every_tile_bit_for_bit(tmp_path):
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
     with pytest.raises(ValueError, match="tiles of shape"):
         h.load_arrays(np.zeros((2, 2), np.int64), np.zeros((1, 32, 32), np.float32), np.zeros((1, 32, 32), bool))
+
+
+def test_a_stream_whose_every_patch_is_refused_is_lost_not_stalled_and_the_launch_says_so(tmp_path):
+    """A grid whose extent misses the arena refuses every patch: each is asked again of its learner, refused
+    again and counted lost; the run goes on, and the session ends with exit code 3 and a WARNING line."""
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(MANIFEST.format(session="refused", repo=REPO, duration=3).replace("realtime: true",
+                                                                                          "realtime: false"))
+    proc = subprocess.run([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(tmp_path / "o"),
+                           "--set", "grid.extent=[5, 5, 6, 6]"], capture_output=True, text=True, cwd=REPO,
+                          timeout=200, env=dict(os.environ, IRMAP_STATE_DIR=str(tmp_path / "registry")))
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    s = m["streams"]["classic"]
+    assert m["scans_published"] == 188  # 3 s of 16 ms steps
+    assert (s["scans_integrated"], s["scans_lost"]) == (0, 188)
+    assert list(s["rejected"]) == ["outside_extent"] and s["rejected"]["outside_extent"] >= 2 * 188  # live + replayed
+    assert "WARNING scans lost: classic 188 (exit code 3" in proc.stdout

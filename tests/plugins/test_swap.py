@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_until
 
 from framework import codec
 from framework.bus import Bus
@@ -357,6 +358,9 @@ def test_when_the_commit_is_answered_late_the_cli_asks_again_and_says_what_the_n
             finally:
                 os.kill(pid, signal.SIGCONT)
             words.append((token, rc, out, "".join(errors)))
+            # the thawed node handles the commit it holds before the next scans come (its state file says so)
+            state = s.out / "state" / "nn" / "learner.json"
+            wait_until(lambda: token in state.read_text(), timeout=30, what=f"the commit of {token} taken")
             s.stream(50)
             s.drain()
         # C's commit was queued while the node was frozen: it took place; asked again, the node says so
