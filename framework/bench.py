@@ -32,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 
-from framework.errors import PluginError
+from irmap.framework.errors import PluginError
 
 GROUP = "irmap.benchmarks"
 
@@ -124,7 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "`irmap bench NAME --help` says what NAME measures and how; benchmarks/README.md has the "
                     "results.",
         epilog=f"a package adds a benchmark with an entry point in the group {GROUP!r} naming a "
-               "framework.bench.Benchmark", formatter_class=_Formatter)
+               "irmap.framework.bench.Benchmark", formatter_class=_Formatter)
     targets = p.add_subparsers(dest="target", metavar="NAME", required=True)
     for name, bench in loaded.items():
         s = targets.add_parser(name, help=bench.help, description=bench.description, formatter_class=_Formatter)

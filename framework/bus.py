@@ -31,7 +31,7 @@ from pathlib import Path
 
 import zenoh
 
-from framework.errors import BusError, IrmapError
+from irmap.framework.errors import BusError, IrmapError
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,7 @@ class Bus:
         except Exception as exc:
             raise BusError(f"cannot open the Zenoh session ({label})", [str(exc), *hints]) from None
         self.label = label
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._keep: list[object] = []
         self._lock = threading.Lock()
         self._closed = False
@@ -206,11 +206,12 @@ class Bus:
     def publish(self, key: str, payload: bytes, encoding: str, *, lossless: bool = True) -> None:
         """Put one sample. ``lossless`` blocks on congestion instead of dropping."""
         with self._lock:
-            pub = self._publishers.get(key)
+            # one publisher per key and congestion mode: a heartbeat's repeat must not block where the first did
+            pub = self._publishers.get((key, lossless))
             if pub is None:
                 cc = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
                 pub = self._call("publishing on", key, self._session.declare_publisher, key, congestion_control=cc)
-                self._publishers[key] = pub
+                self._publishers[(key, lossless)] = pub
         pub.put(payload, encoding=encoding)
 
     def subscribe(self, key: str, callback: Callable[[Received], None]) -> object:

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from framework import codec
-from framework.bus import Bus
-from framework.errors import DecodeError, IrmapError
-from framework.messages import ROOT, NodeStatus, liveliness_key, node_of, session_key
+from irmap.framework import codec
+from irmap.framework.bus import Bus
+from irmap.framework.errors import DecodeError, IrmapError
+from irmap.framework.messages import ROOT, NodeStatus, liveliness_key, node_of, session_key
 
 COMMANDS_GROUP = "irmap.commands"
 
@@ -41,7 +41,7 @@ def _add_manifest_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from framework.manifest import load_manifest
+    from irmap.framework.manifest import load_manifest
 
     m = load_manifest(args.manifest, args.overrides)
     print(f"{args.manifest}: ok: session {m.session!r}, nodes: "
@@ -50,9 +50,9 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from framework.launcher import launch
-    from framework.manifest import load_manifest
-    from framework.outdir import check_out_dir
+    from irmap.framework.launcher import launch
+    from irmap.framework.manifest import load_manifest
+    from irmap.framework.outdir import check_out_dir
 
     overrides = list(args.overrides)
     if args.session:
@@ -64,7 +64,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 def _client(session: str | None) -> tuple[Bus, str, int]:
-    from framework.sessions import find
+    from irmap.framework.sessions import find
 
     entry = find(session)
     # the session's router accepts only its credentials, kept in its registry entry
@@ -118,7 +118,7 @@ def _show(value: object) -> str:
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
-    from framework.sessions import pid_alive
+    from irmap.framework.sessions import pid_alive
 
     bus, session, launcher = _client(args.session)
     key = args.key if args.key.startswith(ROOT + "/") else session_key(session, args.key)
@@ -149,6 +149,15 @@ def cmd_echo(args: argparse.Namespace) -> int:
     return 0 if shown or args.count is None else 1
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("irmap")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="irmap",
@@ -157,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="show debug logs")
+    parser.add_argument("--version", action="version", version=f"irmap {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("check", help="validate a manifest without starting anything",

@@ -21,8 +21,8 @@ import msgpack
 import numpy as np
 import pydantic
 
-from framework.errors import DecodeError
-from framework.messages import MESSAGES, Message, _ArraySpec
+from irmap.framework.errors import DecodeError
+from irmap.framework.messages import MESSAGES, Message, _ArraySpec
 
 MIME = "application/msgpack"
 #: dtypes an array may have on the wire (all little-endian or single-byte)

@@ -11,8 +11,10 @@ supervises them:
   stopped and the exit code is 1;
 * the session ends when a node marked ``ends_session`` exits with 0 (the
   simulator's run is over), or on Ctrl-C / SIGTERM;
-* children are stopped in reverse start order, SIGTERM then SIGKILL after the
-  node's grace period; they also get SIGHUP from the kernel if the launcher
+* at the end the node that ends the session is stopped first, a node waiting
+  for its restart (or found dead) is restarted, every node may finish the
+  scans in flight, then all are stopped in reverse start order, SIGTERM then
+  SIGKILL after the node's grace period; they also get SIGHUP from the kernel if the launcher
   itself dies (``PR_SET_PDEATHSIG`` in the runner), so no orphan is left.
 
 At the end the nodes' metrics are merged into ``<out>/metrics.json``.
@@ -34,15 +36,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from framework import codec
-from framework.bus import Bus, resolve_listen
-from framework.errors import DecodeError, LaunchError
-from framework.manifest import Manifest, NodeSpec
-from framework.messages import Progress, liveliness_key, node_of
-from framework.metrics import merge_metrics, summary_line
-from framework.runspec import RunSpec
-from framework.sessions import SessionEntry, register
-from framework.statefile import STATE_DIR, read_json
+from irmap.framework import codec
+from irmap.framework.bus import Bus, resolve_listen
+from irmap.framework.errors import DecodeError, LaunchError
+from irmap.framework.manifest import Manifest, NodeSpec
+from irmap.framework.messages import Progress, liveliness_key, node_of
+from irmap.framework.metrics import merge_metrics, summary_line
+from irmap.framework.runspec import RunSpec
+from irmap.framework.sessions import SessionEntry, register
+from irmap.framework.statefile import STATE_DIR, read_json
 
 log = logging.getLogger("launch")
 
@@ -111,8 +113,10 @@ class Launcher:
         #: one id per launch: a restarted node knows it is the same run (the Rerun logger's recording id)
         self.run_id = uuid.uuid4().hex
         self._next_hang_check = 0.0
-        #: the last Progress of each node (the drain after a stop waits on them)
+        #: the last Progress of each node's current process (the drain after a stop waits on them), and
+        #: every node that ever reported one
         self.progress: dict[str, int] = {}
+        self.progress_nodes: set[str] = set()
 
     @property
     def shown_out(self) -> Path:
@@ -130,8 +134,10 @@ class Launcher:
                    IRMAP_RESTART=str(child.n_restarts), IRMAP_RUN_ID=self.run_id)
         # the bus credentials: in this child's environment only, never in its RunSpec or a log line
         env.update(self.auth.env())
+        with self._alive_lock:
+            self.progress.pop(child.name, None)  # a restarted process has caught up with nothing yet
         child.proc = subprocess.Popen(
-            [sys.executable, "-m", "framework.runner", str(child.spec_path)],
+            [sys.executable, "-m", "irmap.framework.runner", str(child.spec_path)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=env, start_new_session=True, text=True, errors="replace",
         )
@@ -175,6 +181,34 @@ class Launcher:
             return
         with self._alive_lock:
             self.progress[msg.node] = max(self.progress.get(msg.node, -1), msg.seq)
+            self.progress_nodes.add(msg.node)
+
+    def _revive(self, child: Child) -> bool:
+        """A node found dead of a failure at the end of a session, before its turn to stop, whose policy
+        restarts it: its restart is due now (it has outputs to finish, the grid its maps)."""
+        proc = child.proc
+        if proc is None or child.spec.ends_session or child.spec.restart.policy == "never":
+            return False
+        rc = proc.poll()
+        if rc is None or rc == 0:
+            return False
+        self._handle_exit(child, rc, time.monotonic())
+        return child.restart_at is not None
+
+    def _finish_restarts(self) -> None:
+        from irmap.framework.runner import heartbeat_path
+
+        pending = [c for c in self.children if c.proc is None and c.restart_at is not None]
+        for child in pending:
+            say("launch", f"{child.name} restarts now, to finish before the session ends")
+            self._start(child)
+        deadline = time.monotonic() + ALIVE_TIMEOUT_S
+        for child in pending:
+            def up() -> bool:
+                hb = read_json(heartbeat_path(self.out_dir, child.name))
+                return isinstance(hb, dict) and child.proc is not None and hb.get("pid") == child.proc.pid
+            while not up() and time.monotonic() < deadline and child.proc is not None and child.proc.poll() is None:
+                time.sleep(POLL_S)
 
     def _drain(self) -> None:
         """After a stop (Ctrl-C, SIGTERM), wait up to DRAIN_S for every node's Progress to reach the last scan."""
@@ -186,11 +220,13 @@ class Launcher:
                     published = part["scans_published"]
         if not published:
             return
-        local = {c.name for c in self.children if c.proc is not None}
+        # every running node that reports Progress, with what its current process reported (-1: nothing yet)
+        local = {c.name for c in self.children if c.proc is not None and c.proc.poll() is None}
         deadline = time.monotonic() + DRAIN_S
         while time.monotonic() < deadline:
             with self._alive_lock:
-                behind = {n: s for n, s in self.progress.items() if n in local and s < published - 1}
+                behind = {n: self.progress.get(n, -1) for n in self.progress_nodes & local
+                          if self.progress.get(n, -1) < published - 1}
             if not behind:
                 return
             time.sleep(POLL_S)
@@ -214,8 +250,8 @@ class Launcher:
         thread stuck in a handler leaves its input waiting. A network
         partition changes neither.
         """
-        from framework.runner import heartbeat_path
-        from framework.statefile import read_json
+        from irmap.framework.runner import heartbeat_path
+        from irmap.framework.statefile import read_json
 
         proc = child.proc
         if proc is None or child.kill_reason is not None:
@@ -325,7 +361,7 @@ class Launcher:
     def run(self) -> int:
         m = self.m
         self.endpoints = resolve_listen(m.bus.listen)
-        from framework.sessions import credentials_for
+        from irmap.framework.sessions import credentials_for
 
         # Fresh bus credentials, or (bus.connect) those of the session this launcher joins:
         # its router accepts only them; the registry entry (0600) and the nodes' environment carry them.
@@ -389,11 +425,26 @@ class Launcher:
             # producers first: the simulator says how far it got ("done"); the others may then
             # finish the scans in flight (their Progress reaching the last one) before they stop
             for child in self.children:
-                child.restart_at = None
                 if child.spec.ends_session:
+                    child.restart_at = None
                     self._stop(child)
-            self._drain()
+            # a node that crashed and waits for its restart, or is found dead now (the grid, just as the run
+            # ended), comes back first: it resumes from its checkpoint and the replay, and catches up
+            for _ in range(3):
+                revived = [c.name for c in self.children if self._revive(c)]
+                self._finish_restarts()
+                self._drain()
+                if not revived:
+                    break
+            # then downstream first: with nothing in flight, a node found dead at its turn (the grid) can
+            # still be restarted while the nodes upstream of it are there to replay what it lacks
             for child in self.children:
+                child.restart_at = None
+            for child in reversed(self.children):
+                if self._revive(child):
+                    self._finish_restarts()
+                    self._drain()
+                    child.restart_at = None
                 self._stop(child)
             for s, h in old_handlers.items():
                 signal.signal(s, h)

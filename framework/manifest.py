@@ -26,10 +26,10 @@ from typing import Annotated, Any, Literal
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
-from framework.errors import ManifestError, PluginError
-from framework.messages import Name
-from framework.plugins import load_kind
-from framework.yamlconf import apply_override, load_yaml, problems_from, validate
+from irmap.framework.errors import ManifestError, PluginError
+from irmap.framework.messages import Name
+from irmap.framework.plugins import load_kind
+from irmap.framework.yamlconf import apply_override, load_yaml, problems_from, validate
 
 
 

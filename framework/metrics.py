@@ -85,7 +85,7 @@ def merge_metrics(out_dir: Path, session: str, nodes: dict[str, Any] | None = No
     deep_merge(merged.setdefault("nodes", {}), nodes or {})
     deep_merge(merged, extra or {})
     balance(merged)
-    from framework.statefile import write_atomic
+    from irmap.framework.statefile import write_atomic
 
     write_atomic(out_dir / "metrics.json", json_text(merged))
     return merged

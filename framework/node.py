@@ -25,11 +25,11 @@ from typing import Any, ClassVar, TypeVar
 
 import pydantic
 
-from framework import codec
-from framework.bus import Bus, Received
-from framework.errors import BusError, DecodeError
-from framework.messages import Message, Progress, ReplayRequest, session_key
-from framework.replay import OrderedStream, ReplayRing
+from irmap.framework import codec
+from irmap.framework.bus import Bus, Received
+from irmap.framework.errors import BusError, DecodeError
+from irmap.framework.messages import Message, Progress, ReplayRequest, session_key
+from irmap.framework.replay import CHECKPOINT_LEAD, OrderedStream, ReplayRing
 
 M = TypeVar("M", bound=Message)
 
@@ -196,7 +196,8 @@ class NodeContext:
 
         Gaps are filled from the publisher's replay ring; what it no longer
         holds is counted lost (``stream.lost``). ``gate(msg)`` may refuse a
-        message before it takes its place in the stream: it returns the
+        message before it takes its place in the stream (``gate(msg, replayed)``,
+        ``replayed``: the copy came from the publisher's ring): it returns the
         reason (counted and logged as a rejection) or None; the publisher is
         then asked for its own copy of that seq, and if that is refused too
         the seq is lost. ``on_lost(first, n)`` is told of every seq lost.
@@ -206,8 +207,8 @@ class NodeContext:
         stream_part = key[len(session_key(self.session)) + 1:]
         rkey = ReplayRequest.key_pattern(self.session, stream=stream_part)
 
-        def fetch(from_seq: int, to_seq: int) -> None:
-            threading.Thread(target=self._fetch, args=(cls, stream, rkey, stream_part, from_seq, to_seq),
+        def fetch(from_seq: int, to_seq: int, delay: float = 0.0) -> None:
+            threading.Thread(target=self._fetch, args=(cls, stream, rkey, stream_part, from_seq, to_seq, delay),
                              name=f"replay {stream_part}", daemon=True).start()
 
         unlogged = [0, -1e9]  # lost since the last line, when that line was
@@ -223,7 +224,7 @@ class NodeContext:
                 on_lost(first, n)
 
         def offer(msg: M, replayed: bool = False) -> None:
-            reason = gate(msg) if gate is not None else None
+            reason = gate(msg, replayed) if gate is not None else None
             if reason is not None:
                 self.reject(key, ValueError(f"seq {msg.seq}: {reason}"), reason=reason.split(":")[0])
                 stream.refused(msg.seq, replayed)
@@ -238,8 +239,10 @@ class NodeContext:
         return stream
 
     def _fetch(self, cls: type[M], stream: OrderedStream, rkey: str, stream_part: str, from_seq: int,
-               to_seq: int) -> None:
+               to_seq: int, delay: float = 0.0) -> None:
         """One replay query (a bus-side thread); its messages, then its end, go to the node thread."""
+        if delay and self.stop_event.wait(delay):
+            return
         req = ReplayRequest(stream=stream_part, from_seq=from_seq, to_seq=to_seq)
         payload, _ = codec.encode(req)
         got = []
@@ -263,15 +266,25 @@ class NodeContext:
         got.sort(key=lambda m: m.seq)
         for msg in got:
             self._inbox.put((lambda m: stream.offer_gated(m, True), msg))
-        self._inbox.put((lambda _: stream.fetched(from_seq, to_seq, len(got)), None))
+        first, last = (got[0].seq, got[-1].seq) if got else (-1, -1)
+        self._inbox.put((lambda _: stream.fetched(from_seq, to_seq, len(got), first, last), None))
 
-    def resume_point(self, robot: str, wait_s: float = 2.5) -> int:
+    def resume_point(self, robot: str, wait_s: float = 2.5, rewind: int = CHECKPOINT_LEAD) -> int:
         """Where a consumer of the robot's scans starts: 0 in a fresh run; after a restart, one past the
-        slowest Progress the other nodes report (their heartbeats come once a second), so that nothing
-        a downstream node has not yet integrated is skipped."""
+        slowest Progress the other nodes report (their heartbeats come once a second), moved back by
+        ``rewind`` scans.
+
+        The slowest progress is the first scan some downstream node may still
+        need. The rewind (default CHECKPOINT_LEAD) is for the grid: it may
+        later restart from a checkpoint up to that many scans behind its
+        progress, and must then find those patches in this node's new replay
+        ring, so they are computed again (the grid drops them as duplicates
+        now). The simulator, which rebuilds its ring by re-simulating, passes 0.
+        """
         if not self.restart:
             return 0
         heard: dict[str, int] = {}
+        lock = threading.Lock()
 
         def on_progress(sample: Received) -> None:
             try:
@@ -279,7 +292,8 @@ class NodeContext:
             except DecodeError:
                 return
             if msg.node != self.name:
-                heard[msg.node] = max(heard.get(msg.node, -1), msg.seq)
+                with lock:
+                    heard[msg.node] = max(heard.get(msg.node, -1), msg.seq)
 
         sub = self.bus.subscribe(Progress.key_pattern(self.session, robot=robot), on_progress)
         deadline = time.monotonic() + wait_s
@@ -289,10 +303,13 @@ class NodeContext:
             sub.undeclare()
         except Exception:
             pass
-        start = min(heard.values()) + 1 if heard else 0
-        self.log.info("restarted: resuming at scan %d (progress heard: %s)", start,
-                      ", ".join(f"{k} {v}" for k, v in sorted(heard.items())) or "none")
-        return max(start, 0)
+        with lock:
+            heard = dict(heard)
+        slowest = min(heard.values()) if heard else -1
+        start = max(0, slowest + 1 - rewind)
+        self.log.info("restarted: resuming at scan %d (slowest progress heard %d, rewound by up to %d; heard: %s)",
+                      start, slowest, rewind, ", ".join(f"{k} {v}" for k, v in sorted(heard.items())) or "none")
+        return start
 
     @contextlib.contextmanager
     def no_hang_check(self) -> Iterator[None]:

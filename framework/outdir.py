@@ -20,8 +20,8 @@ import os
 import tempfile
 from pathlib import Path
 
-from framework.errors import LaunchError
-from framework.statefile import STATE_DIR
+from irmap.framework.errors import LaunchError
+from irmap.framework.statefile import STATE_DIR
 
 #: What a launch and the shipped node kinds create directly under ``<out>``, and of which kind.
 FOLDERS = (".run", "metrics", "logs", STATE_DIR, "maps", "models")
@@ -39,7 +39,7 @@ def _resolve(out: Path) -> Path:
 
 
 def _live_user(out: Path, path: Path) -> None:
-    from framework.sessions import running
+    from irmap.framework.sessions import running
 
     for entry in running():
         try:

@@ -15,8 +15,8 @@ from types import ModuleType
 
 import pydantic
 
-from framework.errors import PluginError
-from framework.node import Node
+from irmap.framework.errors import PluginError
+from irmap.framework.node import Node
 
 GROUP = "irmap.nodes"
 

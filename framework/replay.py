@@ -44,6 +44,10 @@ CHECKPOINT_LEAD = REPLAY_DEPTH - MAX_WINDOW - 64
 GAP_TRIES = 3
 #: a stream holds at most this many messages ahead of a gap; beyond, the gap is given up as lost
 MAX_PENDING = REPLAY_DEPTH
+#: seconds before a gap query that got no answer (or a cut one) is asked again
+RETRY_DELAY_S = 0.5
+#: refused seqs whose publisher's copy is asked for, at most, at a time
+MAX_VERIFY = MAX_WINDOW
 #: a stream silent for this long asks its publisher for anything after the last seq it has (s): a
 #: message published while the subscription was still travelling to the router is otherwise noticed
 #: only when a later one arrives, and the last one of a run never is
@@ -87,9 +91,10 @@ class ReplayRing:
 class OrderedStream:
     """One numbered stream delivered exactly once, in order. Runs in the node thread only.
 
-    ``fetch(from_seq, to_seq)`` starts a replay query in the background; its
-    results come back through :meth:`offer` and then :meth:`fetched`, both
-    called in the node thread like every handler.
+    ``fetch(from_seq, to_seq, delay=0)`` starts a replay query in the
+    background (after ``delay`` s); its results come back through
+    :meth:`offer` and then :meth:`fetched`, both called in the node thread
+    like every handler.
     """
 
     def __init__(self, key: str, start_seq: int, deliver: Callable[[object], None],
@@ -151,7 +156,8 @@ class OrderedStream:
                 self.fetching = True
                 self._fetch(self.next_seq, min(self.pending) - 1)
             return
-        self._verify.add(seq)
+        if len(self._verify) < MAX_VERIFY:
+            self._verify.add(seq)
         self._next_verify()
 
     def _next_verify(self) -> None:
@@ -162,9 +168,11 @@ class OrderedStream:
             self.fetching = True
             self._fetch(seq, seq)
 
-    def fetched(self, from_seq: int, to_seq: int, n_replies: int) -> None:
-        """A replay query is over (its replies were offered before this)."""
+    def fetched(self, from_seq: int, to_seq: int, n_replies: int, first_got: int = -1, last_got: int = -1) -> None:
+        """A replay query is over (its replies, seqs ``first_got..last_got``, were offered before this)."""
         self.fetching = False
+        if n_replies:
+            self._empty_tries = 0
         if self.pending:
             gap_end = min(self.pending) - 1
             if gap_end >= self.next_seq and not (from_seq <= self.next_seq and (to_seq < 0 or to_seq >= gap_end)):
@@ -172,10 +180,13 @@ class OrderedStream:
                 self.fetching = True
                 self._fetch(self.next_seq, gap_end)
                 return
-            if n_replies == 0 and self._empty_tries + 1 < GAP_TRIES:
-                self._empty_tries += 1  # nobody answered: the publisher may be coming back
+            # the publisher's ring is contiguous up to its latest: replies that stop short of the gap's
+            # end were cut (a timeout), and nothing at all may be a publisher coming back; ask again
+            cut = n_replies and last_got < gap_end
+            if (n_replies == 0 or cut) and self._empty_tries + 1 < GAP_TRIES:
+                self._empty_tries += 1
                 self.fetching = True
-                self._fetch(self.next_seq, gap_end)
+                self._fetch(self.next_seq, gap_end, RETRY_DELAY_S)
                 return
             # the publisher answered with what it holds: anything still missing before the first
             # message waiting is gone (evicted from its ring, or never published)

@@ -26,15 +26,15 @@ from typing import TYPE_CHECKING
 # handling before the slow imports (Zenoh, pydantic, the kind's own), or a
 # SIGTERM during start-up would kill the node by the default action.
 if TYPE_CHECKING:
-    from framework.node import Node, NodeContext
-    from framework.runspec import RunSpec
+    from irmap.framework.node import Node, NodeContext
+    from irmap.framework.runspec import RunSpec
 
 #: NodeStatus period (s)
 STATUS_PERIOD_S = 1.0
 
 
 def _status(ctx: NodeContext, node: Node, started: float):
-    from framework.messages import NodeStatus
+    from irmap.framework.messages import NodeStatus
 
     c = ctx.counters
     try:
@@ -49,7 +49,7 @@ def _status(ctx: NodeContext, node: Node, started: float):
 
 
 def _publish_status(ctx: NodeContext, node: Node, started: float) -> None:
-    from framework import codec
+    from irmap.framework import codec
 
     msg = _status(ctx, node, started)
     payload, encoding = codec.encode(msg)
@@ -67,7 +67,7 @@ def _beat(ctx: NodeContext, phase: str) -> None:
     CLOCK_MONOTONIC is one clock for every process of the machine, so the
     launcher compares these times with its own.
     """
-    from framework.statefile import node_state_dir, write_json
+    from irmap.framework.statefile import node_state_dir, write_json
 
     pending, last, exempt = ctx.hang_state()
     write_json(heartbeat_path(ctx.out_dir, ctx.name),
@@ -122,11 +122,11 @@ def _watch_signals(stop_event: threading.Event, log: logging.Logger) -> None:
 
 
 def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
-    from framework.bus import Bus
-    from framework.errors import IrmapError
-    from framework.messages import liveliness_key
-    from framework.node import Node, NodeContext
-    from framework.plugins import load_kind
+    from irmap.framework.bus import Bus
+    from irmap.framework.errors import IrmapError
+    from irmap.framework.messages import liveliness_key
+    from irmap.framework.node import Node, NodeContext
+    from irmap.framework.plugins import load_kind
 
     log = logging.getLogger(spec.name)
     node_cls = load_kind(spec.kind)
@@ -140,9 +140,10 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
     started = time.monotonic()
     node: Node | None = None
     status_thread: threading.Thread | None = None
+    beat_thread: threading.Thread | None = None
     rc = 1
     if ctx.restart:
-        from framework.statefile import node_state_dir, read_json
+        from irmap.framework.statefile import node_state_dir, read_json
 
         saved = read_json(node_state_dir(out_dir, spec.name) / "counters.json")
         if isinstance(saved, dict):
@@ -154,6 +155,15 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
         ctx.last_dispatch = time.monotonic()
 
         def status_loop() -> None:
+            while not ctx.stop_event.wait(STATUS_PERIOD_S):
+                try:
+                    _publish_status(ctx, node, started)
+                    ctx.republish_progress()
+                except Exception:
+                    log.debug("status publish failed", exc_info=True)
+
+        def beat_loop() -> None:
+            # its own thread, touching no bus: a congested bus must not look like a hang
             while True:
                 try:
                     _beat(ctx, "run")
@@ -161,12 +171,9 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
                     log.debug("heartbeat failed", exc_info=True)
                 if ctx.stop_event.wait(STATUS_PERIOD_S):
                     break
-                try:
-                    _publish_status(ctx, node, started)
-                    ctx.republish_progress()
-                except Exception:
-                    log.debug("status publish failed", exc_info=True)
 
+        beat_thread = threading.Thread(target=beat_loop, name="heartbeat", daemon=True)
+        beat_thread.start()
         status_thread = threading.Thread(target=status_loop, name="status", daemon=True)
         status_thread.start()
         log.info("alive (pid %d)", os.getpid())
@@ -181,6 +188,8 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
         ctx.stop_event.set()
         if status_thread is not None:
             status_thread.join(timeout=2 * STATUS_PERIOD_S)  # no publish may race the close below
+        if beat_thread is not None:
+            beat_thread.join()  # it only writes a file: no "run" beat may come after the "closing" one
         try:
             _beat(ctx, "closing")  # the watchdog leaves a stopping node alone
         except Exception:
@@ -193,7 +202,7 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
 
 def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int) -> int:
     """Flush outputs, write metrics, publish a last status; never raise."""
-    from framework.metrics import json_text
+    from irmap.framework.metrics import json_text
 
     try:
         node.close()
@@ -201,8 +210,8 @@ def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int
         ctx.log.exception("close failed")
         rc = rc or 1
     try:
-        from framework.metrics import deep_merge
-        from framework.statefile import write_atomic
+        from irmap.framework.metrics import deep_merge
+        from irmap.framework.statefile import write_atomic
 
         counts = ctx.counters.snapshot()
         metrics = deep_merge({"nodes": {ctx.name: {"rejected": counts["rejected_by"], "received": counts["received"],
@@ -267,8 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     import pydantic
 
-    from framework.errors import IrmapError
-    from framework.runspec import RunSpec
+    from irmap.framework.errors import IrmapError
+    from irmap.framework.runspec import RunSpec
 
     try:
         spec = RunSpec.model_validate_json(Path(argv[0]).read_text())

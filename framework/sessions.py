@@ -25,8 +25,8 @@ import stat
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from framework.bus import Credentials
-from framework.errors import LaunchError
+from irmap.framework.bus import Credentials
+from irmap.framework.errors import LaunchError
 
 log = logging.getLogger(__name__)
 
@@ -131,8 +131,8 @@ def reap(entry: SessionEntry) -> bool:
     alive), the entry is kept for a later call; once all are gone the parts
     are merged (unless the launcher merged them itself) and the entry can go.
     """
-    from framework.metrics import merge_metrics
-    from framework.statefile import read_json
+    from irmap.framework.metrics import merge_metrics
+    from irmap.framework.statefile import read_json
 
     out = Path(entry.out_dir)
     run = out / ".run"

@@ -29,7 +29,7 @@ from typing import Any, TypeVar
 import pydantic
 import yaml
 
-from framework.errors import ManifestError
+from irmap.framework.errors import ManifestError
 
 M = TypeVar("M", bound=pydantic.BaseModel)
 Loc = tuple[Any, ...]

@@ -39,9 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from framework.bench import Benchmark, pin_one_cpu, progress_bar
-from framework.errors import ManifestError
-from sim_pybullet.khepera3 import PAPER_RESOLUTION, STEP_S
+from irmap.framework.bench import Benchmark, pin_one_cpu, progress_bar
+from irmap.framework.errors import ManifestError
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION, STEP_S
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 DEFAULT_WORLD = "test_unstructured"
@@ -55,7 +55,7 @@ AIM_MS = {"nb": 1.0, "dt": 1.0, "nn": 1.0, "nn_plus": 1.0, "ada": 5.0}
 
 def record_scans(world, duration_s: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """IR readings float32[S, 9] and true poses float64[S, 3] of every scan of one simulated run."""
-    from sim_pybullet.simulation import Simulation
+    from irmap.sim_pybullet.simulation import Simulation
 
     n = max(1, int(round(duration_s / STEP_S)))
     ir, pose = np.zeros((n, 9), np.float32), np.zeros((n, 3), np.float64)
@@ -87,7 +87,7 @@ def resolve_models(names: list[str]) -> list[tuple[str, Path]]:
 
 def shipped_models() -> list[str]:
     """The shipped models' names: ``irmap evaluate``'s order first, then any other file, by name."""
-    from learners_onnx.evaluate import DEFAULT_MODELS
+    from irmap.learners_onnx.evaluate import DEFAULT_MODELS
 
     have = {p.stem for p in MODELS_DIR.glob("*.onnx")}
     return [m for m in DEFAULT_MODELS if m in have] + sorted(have - set(DEFAULT_MODELS))
@@ -116,7 +116,7 @@ def _one_step(model, cells_in_range, ir, pose, resolution: float) -> tuple[float
 def measure(models: dict, ir: np.ndarray, pose: np.ndarray,
             resolution: float = PAPER_RESOLUTION) -> tuple[dict[str, Timings], np.ndarray]:
     """Each model's timings on every scan, in turns; and the cells per scan."""
-    from learners_onnx.features import cells_in_range
+    from irmap.learners_onnx.features import cells_in_range
 
     names = list(models)
     for name in names:
@@ -142,7 +142,7 @@ def _ms(a) -> tuple[float, float]:
 
 def table(timings: dict[str, Timings], models: dict, cells: np.ndarray) -> list[str]:
     """The printed table, one line per model; ratios to the first model."""
-    from learners_onnx.evaluate import PAPER
+    from irmap.learners_onnx.evaluate import PAPER
 
     names = list(timings)
     ref = names[0]
@@ -168,9 +168,9 @@ def table(timings: dict[str, Timings], models: dict, cells: np.ndarray) -> list[
 def cmd_bench_learners(args: argparse.Namespace) -> int:
     import onnxruntime as ort
 
-    from learners_onnx.contract import load_model
-    from sim_pybullet.bench import resolve_world
-    from sim_pybullet.world import load_world
+    from irmap.learners_onnx.contract import load_model
+    from irmap.sim_pybullet.bench import resolve_world
+    from irmap.sim_pybullet.world import load_world
 
     if not args.duration > 0:
         raise ManifestError("bench learners: --duration must be > 0")

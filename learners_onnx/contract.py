@@ -55,8 +55,8 @@ from typing import Any
 
 import numpy as np
 
-from framework.errors import ModelError
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.framework.errors import ModelError
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
 
 #: The contract version this module reads and :func:`metadata` writes.
 CONTRACT_VERSION = "1"
@@ -188,7 +188,7 @@ def parse_metadata(props: dict[str, str]) -> tuple[dict[str, Any], list[str]]:
 
 def ism_params(s: str):
     """The :class:`~learners_onnx.ism.IsmParams` in an ``irmap.ism`` prop (provenance keys are kept in the prop only)."""
-    from learners_onnx.ism import IsmParams
+    from irmap.learners_onnx.ism import IsmParams
 
     v = json.loads(s)
     if not isinstance(v, dict):
@@ -294,7 +294,7 @@ def _check_signature(session, n_inputs: int | None, fs_label: str, fs_columns: s
 
 def _probe(feature_set, params: dict, resolution: float) -> np.ndarray:
     """Plausible inputs: two zero rows and rows the feature set computes for a synthetic scan."""
-    from learners_onnx.features import cells_in_range
+    from irmap.learners_onnx.features import cells_in_range
 
     pose = np.zeros(3, np.float64)
     cells = cells_in_range(pose, resolution)
@@ -318,7 +318,7 @@ def step_ms(model: ServedModel, resolution: float = PAPER_RESOLUTION, *,
     """
     import time
 
-    from learners_onnx.features import cells_in_range
+    from irmap.learners_onnx.features import cells_in_range
 
     pose = np.zeros(3, np.float64)
     best, spent, rows = float("inf"), 0.0, 0
@@ -365,7 +365,7 @@ def load_model(path: str | Path, *, resolution: float = PAPER_RESOLUTION) -> Ser
     """
     import onnxruntime as ort
 
-    from learners_onnx.features import get_feature_set
+    from irmap.learners_onnx.features import get_feature_set
 
     path = Path(path)
     headline = f"{path}: not a usable irmap model"

@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from framework.errors import IrmapError
-from learners_onnx.features import cells_in_range
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
-from sim_pybullet.world import World, ground_truth, load_world, random_world
+from irmap.framework.errors import IrmapError
+from irmap.learners_onnx.features import cells_in_range
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.sim_pybullet.world import World, ground_truth, load_world, random_world
 
 _ARRAYS = ("ir", "pose", "world", "scan_index", "cells", "labels")
 
@@ -103,13 +103,13 @@ def world_sha256(world: World, path: str | Path | None = None) -> str:
     """sha256 of the world file's bytes, or of the YAML ``irmap world random`` would write."""
     if path is not None:
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    from sim_pybullet.cli import dump_world
+    from irmap.sim_pybullet.cli import dump_world
 
     return hashlib.sha256(dump_world(world).encode()).hexdigest()
 
 
 def _drive(world: World, sim_seed: int, duration_s: float, every: int, resolution: float, bar):
-    from sim_pybullet.simulation import Simulation
+    from irmap.sim_pybullet.simulation import Simulation
 
     gt = ground_truth(world, resolution)
     irs, poses, cells, sidx = [], [], [], []
@@ -147,7 +147,7 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
             loaded.append((w, None))
         else:
             loaded.append((load_world(w), Path(w)))
-    from sim_pybullet.khepera3 import STEP_S
+    from irmap.sim_pybullet.khepera3 import STEP_S
 
     bar = None
     if progress:

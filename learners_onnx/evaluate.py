@@ -80,8 +80,8 @@ def _fmt(v, digits: int = 4) -> str:
 
 
 def score_stream(npz: Path, world) -> dict:
-    from plugins.occupancy import load_npz, map_fitness
-    from sim_pybullet.world import ground_truth
+    from irmap.plugins.occupancy import load_npz, map_fitness
+    from irmap.sim_pybullet.world import ground_truth
 
     logodds, observed, res, origin = load_npz(npz)
     truth = ground_truth(world, res)
@@ -94,8 +94,8 @@ def score_stream(npz: Path, world) -> dict:
 
 
 def evaluate_rows(out: Path, world_path: str, models: list[str]) -> list[dict]:
-    from learners_onnx.contract import load_model
-    from sim_pybullet.world import load_world
+    from irmap.learners_onnx.contract import load_model
+    from irmap.sim_pybullet.world import load_world
 
     world = load_world(world_path)
     metrics = json.loads((out / "metrics.json").read_text())
@@ -167,9 +167,9 @@ def figure9(out: Path, world_path: str, streams: list[str], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from plugins.map_image import map_rgb, truth_on
-    from plugins.occupancy import load_npz
-    from sim_pybullet.world import ground_truth, load_world
+    from irmap.plugins.map_image import map_rgb, truth_on
+    from irmap.plugins.occupancy import load_npz
+    from irmap.sim_pybullet.world import ground_truth, load_world
 
     world = load_world(world_path)
     panels = []
@@ -201,8 +201,8 @@ def figure9(out: Path, world_path: str, streams: list[str], path: Path) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from framework.launcher import launch
-    from framework.manifest import load_manifest
+    from irmap.framework.launcher import launch
+    from irmap.framework.manifest import load_manifest
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

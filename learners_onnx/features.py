@@ -23,8 +23,8 @@ import math
 
 import numpy as np
 
-from sim_pybullet import khepera3 as k3
-from sim_pybullet.sensors import range_from_value
+from irmap.sim_pybullet import khepera3 as k3
+from irmap.sim_pybullet.sensors import range_from_value
 
 #: The paper's useful IR range (section III-B, 30 cm).
 MAX_RANGE = k3.IR_MAX_RANGE

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from plugins.occupancy import logodds as logit  # equation (7), clipped away from 0 and 1
+from irmap.plugins.occupancy import logodds as logit  # equation (7), clipped away from 0 and 1
 
 #: ~7 scans per cell moved at cruise speed count as one observation (plugins/onnx_learner.py).
 DEFAULT_GAIN = 0.15

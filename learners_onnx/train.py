@@ -44,9 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-from framework.errors import IrmapError
-from learners_onnx.dataset import Dataset, run_standalone
-from learners_onnx.features import FEATURE_SETS, FeatureSet, get_feature_set
+from irmap.framework.errors import IrmapError
+from irmap.learners_onnx.dataset import Dataset, run_standalone
+from irmap.learners_onnx.features import FEATURE_SETS, FeatureSet, get_feature_set
 
 LEARNERS = ("nb", "dt", "ada", "nn")
 #: Share of scans held out for the MSE.
@@ -315,7 +315,7 @@ def train_model(dataset: Dataset, learner: str, feature_set: str | FeatureSet = 
     ``dataset_sha256`` defaults to the sha256 of ``dataset.to_bytes()`` (the
     bytes ``irmap dataset`` writes).
     """
-    from learners_onnx.contract import metadata
+    from irmap.learners_onnx.contract import metadata
 
     if learner not in LEARNERS:
         raise TrainError(f"unknown learner {learner!r} (known: {', '.join(LEARNERS)})")

@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from framework.errors import IrmapError
-from learners_onnx.dataset import Dataset, run_standalone
-from learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
-from plugins.occupancy import DEFAULT_CLAMP, probability
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.framework.errors import IrmapError
+from irmap.learners_onnx.dataset import Dataset, run_standalone
+from irmap.learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
+from irmap.plugins.occupancy import DEFAULT_CLAMP, probability
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
 
 #: The search: free_below as a multiple of the model's class prior, occupied_above, gain.
 FREE_BELOW_X_PRIOR = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -121,7 +121,7 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False) -> tuple[IsmP
     """The best candidate for the model on the dataset, and every candidate's scores (best first)."""
     from tqdm import tqdm
 
-    from learners_onnx.contract import load_model
+    from irmap.learners_onnx.contract import load_model
 
     res = float(ds.meta.get("resolution", PAPER_RESOLUTION))
     m = load_model(model_path, resolution=res)
@@ -147,7 +147,7 @@ def with_ism(data: bytes, ism: dict) -> bytes:
     """The model's bytes with ``irmap.ism`` set (every other prop kept)."""
     import onnx
 
-    from learners_onnx.contract import ISM_KEY
+    from irmap.learners_onnx.contract import ISM_KEY
 
     model = onnx.load_from_string(data)
     props = {p.key: p.value for p in model.metadata_props}

@@ -49,9 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
-from framework.bench import Benchmark, pin_one_cpu, progress_bar
-from framework.errors import LaunchError, ManifestError
-from sim_pybullet.khepera3 import PAPER_RESOLUTION, STEP_S
+from irmap.framework.bench import Benchmark, pin_one_cpu, progress_bar
+from irmap.framework.errors import LaunchError, ManifestError
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION, STEP_S
 
 REPO = Path(__file__).resolve().parents[1]
 RANGE_MODEL = REPO / "deploy" / "range_model.json"
@@ -66,10 +66,10 @@ MODES = ("integrate", "decode + integrate", "bus")
 
 def make_patches(ir: np.ndarray, pose: np.ndarray, learner: Path, resolution: float) -> dict[str, list]:
     """Per kind, one (cells int32[N, 2], logodds float32[N]) per scan: what classic and the learner send."""
-    from learners_onnx.contract import load_model
-    from learners_onnx.features import cells_in_range
-    from plugins.classic import Config, build_ism
-    from learners_onnx.ism import IsmParams, scan_logodds
+    from irmap.learners_onnx.contract import load_model
+    from irmap.learners_onnx.features import cells_in_range
+    from irmap.plugins.classic import Config, build_ism
+    from irmap.learners_onnx.ism import IsmParams, scan_logodds
 
     ism, _ = build_ism(Config(resolution=resolution, range_model=RANGE_MODEL if RANGE_MODEL.is_file() else None))
     m = load_model(learner, resolution=resolution)
@@ -84,8 +84,8 @@ def make_patches(ir: np.ndarray, pose: np.ndarray, learner: Path, resolution: fl
 
 
 def encode_block(patches: list, first_seq: int, resolution: float) -> list[bytes]:
-    from framework import codec
-    from framework.messages import IsmPatch
+    from irmap.framework import codec
+    from irmap.framework.messages import IsmPatch
 
     return [codec.encode(IsmPatch(robot=ROBOT, seq=first_seq + k, learner=STREAM, model_hash="bench",
                                   resolution=resolution, cells=c, logodds=l))[0] for k, (c, l) in enumerate(patches)]
@@ -95,7 +95,7 @@ class GridNode:
     """A ``grid`` node of its own session, started by ``irmap launch``; this process is a client of its router."""
 
     def __init__(self, world: Path, resolution: float, window: int, workdir: Path, cpus: set[int] | None):
-        from framework.bus import free_port
+        from irmap.framework.bus import free_port
 
         self.session = f"bench-grid-{os.getpid()}"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -112,7 +112,7 @@ class GridNode:
         try:
             with open(self.log, "w") as log:
                 self.proc = subprocess.Popen(
-                    [sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(self.out),
+                    [sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(self.out),
                      "--log-level", "WARNING"], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         finally:
             if mine:
@@ -126,7 +126,7 @@ class GridNode:
         return LaunchError(f"bench grid: {what}", tail or ["(the launcher printed nothing)"])
 
     def _entry(self):
-        from framework.sessions import find
+        from irmap.framework.sessions import find
 
         try:
             return find(self.session)
@@ -134,9 +134,9 @@ class GridNode:
             return None
 
     def connect(self, timeout: float) -> None:
-        from framework import codec
-        from framework.bus import Bus
-        from framework.messages import NodeStatus, Progress, liveliness_key
+        from irmap.framework import codec
+        from irmap.framework.bus import Bus
+        from irmap.framework.messages import NodeStatus, Progress, liveliness_key
 
         def on_progress(sample) -> None:
             seq = codec.decode_as(Progress, sample.payload).seq
@@ -188,8 +188,8 @@ class GridNode:
     def send(self, payloads: list[bytes], first_seq: int) -> tuple[float, np.ndarray]:
         """Publish the block within the window: seconds from its first publish to its last patch's Progress,
         and the CPU seconds used meanwhile (:meth:`cpu_s`)."""
-        from framework.codec import encoding_of
-        from framework.messages import IsmPatch
+        from irmap.framework.codec import encoding_of
+        from irmap.framework.messages import IsmPatch
 
         enc, last = encoding_of(IsmPatch), first_seq + len(payloads) - 1
         c0, t0 = self.cpu_s(), time.perf_counter()
@@ -229,9 +229,9 @@ def measure(patches: dict[str, list], n: int, turn: int, window: int, world: Pat
             resolution: float = PAPER_RESOLUTION, grid_cpu: int | None = None,
             cpus: set[int] | None = None) -> tuple[dict, dict]:
     """Seconds and cells per (kind, mode), the modes in turns; and the grid node's stream metrics (bus only)."""
-    from framework import codec
-    from framework.messages import IsmPatch
-    from plugins.occupancy import TiledGrid
+    from irmap.framework import codec
+    from irmap.framework.messages import IsmPatch
+    from irmap.plugins.occupancy import TiledGrid
 
     kinds, modes = list(patches), [m for m in MODES if world is not None or m != "bus"]
     grids = {(k, m): TiledGrid(resolution) for k in kinds for m in modes}
@@ -304,9 +304,9 @@ def table(acc: dict, patches: dict[str, list]) -> list[str]:
 
 
 def cmd_bench_grid(args: argparse.Namespace) -> int:
-    from learners_onnx.bench import record_scans, resolve_models
-    from sim_pybullet.bench import resolve_world
-    from sim_pybullet.world import load_world
+    from irmap.learners_onnx.bench import record_scans, resolve_models
+    from irmap.sim_pybullet.bench import resolve_world
+    from irmap.sim_pybullet.world import load_world
 
     if args.patches < 1 or args.turn < 1 or args.window < 1 or not args.duration > 0:
         raise ManifestError("bench grid: --patches, --turn, --window and --duration must be > 0")
@@ -345,7 +345,7 @@ def cmd_bench_grid(args: argparse.Namespace) -> int:
 
 def sim_window() -> int:
     """The simulator's default flow-control window (``sim`` config ``window``; docs/protocol.md, section 7)."""
-    from sim_pybullet.node import Config  # its config only: it imports no PyBullet
+    from irmap.sim_pybullet.node import Config  # its config only: it imports no PyBullet
 
     return int(Config.model_fields["window"].default)
 

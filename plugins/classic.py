@@ -15,10 +15,10 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from framework.messages import IsmPatch, Name, Progress, Scan
-from framework.node import Node
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
-from sim_pybullet.range_model import RangeModelFile
+from irmap.framework.messages import IsmPatch, Name, Progress, Scan
+from irmap.framework.node import Node
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.sim_pybullet.range_model import RangeModelFile
 
 
 class Config(BaseModel):
@@ -34,7 +34,7 @@ class Config(BaseModel):
 
 def build_ism(cfg: Config):
     """The inverse sensor model a config describes, and its model hash (range model file included)."""
-    from plugins.classic_ism import ClassicISM
+    from irmap.plugins.classic_ism import ClassicISM
 
     if cfg.range_model is None:
         ism = ClassicISM(resolution=cfg.resolution)

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_pybullet.khepera3 import IR_HEADING, IR_LOOKUP, IR_XY, PAPER_RESOLUTION
-from sim_pybullet.range_model import CLEAR_SIGMAS, RangeModel, content_hash, load_range_model
-from sim_pybullet.sensors import range_from_value
+from irmap.sim_pybullet.khepera3 import IR_HEADING, IR_LOOKUP, IR_XY, PAPER_RESOLUTION
+from irmap.sim_pybullet.range_model import CLEAR_SIGMAS, RangeModel, content_hash, load_range_model
+from irmap.sim_pybullet.sensors import range_from_value
 
 _DIST, _VALUE, _NOISE = IR_LOOKUP[:, 0], IR_LOOKUP[:, 1], IR_LOOKUP[:, 2]
 if not np.all(np.diff(_VALUE) < 0):  # range_from_value's np.interp needs a monotone curve

@@ -43,17 +43,17 @@ from typing import Annotated
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from framework import codec
-from framework.errors import ManifestError
-from framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, Progress, RunState
-from framework.node import Node
-from framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
-from framework.statefile import node_state_dir, write_atomic
-from framework.png import write_png
-from plugins.map_image import map_rgb, side_by_side, truth_on
-from plugins.occupancy import DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, map_fitness, save_npz, save_ros_map
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
-from sim_pybullet.world import WorldFile
+from irmap.framework import codec
+from irmap.framework.errors import ManifestError
+from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, Progress, RunState
+from irmap.framework.node import Node
+from irmap.framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
+from irmap.framework.statefile import node_state_dir, write_atomic
+from irmap.framework.png import write_png
+from irmap.plugins.map_image import map_rgb, side_by_side, truth_on
+from irmap.plugins.occupancy import DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, map_fitness, save_npz, save_ros_map
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.sim_pybullet.world import WorldFile
 
 #: the extent (x0, y0, x1, y1, m) without a world or an ``extent``: 50 m x 50 m around the origin,
 #: 2000 x 2000 cells at 2.5 cm, a 20 MB snapshot at most
@@ -152,7 +152,7 @@ class GridNode(Node):
         self.run_done = False
         self.truth = None
         if cfg.world is not None:
-            from sim_pybullet.world import ground_truth, load_world
+            from irmap.sim_pybullet.world import ground_truth, load_world
 
             self.truth = ground_truth(load_world(cfg.world), cfg.resolution)
         self.bounds = self._bounds()
@@ -173,6 +173,10 @@ class GridNode(Node):
                 on_lost=lambda first, n, s=s: self._progress(s, first + n - 1))  # lost is processed too
         # the current maps on request (`irmap map get|save`, a late-joining viewer)
         self.ctx.serve(MapSnapshot.key_pattern(self.ctx.session, robot=cfg.robot), self._on_map_query)
+        # where the grid stands, from the start (-1: nothing yet): a learner restarted before the grid's
+        # first progress hears it, and resumes early enough
+        self._progress_sent = min(s.last_seq for s in self.streams.values())
+        self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=self._progress_sent))
 
     def _bounds(self) -> tuple[int, int, int, int]:
         """Cells (i0, j0, i1, j1), end-exclusive, that a patch may touch; refused if its snapshot cannot fit."""
@@ -213,23 +217,28 @@ class GridNode(Node):
         # "running" states carry the last scan so far, "done" the last of all:
         # either bounds what should have been integrated if the run is cut short
         self.run_last_seq = max(self.run_last_seq if self.run_last_seq is not None else -1, msg.last_seq)
-        self.run_done = self.run_done or msg.state == "done"
+        if msg.state == "done":
+            self.run_done, self.done_seq = True, msg.last_seq
+        elif msg.last_seq > getattr(self, "done_seq", -1):
+            self.run_done = False  # a simulator that said "done" and then went on was not done
 
-    def _gate(self, patch: IsmPatch) -> str | None:
+    def _gate(self, patch: IsmPatch, replayed: bool = False) -> str | None:
         """Refuse a patch that no honest learner sends, before it takes its seq's place in its stream.
 
         So a bad patch never displaces the good one of the same scan: that one
         is integrated when it comes. A seq whose every copy is refused (a
         learner that sends cells beyond the extent) is replayed once, refused
-        again, and counted lost.
+        again, and counted lost. The seq bounds apply to live copies: a copy
+        from the learner's ring is of a published scan (a restarted grid may
+        not know how far the run went).
         """
         cfg: Config = self.config
         s = self.streams[patch.learner]
         known = max(self.run_last_seq if self.run_last_seq is not None else -1, self._progress_sent)
         reason = None
-        if self.run_done and patch.seq > known:
+        if not replayed and self.run_done and patch.seq > known:
             reason = f"after_end: the run ended at scan {known}"
-        elif patch.seq > known + cfg.max_ahead:
+        elif not replayed and patch.seq > known + cfg.max_ahead:
             reason = f"seq_ahead: more than {cfg.max_ahead} scans past the last scan known published ({known})"
         elif abs(patch.resolution - cfg.resolution) > 1e-12:
             reason = (f"resolution: {patch.resolution} != grid resolution {cfg.resolution}: "

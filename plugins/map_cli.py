@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from framework import codec
-from framework.bus import Bus
-from framework.errors import DecodeError, LaunchError
-from framework.messages import MapSnapshot
-from framework.sessions import find
-from plugins.occupancy import save_npz, save_ros_map
+from irmap.framework import codec
+from irmap.framework.bus import Bus
+from irmap.framework.errors import DecodeError, LaunchError
+from irmap.framework.messages import MapSnapshot
+from irmap.framework.sessions import find
+from irmap.plugins.occupancy import save_npz, save_ros_map
 
 
 def fetch(session: str | None, robot: str, learner: str, timeout: float) -> tuple[str, list[MapSnapshot]]:

@@ -85,15 +85,15 @@ from typing import TYPE_CHECKING, Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FilePath, field_validator
 
-from framework.messages import IsmPatch, Name, Progress, Scan, SwapCommit, SwapRequest
-from framework.node import Node
-from learners_onnx.contract import MAX_MODEL_BYTES
-from learners_onnx.ism import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
-from plugins.onnx_swap import ModelHistory, Serving
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.framework.messages import IsmPatch, Name, Progress, Scan, SwapCommit, SwapRequest
+from irmap.framework.node import Node
+from irmap.learners_onnx.contract import MAX_MODEL_BYTES
+from irmap.learners_onnx.ism import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
+from irmap.plugins.onnx_swap import ModelHistory, Serving
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
 
 if TYPE_CHECKING:
-    from learners_onnx.contract import ServedModel
+    from irmap.learners_onnx.contract import ServedModel
 
 __all__ = ["DEFAULT_GAIN", "DEFAULT_MAX_ABS_LOGODDS", "DEFAULT_MAX_STEP_MS", "Config", "OnnxLearnerNode",
            "scan_logodds"]
@@ -175,8 +175,8 @@ class OnnxLearnerNode(Node):
     Config = Config
 
     def setup(self) -> None:
-        from learners_onnx.contract import load_model
-        from learners_onnx.features import cells_in_range
+        from irmap.learners_onnx.contract import load_model
+        from irmap.learners_onnx.features import cells_in_range
 
         cfg: Config = self.config
         first = load_model(cfg.model, resolution=cfg.resolution)  # ModelError: the node does not start

@@ -48,17 +48,17 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from framework import codec
-from framework.errors import ModelError
-from framework.messages import Scan, SwapCommit, SwapPrepared, SwapReply, SwapRequest
-from framework.statefile import node_state_dir, read_json, write_atomic, write_json
-from learners_onnx.contract import MAX_MODEL_BYTES
-from learners_onnx.ism import IsmParams
-from sim_pybullet.khepera3 import STEP_S
+from irmap.framework import codec
+from irmap.framework.errors import ModelError
+from irmap.framework.messages import Scan, SwapCommit, SwapPrepared, SwapReply, SwapRequest
+from irmap.framework.statefile import node_state_dir, read_json, write_atomic, write_json
+from irmap.learners_onnx.contract import MAX_MODEL_BYTES
+from irmap.learners_onnx.ism import IsmParams
+from irmap.sim_pybullet.khepera3 import STEP_S
 
 if TYPE_CHECKING:
-    from framework.node import NodeContext
-    from learners_onnx.contract import ServedModel
+    from irmap.framework.node import NodeContext
+    from irmap.learners_onnx.contract import ServedModel
 
 #: Prepared swaps held at once (each holds a loaded model).
 MAX_PREPARED = 4
@@ -188,7 +188,7 @@ class ModelHistory:
 
     def time_step(self, model: ServedModel) -> float:
         """One scan's step of ``model`` in ms (learners_onnx.contract.step_ms); a ModelError when over budget."""
-        from learners_onnx.contract import step_ms
+        from irmap.learners_onnx.contract import step_ms
 
         cfg = self.config
         ms, rows = step_ms(model, cfg.resolution, give_up_ms=max(20 * cfg.max_step_ms, 100.0))
@@ -204,7 +204,7 @@ class ModelHistory:
     # -- the schedule, the history and its file -----------------------------------------------------------------
     def _load_schedule(self, timed: bool) -> list[tuple[float, ServedModel]]:
         """Every scheduled model, loaded, checked and (``timed``) timed now; one ModelError listing all that fail."""
-        from learners_onnx.contract import load_model
+        from irmap.learners_onnx.contract import load_model
 
         cfg = self.config
         out, problems = [], []
@@ -235,7 +235,7 @@ class ModelHistory:
                              [*(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()), fix]) from None
 
     def _restore(self, state: _State) -> None:
-        from learners_onnx.contract import file_hash
+        from irmap.learners_onnx.contract import file_hash
 
         problems = []
         for t in state.history:
@@ -293,7 +293,7 @@ class ModelHistory:
                 del self._loaded[h]
 
     def _serving_for(self, turn: Turn) -> Serving:
-        from learners_onnx.contract import load_model
+        from irmap.learners_onnx.contract import load_model
 
         s = self._loaded.get(turn.hash)
         if s is None:  # a scan answered again after a restart, by a model since replaced
@@ -351,7 +351,7 @@ class ModelHistory:
 
     def prepare(self, key: str, payload: bytes) -> list[SwapPrepared]:
         """Step 1: store, check and time the model sent; a token to commit it. A refusal raises (an error reply)."""
-        from learners_onnx.contract import file_hash, load_model
+        from irmap.learners_onnx.contract import file_hash, load_model
 
         cfg, name = self.config, self.ctx.name
         req = codec.decode_as(SwapRequest, payload)  # DecodeError: the reply says what is wrong with it

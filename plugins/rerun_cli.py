@@ -17,7 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from framework.bus import LOOPBACK
+from irmap.framework.bus import LOOPBACK
 
 #: how long one ``rerun rrd merge`` or ``verify`` may take (s)
 MERGE_TIMEOUT_S = 120.0
@@ -28,7 +28,7 @@ def last_scan(path: Path, recording_id: str) -> int:
     import pyarrow.compute as pc
     from rerun.chunk import RrdReader
 
-    from plugins.rerun_view import ROBOT_ENTITY, SCAN_SEQ
+    from irmap.plugins.rerun_view import ROBOT_ENTITY, SCAN_SEQ
 
     reader = RrdReader(str(path))
     stores = [s for s in reader.recordings() if s.recording_id == recording_id]

@@ -54,13 +54,13 @@ from urllib.parse import quote
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from framework.bus import LOOPBACK, free_port
-from framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, NodeStatus, RunState, Scan
-from framework.node import Node
-from framework.statefile import node_state_dir, read_json, write_json
-from plugins import rerun_cli
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
-from sim_pybullet.world import WorldFile
+from irmap.framework.bus import LOOPBACK, free_port
+from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, NodeStatus, RunState, Scan
+from irmap.framework.node import Node
+from irmap.framework.statefile import node_state_dir, read_json, write_json
+from irmap.plugins import rerun_cli
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.sim_pybullet.world import WorldFile
 
 Port = Annotated[int, Field(ge=0, le=65535)]
 #: at most this long (s) after a stop, messages still queued are recorded (well within a node's grace_s)
@@ -117,7 +117,7 @@ class RerunLoggerNode(Node):
     def setup(self) -> None:
         import rerun as rr
 
-        from plugins.rerun_view import RerunView
+        from irmap.plugins.rerun_view import RerunView
 
         cfg: Config = self.config
         self.restart = int(os.environ.get("IRMAP_RESTART", "0"))
@@ -169,7 +169,7 @@ class RerunLoggerNode(Node):
             self.grpc_url = f"rerun+http://{rerun_cli.host(cfg.bind)}:{port}/proxy"
         self.rec.set_sinks(*sinks)
         if cfg.world is not None:
-            from sim_pybullet.world import ground_truth, load_world
+            from irmap.sim_pybullet.world import ground_truth, load_world
 
             truth = ground_truth(load_world(cfg.world), cfg.resolution)
             self.view.log_world(truth.occupied, truth.origin, truth.resolution)

@@ -53,11 +53,11 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.error_utils import catch_and_log_exceptions
 
-from framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
-from plugins import map_image
-from plugins.occupancy import probability
-from sim_pybullet import khepera3
-from sim_pybullet.sensors import range_from_value
+from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
+from irmap.plugins import map_image
+from irmap.plugins.occupancy import probability
+from irmap.sim_pybullet import khepera3
+from irmap.sim_pybullet.sensors import range_from_value
 
 log = logging.getLogger(__name__)
 

@@ -29,12 +29,12 @@ from pathlib import Path
 
 import pydantic
 
-from framework import codec
-from framework.bus import Bus, Received
-from framework.errors import DecodeError, LaunchError, ModelError
-from framework.messages import Message, SwapCommit, SwapPrepared, SwapReply, SwapRequest
-from framework.sessions import find
-from learners_onnx.contract import MAX_MODEL_BYTES
+from irmap.framework import codec
+from irmap.framework.bus import Bus, Received
+from irmap.framework.errors import DecodeError, LaunchError, ModelError
+from irmap.framework.messages import Message, SwapCommit, SwapPrepared, SwapReply, SwapRequest
+from irmap.framework.sessions import find
+from irmap.learners_onnx.contract import MAX_MODEL_BYTES
 
 #: How long to wait for each answer by default (s): the node answers between two scans, after checking the model.
 DEFAULT_TIMEOUT_S = 30.0

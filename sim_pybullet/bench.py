@@ -23,9 +23,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from framework.bench import Benchmark, pin_one_cpu
-from framework.errors import ManifestError
-from sim_pybullet.khepera3 import STEP_S
+from irmap.framework.bench import Benchmark, pin_one_cpu
+from irmap.framework.errors import ManifestError
+from irmap.sim_pybullet.khepera3 import STEP_S
 
 WORLDS_DIR = Path("deploy") / "worlds"
 DEFAULT_WORLDS = ("demo", "train_square", "test_unstructured")
@@ -66,8 +66,8 @@ def resolve_world(name: str) -> Path:
 
 
 def _make(world, seed: int, v: Variant):
-    from sim_pybullet.sensors import IRCone
-    from sim_pybullet.simulation import Physics, Simulation
+    from irmap.sim_pybullet.sensors import IRCone
+    from irmap.sim_pybullet.simulation import Physics, Simulation
 
     cone = IRCone(rays=v.cone[0], aperture_deg=v.cone[1]) if v.cone else None
     return Simulation(world, seed, physics=Physics(**v.physics), ir_cone=cone)
@@ -123,7 +123,7 @@ def _timed(fn, acc: dict[str, float], key: str):
 
 def breakdown(world, duration_s: float, seed: int = 0) -> tuple[dict[str, float], float]:
     """Wall time per step (s) of the default simulator's parts, and the whole step's."""
-    from sim_pybullet import simulation
+    from irmap.sim_pybullet import simulation
 
     keys = ["controller (Wanderer)", "motors (set_wheels)", "physics (Bullet step)", "pose", "ray geometry",
             "ray cast (Bullet)", "hits to distances", "sensor model (lookup, noise)", "odometry (encoders)"]
@@ -155,7 +155,7 @@ def breakdown(world, duration_s: float, seed: int = 0) -> tuple[dict[str, float]
 
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
-    from sim_pybullet.world import load_world
+    from irmap.sim_pybullet.world import load_world
 
     if args.duration <= 0:
         raise ManifestError("bench sim: --duration must be > 0")

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from framework.errors import ManifestError
-from sim_pybullet import khepera3 as k3
-from sim_pybullet.range_model import (ExponentialFit, Measurements, PolynomialFit, RangeModel, WindowTable,
+from irmap.framework.errors import ManifestError
+from irmap.sim_pybullet import khepera3 as k3
+from irmap.sim_pybullet.range_model import (ExponentialFit, Measurements, PolynomialFit, RangeModel, WindowTable,
                                       WorldRef, save_range_model)
-from sim_pybullet.world import Shape, World, load_world
+from irmap.sim_pybullet.world import Shape, World, load_world
 
 #: Plate distances (m): "every 1 cm ... for distances of 0 to 30 cm" (the paper, section III-B).
 DISTANCES = np.arange(31) / 100.0
@@ -55,7 +55,7 @@ class Readings:
 
 
 def _nearest_shape(world: World, xy: np.ndarray) -> Shape:
-    from sim_pybullet.geometry import disc_polygon_distance
+    from irmap.sim_pybullet.geometry import disc_polygon_distance
 
     def gap(sh: Shape) -> float:
         if sh.polygon is not None:
@@ -78,9 +78,9 @@ def measure(world: World, sensor: str, samples: int, seed: int, distances=DISTAN
     import pybullet as p
     from tqdm import tqdm
 
-    from sim_pybullet.robot import GROUP_OBSTACLE
-    from sim_pybullet.sensors import IRModel
-    from sim_pybullet.simulation import Simulation
+    from irmap.sim_pybullet.robot import GROUP_OBSTACLE
+    from irmap.sim_pybullet.sensors import IRModel
+    from irmap.sim_pybullet.simulation import Simulation
 
     k = k3.IR_NAMES.index(sensor)
     model = IRModel()

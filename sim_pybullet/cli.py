@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from framework.png import write_png
-from sim_pybullet.khepera3 import BODY_RADIUS, PAPER_RESOLUTION
-from sim_pybullet.world import World, ground_truth, load_world, random_world
+from irmap.framework.png import write_png
+from irmap.sim_pybullet.khepera3 import BODY_RADIUS, PAPER_RESOLUTION
+from irmap.sim_pybullet.world import World, ground_truth, load_world, random_world
 
 
 def dump_world(world: World) -> str:

@@ -22,8 +22,8 @@ import math
 
 import numpy as np
 
-from sim_pybullet import khepera3 as k3
-from sim_pybullet.sensors import IRModel
+from irmap.sim_pybullet import khepera3 as k3
+from irmap.sim_pybullet.sensors import IRModel
 
 _IR = IRModel()
 #: Readings mapped to a proximity in [0, 1] on a log scale, which is roughly

@@ -24,19 +24,19 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from framework import codec
-from framework.errors import LaunchError
-from framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
-from framework.node import Node
-from framework.replay import MAX_WINDOW
-from sim_pybullet.khepera3 import STEP_S
+from irmap.framework import codec
+from irmap.framework.errors import LaunchError
+from irmap.framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
+from irmap.framework.node import Node
+from irmap.framework.replay import MAX_WINDOW
+from irmap.sim_pybullet.khepera3 import STEP_S
 
 #: the longest drive a config may ask for: a year of simulated time
 MAX_DURATION_S = 365 * 24 * 3600.0
 
 #: a "running" RunState (with the last scan's number) once per simulated second
 RUN_STATE_EVERY = int(round(1.0 / STEP_S))
-from sim_pybullet.world import WorldFile
+from irmap.sim_pybullet.world import WorldFile
 
 
 class IRConeConfig(BaseModel):
@@ -90,9 +90,9 @@ class SimNode(Node):
     Config = Config
 
     def setup(self) -> None:
-        from sim_pybullet.sensors import IRCone
-        from sim_pybullet.simulation import Simulation
-        from sim_pybullet.world import load_world
+        from irmap.sim_pybullet.sensors import IRCone
+        from irmap.sim_pybullet.simulation import Simulation
+        from irmap.sim_pybullet.world import load_world
 
         cfg: Config = self.config
         self.world = load_world(cfg.world)
@@ -106,7 +106,7 @@ class SimNode(Node):
         self.done_sent = False
         self.ctx.watch(liveliness_key(self.ctx.session), self._on_liveliness)
         # a restarted simulator publishes again from the slowest consumer's progress on
-        self.resume_seq = self.ctx.resume_point(cfg.robot) if self.ctx.restart else 0
+        self.resume_seq = self.ctx.resume_point(cfg.robot, rewind=0) if self.ctx.restart else 0
         for name in self.progress:
             self.progress[name] = self.resume_seq - 1
         self.ctx.serve(RunState.key_pattern(self.ctx.session, robot=cfg.robot), lambda _k, _p: [self._state("running")])
@@ -165,6 +165,13 @@ class SimNode(Node):
         self.ctx.publish(msg)
 
     def run(self) -> int:
+        try:
+            return self._drive()
+        except BaseException:
+            self.crashed = True  # close() must not announce the run's end: its restart goes on with it
+            raise
+
+    def _drive(self) -> int:
         cfg: Config = self.config
         self._wait_alive()
         n_steps = int(round(cfg.duration_s / STEP_S))
@@ -176,8 +183,8 @@ class SimNode(Node):
                 break
             s = self.sim.step()
             self.t = s.t
+            self.ctx.poll()  # every step: a slow publish_every at live pace is no hang
             if step % cfg.publish_every == 0:
-                self.ctx.poll()
                 if self.seq + 1 < self.resume_seq:
                     # before the restart: published already; kept for replay, not sent again
                     self.seq += 1
@@ -208,8 +215,8 @@ class SimNode(Node):
         return 0
 
     def close(self) -> None:
-        if getattr(self, "seq", -1) >= 0 and not self.done_sent:
-            self._run_state("done")  # stopped or failed mid-run: say how far it got
+        if getattr(self, "seq", -1) >= 0 and not self.done_sent and not getattr(self, "crashed", False):
+            self._run_state("done")  # stopped mid-run: say how far it got (a crash is not an end: it restarts)
         sim = getattr(self, "sim", None)
         if sim is not None:
             sim.close()
@@ -217,7 +224,8 @@ class SimNode(Node):
     def metrics(self) -> dict:
         if not hasattr(self, "seq"):
             return {}  # setup failed: nothing ran
-        return {"scans_published": self.seq + 1,
+        # stopped while re-simulating after a restart: what was published before the crash is at least resume_seq
+        return {"scans_published": max(self.seq + 1, self.resume_seq),
                 "sim": {"simulated_s": round(self.t, 6), "world": str(self.config.world), "seed": self.config.seed}}
 
     def status_extra(self) -> dict[str, float]:

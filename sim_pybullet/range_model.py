@@ -17,8 +17,8 @@ import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict
 
-from framework.errors import ManifestError
-from sim_pybullet.khepera3 import IR_MAX_RANGE
+from irmap.framework.errors import ManifestError
+from irmap.sim_pybullet.khepera3 import IR_MAX_RANGE
 
 VERSION = 1
 #: Readings this many standard deviations below their mean still count as

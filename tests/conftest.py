@@ -27,7 +27,7 @@ def _state_dir(tmp_path_factory, monkeypatch):
 @pytest.fixture
 def router():
     """A Zenoh router on a fresh loopback port, multicast scouting off."""
-    from framework.bus import Bus, resolve_listen
+    from irmap.framework.bus import Bus, resolve_listen
 
     endpoints = resolve_listen(["tcp/127.0.0.1:0"])
     bus = Bus.router(endpoints)

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from framework.bus import free_port
-from plugins.rerun_view import UNOBSERVED_RGB
+from irmap.framework.bus import free_port
+from irmap.plugins.rerun_view import UNOBSERVED_RGB
 
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
@@ -74,7 +74,7 @@ class Launch:
     """``irmap launch`` in the background, its output collected line by line."""
 
     def __init__(self, out: Path, session: str, *sets: str, only: list[str] | None = None):
-        args = [sys.executable, "-m", "framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
+        args = [sys.executable, "-m", "irmap.framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
                 "--session", session, *(["--only", *only] if only else [])]
         for s in sets:
             args += ["--set", s]

@@ -22,6 +22,8 @@ import numpy as np
 import pytest
 from conftest import wait_until
 
+from irmap.framework.replay import CHECKPOINT_LEAD
+
 REPO = Path(__file__).resolve().parents[2]
 SCANS = 1250  # 20 simulated s, one scan per 16 ms step
 
@@ -55,14 +57,15 @@ nodes:
 """
 
 
-def start(tmp: Path, session: str, realtime: bool = False) -> tuple[subprocess.Popen, Path, Path]:
+def start(tmp: Path, session: str, realtime: bool = False, *sets: str) -> tuple[subprocess.Popen, Path, Path]:
     manifest = tmp / f"{session}.yaml"
     manifest.write_text(MANIFEST.format(session=session, repo=REPO, realtime=str(realtime).lower()))
     out = tmp / session
     log = tmp / f"{session}.log"
     # a registry of its own: a module-scoped fixture runs before the autouse one that sets it
     env = dict(os.environ, IRMAP_STATE_DIR=str(tmp / f"state-{session}"))
-    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(out),
+                             *(a for v in sets for a in ("--set", v))],
                             stdout=open(log, "w"), stderr=subprocess.STDOUT, cwd=REPO, env=env)
     return proc, out, log
 
@@ -131,7 +134,12 @@ def test_sigkill_of_any_one_node_loses_nothing_and_changes_no_bit(tmp_path, undi
     if victim == "grid":
         seq = int(re.search(r"restored checkpoint \d+: every stream up to scan (\d+)", log).group(1))
     else:
-        seq = int(re.search(r"restarted: resuming at scan (\d+)", log).group(1))
+        found = re.search(r"restarted: resuming at scan (\d+) \(slowest progress heard (\d+), rewound by up to (\d+)",
+                          log)
+        resume, seq, rewind = map(int, found.groups())
+        # a learner goes back far enough for the grid's next restart to find its patches; the sim does not
+        assert (resume, rewind) == (max(0, seq + 1 - CHECKPOINT_LEAD), CHECKPOINT_LEAD) if victim != "sim" \
+            else (resume, rewind) == (seq + 1, 0)
     assert 0 < seq < SCANS - 1
 
 
@@ -164,7 +172,7 @@ def test_ctrl_c_mid_run_leaves_a_summary_that_adds_up(tmp_path):
 
 
 def test_sigkill_of_the_launcher_leaves_parts_the_next_command_merges_into_a_summary_that_adds_up(tmp_path):
-    from framework.sessions import pid_alive
+    from irmap.framework.sessions import pid_alive
 
     proc, out, log = start(tmp_path, "orphaned")
     wait_until(lambda: (out / "state" / "grid" / "checkpoint.npz").exists(), 120, "the grid's first checkpoint")
@@ -175,7 +183,7 @@ def test_sigkill_of_the_launcher_leaves_parts_the_next_command_merges_into_a_sum
     wait_until(lambda: not any(pid_alive(p) for p in pids), 60, "every node stopped")
     assert not (out / "metrics.json").exists()
     env = dict(os.environ, IRMAP_STATE_DIR=str(tmp_path / "state-orphaned"))
-    nodes = subprocess.run([sys.executable, "-m", "framework.cli", "nodes"], capture_output=True, text=True,
+    nodes = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "nodes"], capture_output=True, text=True,
                            cwd=REPO, env=env, timeout=60)
     assert nodes.returncode == 2 and "no irmap session is running" in nodes.stderr  # the stale entry is gone
     assert list((tmp_path / "state-orphaned").glob("*.json")) == []
@@ -187,3 +195,30 @@ def test_sigkill_of_the_launcher_leaves_parts_the_next_command_merges_into_a_sum
         s = m["streams"][name]
         assert s["scans_integrated"] + s["scans_lost"] == published, s
     assert (out / "maps" / "classic.npz").exists()  # the grid wrote its maps as it stopped
+
+
+def test_a_simulator_that_fails_by_exception_is_not_taken_for_the_end_of_the_run(tmp_path, undisturbed):
+    """The grid frozen past the simulator's stall timeout: the simulator fails (exit 2) and restarts; its failure
+    must not tell the grid the run is over, or every later patch would be refused as after its end."""
+    proc, out, log = start(tmp_path, "stall", False, "sim.stall_timeout_s=2", "grid.hang_timeout_s=60")
+    grid = pid_of(out, "grid")
+    wait_until(lambda: (out / "state" / "grid" / "checkpoint.npz").exists(), 120, "the grid's first checkpoint")
+    os.kill(grid, signal.SIGSTOP)
+    try:
+        wait_until(lambda: "sim exited (code 2); restarting" in log.read_text(), 60, "the simulator's stall")
+    finally:
+        os.kill(grid, signal.SIGCONT)
+    assert proc.wait(timeout=300) == 0, log.read_text()
+    assert "no progress from the consumers for 2 s" in log.read_text()
+    assert_nothing_lost(out, undisturbed, "sim", "code 2")
+
+
+def test_a_grid_killed_as_the_run_ends_is_restarted_and_writes_its_maps(tmp_path, undisturbed):
+    """Killed once the simulator has finished (its part of the metrics is written): the session is ending,
+    yet the grid comes back, catches up from its checkpoint and the replay, and writes every map."""
+    proc, out, log = start(tmp_path, "late")
+    grid = pid_of(out, "grid")
+    wait_until(lambda: (out / "metrics" / "sim.json").exists(), 300, "the end of the run")
+    os.kill(grid, signal.SIGKILL)
+    assert proc.wait(timeout=300) == 0, log.read_text()
+    assert_nothing_lost(out, undisturbed, "grid", "signal 9")

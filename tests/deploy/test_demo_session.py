@@ -11,15 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plugins.occupancy import load_npz, probability
-from sim_pybullet.world import ground_truth, load_world
+from irmap.plugins.occupancy import load_npz, probability
+from irmap.sim_pybullet.world import ground_truth, load_world
 
 REPO = Path(__file__).resolve().parents[2]
 RERUN = Path(sys.executable).parent / "rerun"
 
 
 def run_demo(out: Path, *sets: str, session: str) -> subprocess.CompletedProcess:
-    args = [sys.executable, "-m", "framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
+    args = [sys.executable, "-m", "irmap.framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
             "--session", session]
     for s in sets:
         args += ["--set", s]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from framework.cli import main
+from irmap.framework.cli import main
 
 REPO = Path(__file__).resolve().parents[2]
 MANIFESTS = sorted(p for p in (REPO / "deploy").glob("*.yaml"))
@@ -24,7 +24,7 @@ def test_each_manifest_checks(manifest, monkeypatch, capsys):
 
 @pytest.mark.parametrize("manifest", MANIFESTS, ids=lambda p: p.name)
 def test_every_shipped_node_is_restarted_on_failure(manifest, monkeypatch):
-    from framework.manifest import load_manifest
+    from irmap.framework.manifest import load_manifest
 
     monkeypatch.chdir(REPO)
     m = load_manifest(manifest)

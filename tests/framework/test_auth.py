@@ -22,11 +22,11 @@ from pathlib import Path
 import pytest
 from conftest import wait_until
 
-from framework import codec
-from framework.bus import AUTH_ENV, Bus, Credentials, resolve_listen
-from framework.errors import BusError, LaunchError
-from framework.messages import NodeStatus, Progress, liveliness_key, node_of
-from framework.sessions import SessionEntry, find, register, state_dir
+from irmap.framework import codec
+from irmap.framework.bus import AUTH_ENV, Bus, Credentials, resolve_listen
+from irmap.framework.errors import BusError, LaunchError
+from irmap.framework.messages import NodeStatus, Progress, liveliness_key, node_of
+from irmap.framework.sessions import SessionEntry, find, register, state_dir
 
 THIRDPARTY = Path(__file__).parent / "thirdparty"
 
@@ -41,7 +41,7 @@ def launch(tmp_path: Path, manifest: str, *args: str, name: str = "m") -> tuple[
     path = tmp_path / f"{name}.yaml"
     path.write_text(textwrap.dedent(manifest))
     out, log = tmp_path / f"out-{name}", tmp_path / f"{name}.log"
-    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(path), "--out", str(out), *args],
+    proc = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(path), "--out", str(out), *args],
                             stdout=log.open("w"), stderr=subprocess.STDOUT, env=env())
     return proc, out, log
 
@@ -129,7 +129,7 @@ def test_a_registry_open_to_others_is_made_private_and_one_of_another_user_refus
     reg.mkdir()
     reg.chmod(0o755)
     monkeypatch.setenv("IRMAP_STATE_DIR", str(reg))
-    with caplog.at_level(logging.WARNING, logger="framework.sessions"):
+    with caplog.at_level(logging.WARNING, logger="irmap.framework.sessions"):
         register(entry())
     assert stat.S_IMODE(reg.stat().st_mode) == 0o700
     assert [r.getMessage() for r in caplog.records] == [
@@ -143,7 +143,7 @@ def test_a_registry_open_to_others_is_made_private_and_one_of_another_user_refus
 
 
 def test_a_joining_launcher_takes_the_sessions_credentials_and_registers_beside_it(tmp_path, monkeypatch):
-    from framework.sessions import credentials_for
+    from irmap.framework.sessions import credentials_for
 
     monkeypatch.setenv("IRMAP_STATE_DIR", str(tmp_path / "reg"))
     with pytest.raises(LaunchError) as none:
@@ -226,7 +226,7 @@ def test_an_intruder_without_the_credentials_gets_nothing_and_injects_nothing(tm
                 member_token.undeclare()
             assert seen_inside == []
             # `irmap nodes` finds the session and its credentials in the registry
-            nodes = subprocess.run([sys.executable, "-m", "framework.cli", "nodes"], capture_output=True, text=True,
+            nodes = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "nodes"], capture_output=True, text=True,
                                    timeout=60, env=env())
             assert nodes.returncode == 0, nodes.stderr
             assert "session auth1: 2 live node(s)" in nodes.stdout
@@ -260,7 +260,7 @@ SPLIT = """\
 
 
 def test_a_second_launcher_joins_with_the_first_ones_credentials(tmp_path):
-    from framework.bus import free_port
+    from irmap.framework.bus import free_port
 
     port = free_port()
     a, out_a, log_a = launch(tmp_path, SPLIT, "--only", "counter", "--set", f"bus.listen=[tcp/127.0.0.1:{port}]",

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import importlib
 from importlib.metadata import EntryPoint
 
 import pytest
 
-from framework import bench
-from framework.cli import build_parser
-from framework.errors import PluginError
+from irmap.framework import bench
+from irmap.framework.cli import build_parser
+from irmap.framework.errors import PluginError
 
 
 def ep(name: str, value: str) -> EntryPoint:
@@ -16,9 +17,9 @@ def ep(name: str, value: str) -> EntryPoint:
 
 
 def test_a_benchmark_that_does_not_fit_is_refused_at_load_naming_it():
-    assert bench.load(ep("sim", "sim_pybullet.bench:BENCHMARK")) is __import__("sim_pybullet.bench").bench.BENCHMARK
-    with pytest.raises(PluginError, match=r"benchmark 'odd' \(framework.bench:GROUP\) is a str, not a"):
-        bench.load(ep("odd", "framework.bench:GROUP"))
+    assert bench.load(ep("sim", "irmap.sim_pybullet.bench:BENCHMARK")) is importlib.import_module("irmap.sim_pybullet.bench").BENCHMARK
+    with pytest.raises(PluginError, match=r"benchmark 'odd' \(irmap.framework.bench:GROUP\) is a str, not a"):
+        bench.load(ep("odd", "irmap.framework.bench:GROUP"))
     with pytest.raises(PluginError, match=r"benchmark 'gone': cannot load no_such_module:X") as exc:
         bench.load(ep("gone", "no_such_module:X"))
     assert "ModuleNotFoundError" in str(exc.value)

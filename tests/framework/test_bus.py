@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from framework.bus import Bus
+from irmap.framework.bus import Bus
 
 
 def wait_until(pred, timeout=10.0):

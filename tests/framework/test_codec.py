@@ -8,9 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from framework import codec
-from framework.errors import DecodeError
-from framework.messages import (MESSAGES, IsmPatch, MapSnapshot, NodeStatus, Progress, RunState, Scan, SwapCommit,
+from irmap.framework import codec
+from irmap.framework.errors import DecodeError
+from irmap.framework.messages import (MESSAGES, IsmPatch, MapSnapshot, NodeStatus, Progress, RunState, Scan, SwapCommit,
                                 SwapPrepared, SwapReply, SwapRequest)
 
 

@@ -19,11 +19,11 @@ from pathlib import Path
 import pytest
 from conftest import wait_until
 
-from framework import codec
-from framework.bus import Bus
-from framework.errors import DecodeError
-from framework.messages import NodeStatus, Progress, liveliness_key
-from framework.sessions import find
+from irmap.framework import codec
+from irmap.framework.bus import Bus
+from irmap.framework.errors import DecodeError
+from irmap.framework.messages import NodeStatus, Progress, liveliness_key
+from irmap.framework.sessions import find
 
 THIRDPARTY = Path(__file__).parent / "thirdparty"
 
@@ -43,7 +43,7 @@ def launch(tmp_path: Path, manifest: str, *args: str, name: str = "m",
     e = env()
     if state_dir is not None:
         e["IRMAP_STATE_DIR"] = str(state_dir)
-    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(path), "--out", str(out), *args],
+    proc = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(path), "--out", str(out), *args],
                             stdout=log, stderr=subprocess.STDOUT, env=e)
     return proc, out, tmp_path / f"{name}.log"
 
@@ -220,7 +220,7 @@ def test_stopping_the_launcher_leaves_no_process_behind(tmp_path, sig):
     else:
         # the nodes wrote their parts as they stopped; the next irmap call reaps the stale entry and merges them
         assert not (out / "metrics.json").exists()
-        from framework.sessions import running as live
+        from irmap.framework.sessions import running as live
 
         assert live() == []
         merged = json.loads((out / "metrics.json").read_text())
@@ -272,22 +272,22 @@ def test_cli_nodes_and_echo_find_the_running_session(tmp_path):
     try:
         _children_of_session(w, ["ticker", "counter"])
         w.pid("counter")
-        nodes = subprocess.run([sys.executable, "-m", "framework.cli", "nodes"], capture_output=True, text=True,
+        nodes = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "nodes"], capture_output=True, text=True,
                                timeout=60, env=env())
         assert nodes.returncode == 0, nodes.stderr
         assert "session intro: 2 live node(s)" in nodes.stdout
         assert [line.split()[0] for line in nodes.stdout.splitlines()[2:]] == ["counter", "ticker"]
-        as_json = subprocess.run([sys.executable, "-m", "framework.cli", "nodes", "--json"], capture_output=True,
+        as_json = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "nodes", "--json"], capture_output=True,
                                  text=True, timeout=60, env=env())
         listed = json.loads(as_json.stdout)
         assert listed["session"] == "intro" and [n["node"] for n in listed["nodes"]] == ["counter", "ticker"]
         assert {n["node"]: n["pid"] for n in listed["nodes"]}["counter"] == w.pid("counter")
-        echo = subprocess.run([sys.executable, "-m", "framework.cli", "echo", "t/progress/ticker", "--count", "3",
+        echo = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "echo", "t/progress/ticker", "--count", "3",
                                "--timeout", "30"], capture_output=True, text=True, timeout=60, env=env())
         assert echo.returncode == 0, echo.stderr
         lines = echo.stdout.splitlines()
         assert len(lines) == 3 and all(l.startswith("irmap/intro/t/progress/ticker Progress robot='t'") for l in lines)
-        endless = subprocess.Popen([sys.executable, "-m", "framework.cli", "echo", "t/progress/ticker"],
+        endless = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "echo", "t/progress/ticker"],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env())
         time.sleep(1.0)
     finally:
@@ -296,14 +296,14 @@ def test_cli_nodes_and_echo_find_the_running_session(tmp_path):
     # an echo with neither --count nor --timeout ends with its session
     assert endless.wait(timeout=30) == 0
     assert "session intro has ended" in endless.stderr.read()
-    none = subprocess.run([sys.executable, "-m", "framework.cli", "nodes"], capture_output=True, text=True,
+    none = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "nodes"], capture_output=True, text=True,
                           timeout=60, env=env())
     assert none.returncode == 2 and "no irmap session is running" in none.stderr
 
 
 def test_only_splits_a_session_across_two_launchers(tmp_path, monkeypatch):
     """Two launchers (as on two machines) run one session: B's router joins A's; B's ticker ends both."""
-    from framework.bus import free_port
+    from irmap.framework.bus import free_port
 
     port = free_port()
     manifest = TWO.replace("session: iso", "session: split")

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from framework.cli import main
-from framework.errors import ManifestError
-from framework.manifest import load_manifest
+from irmap.framework.cli import main
+from irmap.framework.errors import ManifestError
+from irmap.framework.manifest import load_manifest
 
 REPO = Path(__file__).resolve().parents[2]
 WORLD = REPO / "deploy/worlds/demo.yaml"
@@ -128,7 +128,7 @@ def test_check_cli_prints_problems_without_traceback(tmp_path, capsys):
 def test_launch_of_broken_manifest_starts_nothing(tmp_path):
     path = write(tmp_path, GOOD.replace("kind: grid", "kind: nope"))
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "framework.cli", "launch", str(path), "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(path), "--out", str(out)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert f"{path}:10 nodes.grid.kind: unknown node kind 'nope'" in proc.stderr

@@ -7,10 +7,10 @@ import threading
 
 import numpy as np
 
-from framework import codec
-from framework.bus import Received
-from framework.messages import Progress, Scan
-from framework.node import NodeContext
+from irmap.framework import codec
+from irmap.framework.bus import Received
+from irmap.framework.messages import Progress, Scan
+from irmap.framework.node import NodeContext
 
 
 class FakeBus:

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from framework.cli import main
-from framework.errors import LaunchError
-from framework.outdir import check_out_dir
-from framework.sessions import running
+from irmap.framework.cli import main
+from irmap.framework.errors import LaunchError
+from irmap.framework.outdir import check_out_dir
+from irmap.framework.sessions import running
 
 THIRDPARTY = Path(__file__).parent / "thirdparty"
 HINT = "give another folder with --out DIR (the default is out/<session>)"
@@ -83,7 +83,7 @@ def test_an_out_folder_of_a_live_session_is_refused_whatever_its_name(tmp_path):
     (tmp_path / "second.yaml").write_text(IDLE.format(name="second"))
     out = tmp_path / "shared"
     log = open(tmp_path / "first.log", "w")
-    first = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(tmp_path / "first.yaml"),
+    first = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(tmp_path / "first.yaml"),
                               "--out", str(out)], stdout=log, stderr=subprocess.STDOUT, env=_env())
     try:
         deadline = time.monotonic() + 60  # a safety net: the registry entry and the run spec come within seconds
@@ -95,7 +95,7 @@ def test_an_out_folder_of_a_live_session_is_refused_whatever_its_name(tmp_path):
         before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in (out / ".run").glob("*.json")
                   if not p.name.endswith(".hb.json")}
         # the same folder by a relative path, from another working directory
-        second = subprocess.run([sys.executable, "-m", "framework.cli", "launch", str(tmp_path / "second.yaml"),
+        second = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(tmp_path / "second.yaml"),
                                  "--out", "shared"], capture_output=True, text=True, timeout=60, env=_env(),
                                 cwd=tmp_path)
         assert second.returncode == 2, second.stderr

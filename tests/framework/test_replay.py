@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from framework import codec
-from framework.bus import Bus
-from framework.messages import ReplayRequest, Scan
-from framework.node import NodeContext
-from framework.replay import GAP_TRIES, REPLAY_DEPTH, OrderedStream, ReplayRing
+from irmap.framework import codec
+from irmap.framework.bus import Bus
+from irmap.framework.messages import ReplayRequest, Scan
+from irmap.framework.node import NodeContext
+from irmap.framework.replay import GAP_TRIES, REPLAY_DEPTH, OrderedStream, ReplayRing
 
 
 def scan(seq: int) -> Scan:
@@ -39,7 +39,7 @@ class Harness:
     def __init__(self, start=0):
         self.delivered, self.fetches, self.lost = [], [], []
         self.s = OrderedStream("k", start, lambda m: self.delivered.append(m.seq),
-                               lambda a, b: self.fetches.append((a, b)), lambda first, n: self.lost.append((first, n)))
+                               lambda a, b, delay=0.0: self.fetches.append((a, b)), lambda first, n: self.lost.append((first, n)))
 
 
 def test_in_order_messages_pass_and_duplicates_are_dropped_and_counted():
@@ -77,7 +77,7 @@ def test_a_partial_replay_skips_only_the_missing_part():
     h.s.offer(scan(20))
     for seq in (15, 16, 17, 18, 19):
         h.s.offer(scan(seq), replayed=True)
-    h.s.fetched(10, 19, 5)
+    h.s.fetched(10, 19, 5, 15, 19)
     assert h.s.lost == 5 and h.lost == [(10, 5)]
     assert h.delivered == [15, 16, 17, 18, 19, 20]
 
@@ -162,7 +162,7 @@ def test_a_replay_query_from_a_raw_client_gets_the_range_in_order(router, tmp_pa
 
 @pytest.mark.parametrize("restart", ["0", "1"])
 def test_resume_point_is_zero_fresh_and_the_slowest_progress_after_a_restart(router, tmp_path, monkeypatch, restart):
-    from framework.messages import Progress
+    from irmap.framework.messages import Progress
 
     others = context(router, "others", tmp_path)
     monkeypatch.setenv("IRMAP_RESTART", restart)
@@ -180,7 +180,9 @@ def test_resume_point_is_zero_fresh_and_the_slowest_progress_after_a_restart(rou
 
         t = threading.Thread(target=heartbeat)
         t.start()
-        assert me.resume_point("k3", wait_s=1.0) == (42 if restart == "1" else 0)
+        assert me.resume_point("k3", wait_s=1.0, rewind=0) == (42 if restart == "1" else 0)
+        # by default it goes back CHECKPOINT_LEAD scans more: here past the start of the run
+        assert me.resume_point("k3", wait_s=1.0) == 0
         t.join()
     finally:
         others.bus.close()
@@ -188,7 +190,7 @@ def test_resume_point_is_zero_fresh_and_the_slowest_progress_after_a_restart(rou
 
 
 def test_a_silent_stream_asks_for_what_may_have_slipped_by_once_a_second():
-    from framework.replay import IDLE_FETCH_S
+    from irmap.framework.replay import IDLE_FETCH_S
 
     h = Harness(start=7)
     t0 = h.s.last_activity
@@ -216,3 +218,16 @@ def test_a_refused_live_copy_asks_for_the_publishers_and_a_refused_replay_is_los
     assert h.delivered == [5, 7] and h.s.lost == 1 and h.lost == [(6, 1)]
     h.s.refused(3, replayed=False)  # older than the stream: nothing to ask
     assert h.fetches == [(5, 5), (6, 6)]
+
+
+def test_replies_cut_short_of_the_gap_are_asked_again_not_counted_lost():
+    h = Harness(start=0)
+    h.s.offer(scan(10))
+    for seq in (0, 1, 2):  # a reply set cut by the query's timeout: the ring holds 3..9 too
+        h.s.offer(scan(seq), replayed=True)
+    h.s.fetched(0, 9, 3, 0, 2)
+    assert h.fetches == [(0, 9), (3, 9)] and h.s.lost == 0
+    for seq in range(3, 10):
+        h.s.offer(scan(seq), replayed=True)
+    h.s.fetched(3, 9, 7, 3, 9)
+    assert h.delivered == list(range(11)) and h.s.lost == 0

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from framework.errors import ManifestError
-from framework.yamlconf import MAX_BYTES, MAX_DEPTH, MAX_NODES, SourceMap, apply_override, load_yaml, parse_yaml
+from irmap.framework.errors import ManifestError
+from irmap.framework.yamlconf import MAX_BYTES, MAX_DEPTH, MAX_NODES, SourceMap, apply_override, load_yaml, parse_yaml
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -31,7 +31,7 @@ def _limited() -> None:
 
 def irmap(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
     # The timeout is a safety net against a hang, not a measurement.
-    return subprocess.run([sys.executable, "-m", "framework.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "irmap.framework.cli", *args], capture_output=True, text=True,
                           timeout=60, preexec_fn=_limited, cwd=cwd)
 
 

@@ -10,9 +10,9 @@ import pytest
 onnx = pytest.importorskip("onnx")
 torch = pytest.importorskip("torch")
 
-from framework.errors import IrmapError, ModelError  # noqa: E402
-from learners_onnx.contract import META_KEYS, file_hash, load_model, metadata  # noqa: E402
-from learners_onnx.features import get_feature_set  # noqa: E402
+from irmap.framework.errors import IrmapError, ModelError  # noqa: E402
+from irmap.learners_onnx.contract import META_KEYS, file_hash, load_model, metadata  # noqa: E402
+from irmap.learners_onnx.features import get_feature_set  # noqa: E402
 
 # the legacy TorchScript exporter (no onnxscript here) warns that it is deprecated
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -113,7 +113,7 @@ def test_a_valid_torch_model_loads_and_predicts_its_softmax(tmp_path):
 
 
 def test_real_features_of_a_scan_go_through(tmp_path):
-    from learners_onnx.features import cells_in_range
+    from irmap.learners_onnx.features import cells_in_range
 
     path = save(gaussian_nb()[1], tmp_path / "nb.onnx", meta())
     served = load_model(path)
@@ -220,8 +220,8 @@ class _Counting:
 
 
 def test_step_ms_times_one_scans_cells_in_range_and_keeps_the_best_of_its_runs(tmp_path):
-    from learners_onnx.contract import STEP_PROBE_RUNS, step_ms
-    from learners_onnx.features import cells_in_range
+    from irmap.learners_onnx.contract import STEP_PROBE_RUNS, step_ms
+    from irmap.learners_onnx.features import cells_in_range
 
     served = load_model(save(gaussian_nb()[1], tmp_path / "nb.onnx", meta()))
     n_cells = len(cells_in_range(np.zeros(3), 0.025))

@@ -1,4 +1,4 @@
-"""learners_onnx.dataset: a tiny dataset is deterministic per seed, its labels are the ground truth."""
+"""irmap.learners_onnx.dataset: a tiny dataset is deterministic per seed, its labels are the ground truth."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from learners_onnx.dataset import Dataset, DatasetError, make_dataset, register, run_standalone
-from learners_onnx.features import cells_in_range
-from sim_pybullet.khepera3 import PAPER_RESOLUTION
-from sim_pybullet.world import ground_truth, load_world, random_world
+from irmap.learners_onnx.dataset import Dataset, DatasetError, make_dataset, register, run_standalone
+from irmap.learners_onnx.features import cells_in_range
+from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.sim_pybullet.world import ground_truth, load_world, random_world
 
 REPO = Path(__file__).resolve().parents[2]
 SQUARE = REPO / "deploy" / "worlds" / "train_square.yaml"

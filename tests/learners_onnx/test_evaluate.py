@@ -3,7 +3,7 @@
 import math
 import re
 
-from framework.cli import main
+from irmap.framework.cli import main
 
 
 def test_evaluate_writes_table_and_figure(tmp_path):

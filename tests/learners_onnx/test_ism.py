@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from learners_onnx.ism import DEFAULT_GAIN, IsmParams, scan_logodds
-from plugins.occupancy import DEFAULT_CLAMP, TiledGrid, probability
+from irmap.learners_onnx.ism import DEFAULT_GAIN, IsmParams, scan_logodds
+from irmap.plugins.occupancy import DEFAULT_CLAMP, TiledGrid, probability
 
 RES = 0.025
 

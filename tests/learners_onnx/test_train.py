@@ -1,4 +1,4 @@
-"""learners_onnx.train: each learner's ONNX file computes what the trained model computes, to the contract."""
+"""irmap.learners_onnx.train: each learner's ONNX file computes what the trained model computes, to the contract."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import onnx
 import pytest
 
-from learners_onnx.dataset import make_dataset, run_standalone
-from learners_onnx.features import get_feature_set
-from learners_onnx.train import LEARNERS, TrainError, fit_platt, onnx_proba, onnx_session, register, train_model
+from irmap.learners_onnx.dataset import make_dataset, run_standalone
+from irmap.learners_onnx.features import get_feature_set
+from irmap.learners_onnx.train import LEARNERS, TrainError, fit_platt, onnx_proba, onnx_session, register, train_model
 
 REPO = Path(__file__).resolve().parents[2]
 SQUARE = REPO / "deploy" / "worlds" / "train_square.yaml"
@@ -64,7 +64,7 @@ def test_nn_on_beam_features(tiny):
 
 
 def test_contract_accepts_the_file(tiny, tmp_path):
-    from learners_onnx.contract import load_model
+    from irmap.learners_onnx.contract import load_model
 
     data, _ = train_model(tiny, "dt", "paper", seed=0)
     path = tmp_path / "dt.onnx"

@@ -1,4 +1,4 @@
-"""learners_onnx.tune: the search fuses as the grid does, keeps its best, and the file carries it to the node."""
+"""irmap.learners_onnx.tune: the search fuses as the grid does, keeps its best, and the file carries it to the node."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import numpy as np
 import onnx
 import pytest
 
-from learners_onnx.contract import ISM_KEY, load_model
-from learners_onnx.dataset import make_dataset
-from learners_onnx.ism import IsmParams, scan_logodds
-from learners_onnx.train import train_model
-from learners_onnx.tune import TuneError, _Fusion, candidates, register, tune
-from plugins.occupancy import DEFAULT_CLAMP, TiledGrid, fitness, probability
+from irmap.learners_onnx.contract import ISM_KEY, load_model
+from irmap.learners_onnx.dataset import make_dataset
+from irmap.learners_onnx.ism import IsmParams, scan_logodds
+from irmap.learners_onnx.train import train_model
+from irmap.learners_onnx.tune import TuneError, _Fusion, candidates, register, tune
+from irmap.plugins.occupancy import DEFAULT_CLAMP, TiledGrid, fitness, probability
 
 REPO = Path(__file__).resolve().parents[2]
 SQUARE = REPO / "deploy" / "worlds" / "train_square.yaml"
@@ -94,8 +94,8 @@ def test_tune_refuses_data_recorded_at_another_scan_rate(data, tmp_path):
 
 
 def test_a_model_with_a_broken_ism_prop_is_refused_with_the_reason(data, tmp_path):
-    from framework.errors import ModelError
-    from learners_onnx.tune import with_ism
+    from irmap.framework.errors import ModelError
+    from irmap.learners_onnx.tune import with_ism
 
     d, _ = data
     bad = tmp_path / "bad.onnx"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from framework.cli import main
+from irmap.framework.cli import main
 
 NUM = r"(\d+)\s+(\d+\.\d{3})"
 

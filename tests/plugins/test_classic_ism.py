@@ -1,4 +1,4 @@
-"""plugins.classic_ism: the hand-written inverse sensor model (Figure 9(a))."""
+"""irmap.plugins.classic_ism: the hand-written inverse sensor model (Figure 9(a))."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import numpy as np
 import pydantic
 import pytest
 
-from framework.messages import IsmPatch
-from plugins.classic import Config, build_ism
-from plugins.classic_ism import (CLEAR_RANGE, INFORMATIVE_RANGE, L_FREE, L_OCC, MAX_RANGE_SIGMA, ClassicISM,
+from irmap.framework.messages import IsmPatch
+from irmap.plugins.classic import Config, build_ism
+from irmap.plugins.classic_ism import (CLEAR_RANGE, INFORMATIVE_RANGE, L_FREE, L_OCC, MAX_RANGE_SIGMA, ClassicISM,
                                  range_from_value)
-from sim_pybullet.range_model import load_range_model
-from sim_pybullet.khepera3 import IR_HEADING, IR_LOOKUP, IR_MAX_RANGE, IR_XY, PAPER_RESOLUTION
+from irmap.sim_pybullet.range_model import load_range_model
+from irmap.sim_pybullet.khepera3 import IR_HEADING, IR_LOOKUP, IR_MAX_RANGE, IR_XY, PAPER_RESOLUTION
 
 RES = PAPER_RESOLUTION
 FAR = 8.0  # between the table's last two values (10 and 7): nothing in range

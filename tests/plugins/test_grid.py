@@ -43,7 +43,7 @@ def test_hostile_patches_are_refused_by_reason_and_lose_no_real_scan(tmp_path):
     state = tmp_path / "registry"
     env = dict(os.environ, IRMAP_STATE_DIR=str(state))
     out = tmp_path / "out"
-    launcher = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(out)],
+    launcher = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(out)],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env)
     try:
         entry = state / "hostile.json"
@@ -79,7 +79,7 @@ def test_hostile_patches_are_refused_by_reason_and_lose_no_real_scan(tmp_path):
 def test_an_extent_whose_snapshots_cannot_fit_is_refused_at_check(tmp_path):
     manifest = tmp_path / "m.yaml"
     manifest.write_text(MANIFEST.format(session="big", repo=REPO, duration=1))
-    proc = subprocess.run([sys.executable, "-m", "framework.cli", "check", str(manifest),
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "check", str(manifest),
                            "--set", "grid.extent=[-100, -100, 100, 100]"], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 2
     assert "m.yaml:16 nodes.grid.config: extent [-100.0, -100.0, 100.0, 100.0] m at 0.025 m makes snapshots of " \
@@ -87,7 +87,7 @@ def test_an_extent_whose_snapshots_cannot_fit_is_refused_at_check(tmp_path):
 
 
 def test_the_checkpoint_round_trips_every_tile_bit_for_bit(tmp_path):
-    from plugins.occupancy import TiledGrid
+    from irmap.plugins.occupancy import TiledGrid
 
     rng = np.random.default_rng(3)
     g = TiledGrid(0.025)
@@ -107,7 +107,7 @@ def test_a_stream_whose_every_patch_is_refused_is_lost_not_stalled_and_the_launc
     manifest = tmp_path / "m.yaml"
     manifest.write_text(MANIFEST.format(session="refused", repo=REPO, duration=3).replace("realtime: true",
                                                                                           "realtime: false"))
-    proc = subprocess.run([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(tmp_path / "o"),
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(tmp_path / "o"),
                            "--set", "grid.extent=[5, 5, 6, 6]"], capture_output=True, text=True, cwd=REPO,
                           timeout=200, env=dict(os.environ, IRMAP_STATE_DIR=str(tmp_path / "registry")))
     assert proc.returncode == 3, proc.stdout + proc.stderr

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from plugins.occupancy import load_npz
+from irmap.plugins.occupancy import load_npz
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -24,11 +24,11 @@ nodes:
   classic: {{kind: classic}}
   grid: {{kind: grid, config: {{learners: [classic]}}}}
 """)
-    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out",
+    proc = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out",
                              str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         def cli(*args):
-            return subprocess.run([sys.executable, "-m", "framework.cli", "map", *args], capture_output=True,
+            return subprocess.run([sys.executable, "-m", "irmap.framework.cli", "map", *args], capture_output=True,
                                   text=True, timeout=60)
 
         deadline = time.monotonic() + 60

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plugins.onnx_learner import DEFAULT_GAIN, Config
+from irmap.plugins.onnx_learner import DEFAULT_GAIN, Config
 
 REPO = Path(__file__).resolve().parents[2]
 RES = 0.025
@@ -54,9 +54,9 @@ def trained(tmp_path_factory) -> Path:
     from skl2onnx.common.data_types import FloatTensorType
     from sklearn.naive_bayes import GaussianNB
 
-    from learners_onnx.contract import metadata
-    from learners_onnx.dataset import make_dataset
-    from learners_onnx.features import get_feature_set
+    from irmap.learners_onnx.contract import metadata
+    from irmap.learners_onnx.dataset import make_dataset
+    from irmap.learners_onnx.features import get_feature_set
 
     ds = make_dataset([REPO / "deploy/worlds/train_square.yaml"], duration_s=4.0, every=4, resolution=RES)
     fs = get_feature_set("beams", 1)
@@ -75,14 +75,14 @@ def trained(tmp_path_factory) -> Path:
 def kind_env(tmp_path: Path) -> dict[str, str]:
     """The environment of a launch; declares the kind's entry point if the installed metadata predates it
     (an editable install keeps the entry points of its last `pip install -e .`)."""
-    from framework.plugins import known_kinds
+    from irmap.framework.plugins import known_kinds
 
     env = dict(os.environ)
     if "onnx_learner" not in known_kinds():
         dist = tmp_path / "kinds" / "irmap_onnx_kind-0.dist-info"
         dist.mkdir(parents=True, exist_ok=True)
         (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: irmap-onnx-kind\nVersion: 0\n")
-        (dist / "entry_points.txt").write_text('[irmap.nodes]\nonnx_learner = plugins.onnx_learner\n')
+        (dist / "entry_points.txt").write_text('[irmap.nodes]\nonnx_learner = irmap.plugins.onnx_learner\n')
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(dist.parent), env.get("PYTHONPATH")]))
     return env
 
@@ -104,13 +104,13 @@ def launch(tmp_path: Path, model: Path, session: str) -> tuple[subprocess.Comple
             config: {{learners: [learned], world: deploy/worlds/demo.yaml}}
     """))
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(out)],
                           capture_output=True, text=True, timeout=170, cwd=REPO, env=kind_env(tmp_path))
     return proc, out
 
 
 def test_a_session_integrates_every_scan_with_the_files_hash(tmp_path, trained):
-    from learners_onnx.contract import file_hash
+    from irmap.learners_onnx.contract import file_hash
 
     proc, out = launch(tmp_path, trained, "onnx-ok")
     log = proc.stdout + proc.stderr
@@ -145,8 +145,8 @@ def test_serving_imports_neither_torch_nor_sklearn(trained):
     code = textwrap.dedent(f"""\
         import sys
         import numpy as np
-        import plugins.onnx_learner
-        from learners_onnx.contract import load_model
+        import irmap.plugins.onnx_learner
+        from irmap.learners_onnx.contract import load_model
         m = load_model({str(trained)!r})
         m.predict(np.zeros((3, m.n_inputs), np.float32))
         bad = sorted(k for k in sys.modules if k.split('.')[0] in ('torch', 'sklearn', 'skl2onnx', 'onnx'))
@@ -158,8 +158,8 @@ def test_serving_imports_neither_torch_nor_sklearn(trained):
 
 def test_a_model_is_served_with_its_tuned_ism_unless_the_config_says_otherwise(tmp_path):
     """_ism_of: the model's irmap.ism, field by field overridden by the config; defaults for an untuned model."""
-    from learners_onnx.ism import IsmParams
-    from plugins.onnx_learner import OnnxLearnerNode
+    from irmap.learners_onnx.ism import IsmParams
+    from irmap.plugins.onnx_learner import OnnxLearnerNode
 
     class Model:
         ism = IsmParams(gain=0.05, max_abs_logodds=2.0, free_below=0.02, occupied_above=0.6)

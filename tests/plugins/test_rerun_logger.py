@@ -22,12 +22,12 @@ import numpy as np
 import pytest
 import rerun_cli
 
-from framework import codec
-from framework.bus import Received, free_port
-from framework.messages import IsmPatch, MapQuality, MapSnapshot, Scan
-from framework.node import NodeContext
-from plugins.rerun_logger import Config, RerunLoggerNode
-from sim_pybullet import khepera3
+from irmap.framework import codec
+from irmap.framework.bus import Received, free_port
+from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Scan
+from irmap.framework.node import NodeContext
+from irmap.plugins.rerun_logger import Config, RerunLoggerNode
+from irmap.sim_pybullet import khepera3
 
 REPO = Path(__file__).resolve().parents[2]
 RERUN_CLI = Path(sys.executable).parent / "rerun"
@@ -177,7 +177,7 @@ def test_swaps_are_events_maps_are_rate_bounded_and_the_viewer_is_served(tmp_pat
 def test_a_real_session_records_every_entity_of_the_blueprint_and_serves_it(tmp_path: Path) -> None:
     out = tmp_path / "out"
     done = subprocess.run(
-        [sys.executable, "-m", "framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
+        [sys.executable, "-m", "irmap.framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
          "--session", "rerun-logger", "--set", "sim.duration_s=12", "--set", "rerun.serve=true",
          "--set", "rerun.grpc_port=0", "--set", "rerun.web_port=0"],
         cwd=REPO, capture_output=True, text=True, timeout=180)
@@ -387,10 +387,10 @@ def _found(find, session: str):
 def test_a_logger_killed_mid_session_leaves_one_verified_recording_and_no_viewer(tmp_path: Path) -> None:
     """SIGKILL of the served logger mid-run: its web viewer goes with it, the restart policy brings it back, and
     the session ends with one session.rrd under one recording id, lacking exactly the scans counted as the gap."""
-    from framework import codec
-    from framework.bus import Bus
-    from framework.messages import NodeStatus
-    from framework.sessions import find
+    from irmap.framework import codec
+    from irmap.framework.bus import Bus
+    from irmap.framework.messages import NodeStatus
+    from irmap.framework.sessions import find
 
     session, out, scans = "rerun-crash", tmp_path / "out", 750  # 12 simulated s of 16 ms steps, in real time
     manifest = tmp_path / "crash.yaml"
@@ -406,7 +406,7 @@ def test_a_logger_killed_mid_session_leaves_one_verified_recording_and_no_viewer
     }}))
     log = tmp_path / "launch.log"
     with log.open("w") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(out)],
+        proc = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(out)],
                                 stdout=log_file, stderr=subprocess.STDOUT, cwd=REPO)
     try:
         entry = _wait_until(lambda: _found(find, session), "the session registered")

@@ -25,10 +25,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.error_utils import strict_mode
 
-from framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
-from plugins.occupancy import probability
-from plugins.rerun_view import QUALITY_FIELDS, SIM_TIME, UNOBSERVED_RGB, RerunView, ir_range, map_rgb
-from sim_pybullet import khepera3
+from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
+from irmap.plugins.occupancy import probability
+from irmap.plugins.rerun_view import QUALITY_FIELDS, SIM_TIME, UNOBSERVED_RGB, RerunView, ir_range, map_rgb
+from irmap.sim_pybullet import khepera3
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
 LEARNERS = ("classic", "mlp")
@@ -170,7 +170,7 @@ def test_garbage_is_counted_not_raised(caplog: pytest.LogCaptureFixture) -> None
         lambda: view.log_text(None),
         lambda: view.log_world(np.zeros(5), (0.0, 0.0), RES),
     ]
-    with caplog.at_level(logging.DEBUG, logger="plugins.rerun_view"), warnings.catch_warnings(record=True) as seen:
+    with caplog.at_level(logging.DEBUG, logger="irmap.plugins.rerun_view"), warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
         for call in calls:
             assert call() is None
@@ -184,7 +184,7 @@ def test_garbage_is_counted_not_raised(caplog: pytest.LogCaptureFixture) -> None
 
 def test_data_rerun_rejects_is_counted_not_warned(monkeypatch: pytest.MonkeyPatch) -> None:
     view = RerunView(rr.RecordingStream("irmap", recording_id="rejected"))
-    monkeypatch.setattr("plugins.rerun_view._prob_colors", lambda logodds: "not a colour")
+    monkeypatch.setattr("irmap.plugins.rerun_view._prob_colors", lambda logodds: "not a colour")
     rng = np.random.default_rng(1)
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")

@@ -20,14 +20,14 @@ import numpy as np
 import pytest
 from conftest import wait_until
 
-from framework import codec
-from framework.bus import Bus
-from framework.errors import ModelError
-from framework.messages import (IsmPatch, NodeStatus, Progress, RunState, Scan, SwapCommit, SwapRequest,
+from irmap.framework import codec
+from irmap.framework.bus import Bus
+from irmap.framework.errors import ModelError
+from irmap.framework.messages import (IsmPatch, NodeStatus, Progress, RunState, Scan, SwapCommit, SwapRequest,
                                 liveliness_key, node_of)
-from learners_onnx.contract import file_hash
-from plugins.onnx_learner import Config
-from plugins.onnx_swap import HORIZON_SCANS
+from irmap.learners_onnx.contract import file_hash
+from irmap.plugins.onnx_learner import Config
+from irmap.plugins.onnx_swap import HORIZON_SCANS
 
 REPO = Path(__file__).resolve().parents[2]
 MODELS = REPO / "learners_onnx/models"
@@ -103,10 +103,10 @@ class LiveSession:
         self._cond = threading.Condition()
 
     def __enter__(self) -> LiveSession:
-        from framework.sessions import find
+        from irmap.framework.sessions import find
 
         self._log_file = self.log.open("w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "launch", str(self.manifest), "--out",
+        self.proc = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "launch", str(self.manifest), "--out",
                                       str(self.out)], stdout=self._log_file, stderr=subprocess.STDOUT, cwd=REPO)
         deadline = time.monotonic() + 60
         entry = None
@@ -191,7 +191,7 @@ class LiveSession:
 
 
 def irmap_swap(session: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "framework.cli", "swap", *args, "--session", session],
+    return subprocess.run([sys.executable, "-m", "irmap.framework.cli", "swap", *args, "--session", session],
                           capture_output=True, text=True, timeout=120, cwd=REPO)
 
 
@@ -260,14 +260,14 @@ def test_a_file_over_the_size_limit_is_refused_before_a_byte_of_it_is_read(tmp_p
     huge = tmp_path / "huge.onnx"
     with huge.open("wb") as f:
         f.truncate(64 * 2**30)  # sparse: 64 GiB that take no disk; reading it would take the memory
-    r = subprocess.run([sys.executable, "-m", "framework.cli", "swap", "nn", str(huge)],
+    r = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "swap", "nn", str(huge)],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
     assert (r.returncode, r.stdout) == (2, ""), r.stdout + r.stderr
     assert r.stderr == (f"error: {huge}: 68719476736 bytes, over the limit of 16777216 bytes; nothing was read or "
                         f"sent\n  the limit is --max-bytes (default 16777216, 16 MiB); the node has its own, "
                         f"max_model_bytes in its config (the same default): raise both to swap a bigger model\n")
     # the limit is the one given; no session is looked for before the file passes it
-    r = subprocess.run([sys.executable, "-m", "framework.cli", "swap", "nn", str(B), "--max-bytes", "8000"],
+    r = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "swap", "nn", str(B), "--max-bytes", "8000"],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 2 and r.stderr.startswith(
         f"error: {B}: 8628 bytes, over the limit of 8000 bytes; nothing was read or sent\n"), r.stderr
@@ -343,7 +343,7 @@ def test_when_the_commit_is_answered_late_the_cli_asks_again_and_says_what_the_n
             try:
                 # B: time to answer once thawed; C: frozen for its 3 tries, within Zenoh's 10 s lease
                 wait = "2" if model == B else "1"
-                cli = subprocess.Popen([sys.executable, "-m", "framework.cli", "swap", "nn", "--commit", token,
+                cli = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "swap", "nn", "--commit", token,
                                         "--timeout", wait, "--session", "swap-late"], cwd=REPO, text=True,
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
                 errors = []
@@ -424,8 +424,8 @@ def test_a_learner_killed_after_swaps_comes_back_serving_its_model_with_every_sw
 
 
 def node_with(tmp_path: Path, router: list[str], **config):
-    from framework.node import NodeContext
-    from plugins.onnx_learner import OnnxLearnerNode
+    from irmap.framework.node import NodeContext
+    from irmap.plugins.onnx_learner import OnnxLearnerNode
 
     bus = Bus.client(router)
     node = OnnxLearnerNode(NodeContext(session="s", name="nn", kind="onnx_learner", bus=bus, out_dir=tmp_path,

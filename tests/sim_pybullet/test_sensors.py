@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_pybullet.khepera3 import IR_LOOKUP
-from sim_pybullet.sensors import IRCone, IRModel
+from irmap.sim_pybullet.khepera3 import IR_LOOKUP
+from irmap.sim_pybullet.sensors import IRCone, IRModel
 
 N = 10_000
 M = IRModel()

@@ -22,7 +22,7 @@ nodes:
     config: {{world: {REPO / 'deploy/worlds/demo.yaml'}, duration_s: 2.0, realtime: true, seed: 3}}
 """)
     started = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "framework.cli", "launch", str(manifest), "--out", str(tmp_path / "out")],
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(tmp_path / "out")],
                           capture_output=True, text=True, timeout=120)
     wall = time.monotonic() - started
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim_pybullet import khepera3 as k3
-from sim_pybullet.sensors import IRCone, IRModel
-from sim_pybullet.simulation import PHYSICS_BEFORE, Physics, Simulation
-from sim_pybullet.world import World, load_world
+from irmap.sim_pybullet import khepera3 as k3
+from irmap.sim_pybullet.sensors import IRCone, IRModel
+from irmap.sim_pybullet.simulation import PHYSICS_BEFORE, Physics, Simulation
+from irmap.sim_pybullet.world import World, load_world
 
 WORLDS = Path(__file__).resolve().parents[2] / "deploy" / "worlds"
 STEPS_60S = round(60 / k3.STEP_S)
@@ -294,7 +294,7 @@ def test_physics_before_is_still_selectable():
 def test_sim_node_config_takes_an_ir_cone():
     from pydantic import ValidationError
 
-    from sim_pybullet.node import Config
+    from irmap.sim_pybullet.node import Config
 
     base = {"world": str(WORLDS / "demo.yaml")}
     assert Config.model_validate(base).ir_cone is None
@@ -308,7 +308,7 @@ def test_sim_node_config_takes_an_ir_cone():
 
 
 def test_bench_sim_prints_each_worlds_rtf_and_ratios(capsys):
-    from framework.cli import main
+    from irmap.framework.cli import main
 
     rc = main(["bench", "sim", "--duration", "0.4", "--worlds", "demo", str(WORLDS / "calibration.yaml"),
                "--variants", "before", "cone", "--no-pin", "--breakdown"])

@@ -13,9 +13,9 @@ import numpy as np
 import pydantic
 import pytest
 
-from framework.errors import ManifestError
-from sim_pybullet import world as world_mod
-from sim_pybullet.world import Arena, Box, Start, World, ground_truth, load_world, random_world
+from irmap.framework.errors import ManifestError
+from irmap.sim_pybullet import world as world_mod
+from irmap.sim_pybullet.world import Arena, Box, Start, World, ground_truth, load_world, random_world
 
 REPO = Path(__file__).resolve().parents[2]
 WORLDS = REPO / "deploy" / "worlds"
