@@ -11,6 +11,7 @@
 # *_plus: ours (sensor-relative "beams" features, the square and six generated
 # arenas). Each model is served with the inverse-sensor-model parameters
 # `irmap tune` fitted for it on its training arenas (learners_onnx/models/README.md).
+# Paths below are relative to this file's folder (deploy/), wherever irmap runs.
 session: compare
 nodes:
   sim:
@@ -18,7 +19,7 @@ nodes:
     restart: {policy: on-failure}   # a restarted sim continues the same drive
     ends_session: true
     config:
-      world: deploy/worlds/test_unstructured.yaml
+      world: worlds/test_unstructured.yaml
       duration_s: 120
       seed: 1
       realtime: false
@@ -28,48 +29,48 @@ nodes:
     kind: classic
     restart: {policy: on-failure}
     config:
-      range_model: deploy/range_model.json
+      range_model: range_model.json
   nb:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/nb.onnx}
+    config: {model: ../learners_onnx/models/nb.onnx}
   dt:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/dt.onnx}
+    config: {model: ../learners_onnx/models/dt.onnx}
   ada:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/ada.onnx}
+    config: {model: ../learners_onnx/models/ada.onnx}
   nn:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/nn.onnx}
+    config: {model: ../learners_onnx/models/nn.onnx}
   nb_plus:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/nb_plus.onnx}
+    config: {model: ../learners_onnx/models/nb_plus.onnx}
   dt_plus:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/dt_plus.onnx}
+    config: {model: ../learners_onnx/models/dt_plus.onnx}
   ada_plus:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/ada_plus.onnx}
+    config: {model: ../learners_onnx/models/ada_plus.onnx}
   nn_plus:
     kind: onnx_learner
     restart: {policy: on-failure}
-    config: {model: learners_onnx/models/nn_plus.onnx}
+    config: {model: ../learners_onnx/models/nn_plus.onnx}
   grid:
     kind: grid
     restart: {policy: on-failure}   # checkpointed: a restarted grid resumes, nothing lost
     config:
       learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
-      world: deploy/worlds/test_unstructured.yaml
+      world: worlds/test_unstructured.yaml
   rerun:
     kind: rerun
     restart: {policy: on-failure}
     config:
       learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
-      world: deploy/worlds/test_unstructured.yaml
+      world: worlds/test_unstructured.yaml

@@ -6,6 +6,7 @@
 #
 #   irmap check deploy/demo.yaml
 #   irmap launch deploy/demo.yaml --out out/demo [--set sim.duration_s=30]
+# Paths below are relative to this file's folder (deploy/), wherever irmap runs.
 session: demo
 nodes:
   sim:
@@ -13,7 +14,7 @@ nodes:
     restart: {policy: on-failure}   # a restarted sim continues the same drive
     ends_session: true          # the session ends when the run is over
     config:
-      world: deploy/worlds/demo.yaml
+      world: worlds/demo.yaml
       duration_s: 60
       seed: 1
       realtime: false           # as fast as the consumers allow (flow control)
@@ -23,26 +24,26 @@ nodes:
     kind: classic
     restart: {policy: on-failure}
     config:
-      range_model: deploy/range_model.json   # made by `irmap calibrate` (docs/calibration.md)
+      range_model: range_model.json   # made by `irmap calibrate` (docs/calibration.md)
   nn:
     kind: onnx_learner
     restart: {policy: on-failure}
     config:
-      model: learners_onnx/models/nn.onnx   # the paper's protocol: `make models`, learners_onnx/models/README.md
+      model: ../learners_onnx/models/nn.onnx   # the paper's protocol: `make models`, learners_onnx/models/README.md
   nn_plus:
     kind: onnx_learner
     restart: {policy: on-failure}
     config:
-      model: learners_onnx/models/nn_plus.onnx   # ours: beams features, generated arenas
+      model: ../learners_onnx/models/nn_plus.onnx   # ours: beams features, generated arenas
   grid:
     kind: grid
     restart: {policy: on-failure}   # checkpointed: a restarted grid resumes, nothing lost
     config:
       learners: [classic, nn, nn_plus]
-      world: deploy/worlds/demo.yaml
+      world: worlds/demo.yaml
   rerun:
     kind: rerun
     restart: {policy: on-failure}
     config:
       learners: [classic, nn, nn_plus]
-      world: deploy/worlds/demo.yaml
+      world: worlds/demo.yaml

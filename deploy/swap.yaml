@@ -8,6 +8,7 @@
 #
 #   irmap launch deploy/swap.yaml --out out/swap
 #   irmap swap nn learners_onnx/models/dt.onnx      # or by hand, while a session runs
+# Paths below are relative to this file's folder (deploy/), wherever irmap runs.
 session: swap
 nodes:
   sim:
@@ -15,7 +16,7 @@ nodes:
     restart: {policy: on-failure}   # a restarted sim continues the same drive
     ends_session: true
     config:
-      world: deploy/worlds/demo.yaml
+      world: worlds/demo.yaml
       duration_s: 60
       seed: 1
       realtime: false
@@ -25,23 +26,23 @@ nodes:
     kind: classic
     restart: {policy: on-failure}
     config:
-      range_model: deploy/range_model.json
+      range_model: range_model.json
   nn:
     kind: onnx_learner
     restart: {policy: on-failure}
     config:
-      model: learners_onnx/models/nn.onnx
+      model: ../learners_onnx/models/nn.onnx
       swap:
-        - {at_s: 30, model: learners_onnx/models/nn_plus.onnx}
+        - {at_s: 30, model: ../learners_onnx/models/nn_plus.onnx}
   grid:
     kind: grid
     restart: {policy: on-failure}   # checkpointed: a restarted grid resumes, nothing lost
     config:
       learners: [classic, nn]
-      world: deploy/worlds/demo.yaml
+      world: worlds/demo.yaml
   rerun:
     kind: rerun
     restart: {policy: on-failure}
     config:
       learners: [classic, nn]
-      world: deploy/worlds/demo.yaml
+      world: worlds/demo.yaml

@@ -27,6 +27,7 @@ COMMANDS_GROUP = "irmap.commands"
 
 EPILOG = """\
 examples:
+  irmap examples                    # the shipped sessions; `irmap launch demo` runs one from any folder
   irmap check deploy/demo.yaml
   irmap launch deploy/demo.yaml --out out/demo --set sim.duration_s=30
   irmap nodes                       # live nodes of the running session
@@ -35,14 +36,17 @@ examples:
 
 
 def _add_manifest_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("manifest", type=Path, help="the session's YAML manifest, e.g. deploy/demo.yaml")
+    p.add_argument("manifest", type=Path, help="the session's YAML manifest, e.g. deploy/demo.yaml, or the name "
+                                                 "of a shipped one (irmap examples), e.g. demo")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE.KEY=VALUE",
                    help="override a node's config value (repeatable), e.g. --set sim.duration_s=30")
 
 
 def cmd_check(args: argparse.Namespace) -> int:
     from irmap.framework.manifest import load_manifest
+    from irmap.framework.paths import manifest_path
 
+    args.manifest = manifest_path(args.manifest)
     m = load_manifest(args.manifest, args.overrides)
     print(f"{args.manifest}: ok: session {m.session!r}, nodes: "
           + ", ".join(f"{n} ({s.kind})" for n, s in m.nodes.items()))
@@ -53,14 +57,34 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from irmap.framework.launcher import launch
     from irmap.framework.manifest import load_manifest
     from irmap.framework.outdir import check_out_dir
+    from irmap.framework.paths import manifest_path
 
     overrides = list(args.overrides)
     if args.session:
         overrides.append(f"session={args.session}")
-    m = load_manifest(args.manifest, overrides, args.only or [])
+    m = load_manifest(manifest_path(args.manifest), overrides, args.only or [])
     # resolved: the registry then holds an absolute path that other launches can compare with theirs
     out = check_out_dir(args.out or Path("out") / m.session)
     return launch(m, out, args.only or [], args.log_level)
+
+
+def cmd_examples(args: argparse.Namespace) -> int:
+    from irmap.framework.paths import shipped_manifests
+
+    rows = []
+    for name, path in shipped_manifests().items():
+        lines = [line[1:].strip() for line in path.read_text().splitlines() if line.startswith("#")]
+        about = " ".join(lines).split(". ")[0].rstrip(".") if lines else ""
+        rows.append((name, path, about if len(about) <= 100 else about[:99].rsplit(" ", 1)[0] + " ..."))
+    if args.json:
+        import json
+
+        print(json.dumps([{"name": n, "path": str(p), "about": a} for n, p, a in rows], indent=2))
+        return 0
+    for name, path, about in rows:
+        print(f"{name:<10} {about}")
+    print(f"\nrun one with: irmap launch NAME (the files are in {path.parent})")
+    return 0
 
 
 def _client(session: str | None) -> tuple[Bus, str, int]:
@@ -183,6 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--session", help="override the session name (to run the same manifest twice at once)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("examples", help="list the shipped session manifests (run one: irmap launch NAME)",
+                       description="The manifests irmap ships (demo, compare, swap): give a name to check or launch. "
+                                   "Paths inside a manifest are relative to its folder.")
+    p.add_argument("--json", action="store_true", help="print JSON (name, path, about)")
+    p.set_defaults(func=cmd_examples)
 
     p = sub.add_parser("nodes", help="list the live nodes of a running session with their counters")
     p.add_argument("--session", help="which session, when several run")

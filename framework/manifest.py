@@ -8,8 +8,8 @@
       sim:
         kind: sim
         ends_session: true
-        restart: {policy: never}
-        config: {world: deploy/worlds/demo.yaml, duration_s: 60}
+        restart: {policy: on-failure}
+        config: {world: worlds/demo.yaml, duration_s: 60}   # relative to the manifest's folder
 
 Validation is two-staged, both with file:line errors: the manifest's own
 structure, then each node's ``config`` against its kind's ``Config``. Nothing
@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from irmap.framework.errors import ManifestError, PluginError
 from irmap.framework.messages import Name
+from irmap.framework.paths import InFile
 from irmap.framework.plugins import load_kind
 from irmap.framework.yamlconf import apply_override, load_yaml, problems_from, validate
 
@@ -41,7 +42,7 @@ class BusSpec(BaseModel):
     #: other routers to join (a session spanning machines)
     connect: list[str] = Field(default_factory=list)
     #: a Zenoh configuration file (json5) to start from
-    zenoh_config: pydantic.FilePath | None = None
+    zenoh_config: Annotated[pydantic.FilePath, InFile] | None = None
 
     @pydantic.field_validator("listen", "connect")
     @classmethod
@@ -117,6 +118,16 @@ def parse_set(item: str) -> tuple[tuple[str, ...], str]:
     return ("nodes", parts[0], "config") + parts[1:], value
 
 
+def _override_paths_from_cwd(data: dict, loc: tuple) -> None:
+    """A ``--set`` value naming a file that exists from the current folder is that file (typed in a shell)."""
+    cur = data
+    for key in loc[:-1]:
+        cur = cur.get(key) if isinstance(cur, dict) else None
+    value = cur.get(loc[-1]) if isinstance(cur, dict) else None
+    if isinstance(value, str) and value and not Path(value).is_absolute() and Path(value).exists():
+        cur[loc[-1]] = str(Path(value).resolve())
+
+
 def load_manifest(path: str | Path, overrides: list[str] = (), only: list[str] = ()) -> Manifest:
     """Load, override and validate a manifest and every node config in it."""
     data, smap = load_yaml(path)
@@ -128,7 +139,10 @@ def load_manifest(path: str | Path, overrides: list[str] = (), only: list[str] =
             known = ", ".join(data.get("nodes") or {}) or "(none)"
             raise ManifestError(f"--set {item}: no node named {loc[1]!r}", [f"nodes in {path}: {known}"])
         apply_override(data, smap, loc, value, f"--set {item}")
-    manifest = validate(Manifest, data, smap, what=f"{path}: invalid manifest")
+        _override_paths_from_cwd(data, loc)
+    # relative paths in the manifest resolve from its folder, wherever the command runs
+    context = {"base_dir": Path(path).resolve().parent}
+    manifest = validate(Manifest, data, smap, what=f"{path}: invalid manifest", context=context)
     unknown_only = [n for n in only if n not in manifest.nodes]
     if unknown_only:
         raise ManifestError(f"--only: no node named {', '.join(unknown_only)}", [f"nodes: {', '.join(manifest.nodes)}"])
@@ -142,7 +156,7 @@ def load_manifest(path: str | Path, overrides: list[str] = (), only: list[str] =
             problems.extend(f"  {p}" for p in exc.problems)
             continue
         try:
-            manifest.configs[name] = node_cls.Config.model_validate(spec.config)
+            manifest.configs[name] = node_cls.Config.model_validate(spec.config, context=context)
         except pydantic.ValidationError as exc:
             problems.extend(problems_from(exc, node_cls.Config, smap, loc + ("config",)))
     if problems:

@@ -317,10 +317,14 @@ def problems_from(
     return out
 
 
-def validate(model: type[M], data: Any, smap: SourceMap, prefix: Loc = (), what: str | None = None) -> M:
-    """Validate ``data`` as ``model``; raise :class:`ManifestError` naming every problem."""
+def validate(model: type[M], data: Any, smap: SourceMap, prefix: Loc = (), what: str | None = None,
+             context: dict | None = None) -> M:
+    """Validate ``data`` as ``model``; raise :class:`ManifestError` naming every problem.
+
+    ``context`` is pydantic's validation context (``{"base_dir": ...}``:
+    relative paths resolve from the file's folder, framework/paths.py)."""
     try:
-        return model.model_validate(data)
+        return model.model_validate(data, context=context)
     except pydantic.ValidationError as exc:
         raise ManifestError(what or f"{smap.file}: invalid", problems_from(exc, model, smap, prefix)) from None
 

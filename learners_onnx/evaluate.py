@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from irmap.framework.paths import shipped
+
 #: the paper's Table 2: MSE, fitness all, fitness occupied, time step (s)
 PAPER = {
     "nb": ("Naive Bayes", 0.1504, 0.7822, 0.2879, 1.23),
@@ -49,8 +51,8 @@ def paper_row(stream: str):
 
 
 DEFAULT_MODELS = ["nb", "dt", "ada", "nn", "nb_plus", "dt_plus", "ada_plus", "nn_plus"]
-MODELS_DIR = Path("learners_onnx/models")
-RANGE_MODEL = "deploy/range_model.json"
+MODELS_DIR = Path(__file__).resolve().parent / "models"  # the shipped models, in the source tree or the wheel
+RANGE_MODEL = str(shipped("range_model.json"))
 #: Figure 9 panels per row.
 FIGURE_COLUMNS = 5
 #: log-odds standing in for p = 1 / p = 0 (probability() clips at |l| = 40)
@@ -58,6 +60,7 @@ _HARD = 100.0
 
 
 def build_manifest(world: str, duration: float, seed: int, models: list[str]) -> dict:
+    world = str(Path(world).resolve())  # the manifest lives in the output folder: its paths must not be relative
     learners = ["classic", *models]
     nodes: dict = {
         "sim": {"kind": "sim", "ends_session": True,
@@ -66,7 +69,7 @@ def build_manifest(world: str, duration: float, seed: int, models: list[str]) ->
         "classic": {"kind": "classic", "config": {"range_model": RANGE_MODEL}},
     }
     for m in models:
-        nodes[m] = {"kind": "onnx_learner", "config": {"model": str(MODELS_DIR / f"{m}.onnx")}}
+        nodes[m] = {"kind": "onnx_learner", "config": {"model": str((MODELS_DIR / f"{m}.onnx").resolve())}}
     nodes["grid"] = {"kind": "grid", "config": {"learners": learners, "world": world}}
     return {"session": "evaluate", "nodes": nodes}
 
@@ -238,7 +241,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="the paper's Table 2 and Figure 9: every learner on one session",
                        description="Run one simulated session feeding the classic model and every learner the "
                                    "same scans, then write DIR/table2.md and DIR/figure9.png.")
-    p.add_argument("--world", default="deploy/worlds/test_unstructured.yaml", help="world file")
+    p.add_argument("--world", default=str(shipped("worlds/test_unstructured.yaml")), help="world file (default: the shipped test_unstructured)")
     p.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
     p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
     p.add_argument("--models", nargs="+", default=DEFAULT_MODELS, metavar="NAME",

@@ -103,7 +103,7 @@ class GridNode:
         manifest = workdir / "grid.yaml"
         manifest.write_text(
             f"session: {self.session}\nbus: {{listen: [{self.endpoint}]}}\nnodes:\n  grid:\n    kind: grid\n"
-            f"    config: {{learners: [{STREAM}], world: {str(world)!r}, resolution: {resolution!r}}}\n")
+            f"    config: {{learners: [{STREAM}], world: {str(Path(world).resolve())!r}, resolution: {resolution!r}}}\n")
         self.log = workdir / "launch.log"
         # the launcher (the router) gets every CPU this process was given, not the one it is pinned to
         mine = os.sched_getaffinity(0) if cpus else None

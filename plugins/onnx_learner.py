@@ -86,6 +86,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FilePath, field_validator
 
 from irmap.framework.messages import IsmPatch, Name, Progress, Scan, SwapCommit, SwapRequest
+from irmap.framework.paths import InFile
 from irmap.framework.node import Node
 from irmap.learners_onnx.contract import MAX_MODEL_BYTES
 from irmap.learners_onnx.ism import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
@@ -117,14 +118,14 @@ class ScheduledSwap(BaseModel):
     #: simulated time (the Scan's ``t``, s): the model takes over at the first scan with t >= at_s
     at_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
     #: the .onnx file, checked against the contract in setup()
-    model: FilePath
+    model: Annotated[FilePath, InFile]
 
 
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     #: the .onnx file (learners_onnx/contract.py)
-    model: FilePath
+    model: Annotated[FilePath, InFile]
     robot: Name = "k3"
     resolution: Annotated[float, Field(gt=0)] = PAPER_RESOLUTION
     #: which pose places the patch: the true pose (the paper assumes known poses) or odometry

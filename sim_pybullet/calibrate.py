@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from irmap.framework.errors import ManifestError
+from irmap.framework.paths import shipped
 from irmap.sim_pybullet import khepera3 as k3
 from irmap.sim_pybullet.range_model import (ExponentialFit, Measurements, PolynomialFit, RangeModel, WindowTable,
                                       WorldRef, save_range_model)
@@ -41,7 +42,7 @@ PAPER_R2 = 0.9888
 #: The ray must report the plate within this of where it was put (m); Bullet
 #: reports 0 for a ray that starts less than 1 mm from a face, so only d = 0 is that close.
 RAY_TOLERANCE = 1e-6
-DEFAULT_WORLD = Path("deploy/worlds/calibration.yaml")
+DEFAULT_WORLD = shipped("worlds/calibration.yaml")
 DEFAULT_OUT = Path("out/calibration")
 
 

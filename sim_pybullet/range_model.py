@@ -18,6 +18,7 @@ import pydantic
 from pydantic import BaseModel, ConfigDict
 
 from irmap.framework.errors import ManifestError
+from irmap.framework.paths import InFile
 from irmap.sim_pybullet.khepera3 import IR_MAX_RANGE
 
 VERSION = 1
@@ -169,4 +170,4 @@ def _valid_range_model_file(path: Path) -> Path:
 
 #: A config field naming a range model file: it must exist and be valid, so that
 #: ``irmap check`` catches a broken one before anything starts.
-RangeModelFile = Annotated[pydantic.FilePath, pydantic.AfterValidator(_valid_range_model_file)]
+RangeModelFile = Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_valid_range_model_file)]

@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, PlainValidator
 from pydantic_core import PydanticCustomError
 
 from irmap.framework.errors import ManifestError
+from irmap.framework.paths import InFile
 from irmap.framework.yamlconf import SourceMap, load_model, validate
 from irmap.sim_pybullet.geometry import cells_overlapping_polygon, disc_polygon_distance, is_simple, rect, signed_area
 from irmap.sim_pybullet.khepera3 import BODY_RADIUS
@@ -280,7 +281,7 @@ def _valid_world_file(path: Path) -> Path:
 
 #: A config field naming a world file: it must exist and be a valid world, so
 #: that ``irmap check`` catches a broken world before anything starts.
-WorldFile = Annotated[pydantic.FilePath, pydantic.AfterValidator(_valid_world_file)]
+WorldFile = Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_valid_world_file)]
 
 
 @dataclass(frozen=True)

@@ -61,3 +61,43 @@ def test_version_is_the_distributions():
     out = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "--version"], capture_output=True, text=True,
                          timeout=60, cwd="/")
     assert out.returncode == 0 and out.stdout.strip() == f"irmap {version('irmap')}"
+
+
+def test_the_wheel_alone_runs_the_demo_from_an_empty_folder(tmp_path):
+    """Built, installed without the source tree into a fresh venv (its dependencies taken from this one), it finds
+    its shipped manifest by name, and the manifest its worlds, range model and models beside it."""
+    import site
+    import venv
+
+    wheels = tmp_path / "wheels"
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+                            "-w", str(wheels), str(REPO)], capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stderr
+    env_dir = tmp_path / "fresh"
+    venv.create(env_dir, with_pip=True)
+    py = env_dir / "bin" / "python"
+    [wheel] = wheels.glob("irmap-*.whl")
+    installed = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)],
+                               capture_output=True, text=True, timeout=300)
+    assert installed.returncode == 0, installed.stderr
+    fresh_site = subprocess.run([str(py), "-c", "import site; print(site.getsitepackages()[0])"],
+                                capture_output=True, text=True).stdout.strip()
+    # the dependencies (zenoh, pybullet, onnxruntime, rerun...) from this venv, not its editable irmap: a path
+    # line adds a folder without running the .pth files in it
+    Path(fresh_site, "deps.pth").write_text("\n".join(site.getsitepackages()) + "\n")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    env = {"PATH": f"{env_dir / 'bin'}:/usr/bin:/bin", "HOME": str(tmp_path), "CI": "1",
+           "IRMAP_STATE_DIR": str(tmp_path / "registry")}
+    where = subprocess.run([str(py), "-c", "import irmap.framework, sys; print(irmap.framework.__file__); "
+                                           "print(sorted(m for m in sys.modules if m.split('.')[0] == 'framework'))"],
+                           capture_output=True, text=True, cwd=empty, env=env)
+    assert where.stdout.splitlines() == [str(Path(fresh_site, "irmap", "framework", "__init__.py")), "[]"], where.stderr
+    irmap = str(env_dir / "bin" / "irmap")
+    listed = subprocess.run([irmap, "examples"], capture_output=True, text=True, cwd=empty, env=env, timeout=120)
+    assert listed.returncode == 0 and listed.stdout.split()[0:1] == ["compare"], listed.stdout + listed.stderr
+    run = subprocess.run([irmap, "launch", "demo", "--set", "sim.duration_s=3", "--out", "out"],
+                         capture_output=True, text=True, cwd=empty, env=env, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "scans published 188; classic: integrated 188, lost 0" in run.stdout
+    assert {p.name for p in (empty / "out" / "maps").glob("*.npz")} == {"classic.npz", "nn.npz", "nn_plus.npz"}

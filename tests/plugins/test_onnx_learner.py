@@ -95,13 +95,13 @@ def launch(tmp_path: Path, model: Path, session: str) -> tuple[subprocess.Comple
           sim:
             kind: sim
             ends_session: true
-            config: {{world: deploy/worlds/demo.yaml, duration_s: {DURATION_S}, seed: 1, consumers: [learned, grid]}}
+            config: {{world: {REPO}/deploy/worlds/demo.yaml, duration_s: {DURATION_S}, seed: 1, consumers: [learned, grid]}}
           learned:
             kind: onnx_learner
             config: {{model: {json.dumps(str(model))}}}
           grid:
             kind: grid
-            config: {{learners: [learned], world: deploy/worlds/demo.yaml}}
+            config: {{learners: [learned], world: {REPO}/deploy/worlds/demo.yaml}}
     """))
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(out)],
