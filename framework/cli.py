@@ -48,6 +48,13 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     args.manifest = manifest_path(args.manifest)
     m = load_manifest(args.manifest, args.overrides)
+    if args.json:
+        import json
+
+        print(json.dumps({"manifest": str(args.manifest), "ok": True, "session": m.session,
+                          "nodes": {n: {"kind": s.kind, "config": m.configs[n].model_dump(mode="json")}
+                                    for n, s in m.nodes.items()}}, indent=2))
+        return 0
     print(f"{args.manifest}: ok: session {m.session!r}, nodes: "
           + ", ".join(f"{n} ({s.kind})" for n, s in m.nodes.items()))
     return 0
@@ -66,6 +73,42 @@ def cmd_launch(args: argparse.Namespace) -> int:
     # resolved: the registry then holds an absolute path that other launches can compare with theirs
     out = check_out_dir(args.out or Path("out") / m.session)
     return launch(m, out, args.only or [], args.log_level)
+
+
+def cmd_kinds(args: argparse.Namespace) -> int:
+    """Every installed node kind, where it comes from, and its config fields (name, type, default)."""
+    from irmap.framework.errors import PluginError
+    from irmap.framework.plugins import known_kinds, load_kind
+
+    kinds = []
+    for name, module in sorted(known_kinds().items()):
+        entry = {"kind": name, "module": module.split(":", 1)[0]}
+        try:
+            cfg = load_kind(name).Config
+        except PluginError as exc:  # a broken plugin is listed with its reason, the others go on
+            entry["error"] = exc.headline
+        else:
+            doc = (cfg.__doc__ or "").strip()
+            entry["fields"] = [{"name": f, "type": str(info.annotation).replace("typing.", ""),
+                                "required": info.is_required(),
+                                "default": None if info.is_required() else repr(info.get_default(call_default_factory=True))}
+                               for f, info in cfg.model_fields.items()]
+            if doc and doc != "Config":
+                entry["about"] = doc.splitlines()[0]
+        kinds.append(entry)
+    if args.json:
+        import json
+
+        print(json.dumps(kinds, indent=2))
+        return 0
+    for k in kinds:
+        print(f"{k['kind']}  ({k['module']})")
+        if "error" in k:
+            print(f"    cannot be loaded: {k['error']}")
+            continue
+        for f in k["fields"]:
+            print(f"    {f['name']:<18} {'required' if f['required'] else '= ' + f['default']}")
+    return 0
 
 
 def cmd_examples(args: argparse.Namespace) -> int:
@@ -196,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="validate a manifest without starting anything",
                        description="Validate a manifest and every node config in it. Errors name file:line and field.")
     _add_manifest_args(p)
+    p.add_argument("--json", action="store_true",
+                   help="print the validated manifest as JSON (every config with its defaults, paths absolute)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("launch", help="run a session: every node as its own process",
@@ -213,6 +258,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "Paths inside a manifest are relative to its folder.")
     p.add_argument("--json", action="store_true", help="print JSON (name, path, about)")
     p.set_defaults(func=cmd_examples)
+
+    p = sub.add_parser("kinds", help="list the installed node kinds and their config fields",
+                       description="Every node kind found through the irmap.nodes entry points (this package's "
+                                   "and any other installed package's), with the fields its config accepts.")
+    p.add_argument("--json", action="store_true", help="print JSON (kind, module, fields: name, type, required, default)")
+    p.set_defaults(func=cmd_kinds)
 
     p = sub.add_parser("nodes", help="list the live nodes of a running session with their counters")
     p.add_argument("--session", help="which session, when several run")
