@@ -117,16 +117,28 @@ class NodeContext:
     def publish(self, msg: Message, *, lossless: bool = True) -> None:
         payload, encoding = codec.encode(msg)
         key = msg.key(self.session)
-        cls = type(msg)
-        if cls.replayable:
-            self.replay.add(key, msg.seq, payload, encoding)
-            if key not in self._replay_served:
-                self._serve_replay(key)
-        elif cls is Progress:
+        if type(msg).replayable:
+            self._keep(key, msg.seq, payload, encoding)
+        elif type(msg) is Progress:
             with self._progress_lock:
                 self._progress[key] = (payload, encoding)
         self.bus.publish(key, payload, encoding, lossless=lossless)
         self.counters.add("published")
+
+    def keep(self, msg: Message) -> None:
+        """Hold a message of a numbered stream for replay without publishing it (a restarted simulator
+        rebuilding its ring from the scans it published before)."""
+        self._keep(msg.key(self.session), msg.seq, *codec.encode(msg))
+
+    def _keep(self, key: str, seq: int, payload: bytes, encoding: str) -> None:
+        self.replay.add(key, seq, payload, encoding)
+        if key not in self._replay_served:
+            self._serve_replay(key)
+
+    def _replay_key(self, key: str) -> tuple[str, str]:
+        """A stream's key after ``irmap/<session>/``, and the key its replay is asked on."""
+        stream = key[len(session_key(self.session)) + 1:]
+        return stream, ReplayRequest.key_pattern(self.session, stream=stream)
 
     def republish_progress(self) -> None:
         """Each Progress once more (the runner's status thread calls it every second)."""
@@ -138,8 +150,7 @@ class NodeContext:
     def _serve_replay(self, key: str) -> None:
         """Answer ReplayRequest queries for ``key`` from the ring, on the bus thread (no node-thread wait)."""
         self._replay_served.add(key)
-        stream = key[len(session_key(self.session)) + 1:]
-        rkey = ReplayRequest.key_pattern(self.session, stream=stream)
+        stream, rkey = self._replay_key(key)
 
         def on_query(qkey: str, payload: bytes) -> list[tuple[str, bytes, str]]:
             req = codec.decode_as(ReplayRequest, payload)  # DecodeError: the error reply says why
@@ -204,8 +215,7 @@ class NodeContext:
         """
         if not cls.replayable:
             raise TypeError(f"{cls.schema_name} is not a numbered stream")
-        stream_part = key[len(session_key(self.session)) + 1:]
-        rkey = ReplayRequest.key_pattern(self.session, stream=stream_part)
+        stream_part, rkey = self._replay_key(key)
 
         def fetch(from_seq: int, to_seq: int, delay: float = 0.0) -> None:
             threading.Thread(target=self._fetch, args=(cls, stream, rkey, stream_part, from_seq, to_seq, delay),

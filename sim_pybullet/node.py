@@ -24,7 +24,6 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from irmap.framework import codec
 from irmap.framework.errors import LaunchError
 from irmap.framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
 from irmap.framework.node import Node
@@ -185,19 +184,19 @@ class SimNode(Node):
             self.t = s.t
             self.ctx.poll()  # every step: a slow publish_every at live pace is no hang
             if step % cfg.publish_every == 0:
-                if self.seq + 1 < self.resume_seq:
+                resimulated = self.seq + 1 < self.resume_seq
+                if not resimulated:
+                    self._wait_window(self.seq + 1)
+                    if self.ctx.stop_event.is_set():
+                        break
+                self.seq += 1
+                scan = Scan(robot=cfg.robot, seq=self.seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
+                if resimulated:
                     # before the restart: published already; kept for replay, not sent again
-                    self.seq += 1
-                    scan = Scan(robot=cfg.robot, seq=self.seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
-                    self.ctx.replay.add(scan.key(self.ctx.session), self.seq, *codec.encode(scan))
+                    self.ctx.keep(scan)
                     wall0 = time.monotonic() - s.t
                     continue
-                self._wait_window(self.seq + 1)
-                if self.ctx.stop_event.is_set():
-                    break
-                self.seq += 1
-                self.ctx.publish(Scan(robot=cfg.robot, seq=self.seq, t=s.t, ir=s.ir,
-                                      pose_true=s.pose_true, pose_odom=s.pose_odom))
+                self.ctx.publish(scan)
             if step % RUN_STATE_EVERY == 0 and self.seq + 1 >= self.resume_seq:
                 self._run_state("running")  # the grid counts lost scans against it if the run is cut short
             if cfg.realtime:
