@@ -150,6 +150,8 @@ class GridNode(Node):
         self.streams = {name: Stream(name, cfg) for name in cfg.learners}
         self.run_last_seq: int | None = None
         self.run_done = False
+        self.done_seq = -1  # the last_seq of the "done" state heard, if any
+        self.checkpoint_errors = 0
         self.truth = None
         if cfg.world is not None:
             from irmap.sim_pybullet.world import ground_truth, load_world
@@ -219,7 +221,7 @@ class GridNode(Node):
         self.run_last_seq = max(self.run_last_seq if self.run_last_seq is not None else -1, msg.last_seq)
         if msg.state == "done":
             self.run_done, self.done_seq = True, msg.last_seq
-        elif msg.last_seq > getattr(self, "done_seq", -1):
+        elif msg.last_seq > self.done_seq:
             self.run_done = False  # a simulator that said "done" and then went on was not done
 
     def _gate(self, patch: IsmPatch, replayed: bool = False) -> str | None:
@@ -293,7 +295,7 @@ class GridNode(Node):
         except OSError as exc:
             # no progress beyond CHECKPOINT_LEAD past the last good one: the run stalls and fails
             # (stall_timeout_s) rather than go on unprotected
-            self.checkpoint_errors = getattr(self, "checkpoint_errors", 0) + 1
+            self.checkpoint_errors += 1
             if self.checkpoint_errors == 1:
                 self.ctx.log.error("cannot write the checkpoint %s: %s (is the output folder full or read-only?)",
                                    self._ckpt_path, exc.strerror or exc)
