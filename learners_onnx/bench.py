@@ -41,7 +41,7 @@ import numpy as np
 
 from irmap.framework.bench import Benchmark, pin_one_cpu, progress_bar
 from irmap.framework.errors import ManifestError
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION, STEP_S
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION, STEP_S
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 DEFAULT_WORLD = "test_unstructured"
@@ -170,7 +170,7 @@ def cmd_bench_learners(args: argparse.Namespace) -> int:
 
     from irmap.learners_onnx.contract import load_model
     from irmap.sim_pybullet.bench import resolve_world
-    from irmap.sim_pybullet.world import load_world
+    from irmap.framework.mapping.world import load_world
 
     if not args.duration > 0:
         raise ManifestError("bench learners: --duration must be > 0")

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from irmap.framework.errors import ModelError
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
 
 #: The contract version this module reads and :func:`metadata` writes.
 CONTRACT_VERSION = "1"

@@ -31,8 +31,8 @@ import numpy as np
 
 from irmap.framework.errors import IrmapError
 from irmap.learners_onnx.features import cells_in_range
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
-from irmap.sim_pybullet.world import World, ground_truth, load_world, random_world
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.world import World, ground_truth, load_world, random_world
 
 _ARRAYS = ("ir", "pose", "world", "scan_index", "cells", "labels")
 
@@ -147,7 +147,7 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
             loaded.append((w, None))
         else:
             loaded.append((load_world(w), Path(w)))
-    from irmap.sim_pybullet.khepera3 import STEP_S
+    from irmap.framework.mapping.khepera3 import STEP_S
 
     bar = None
     if progress:

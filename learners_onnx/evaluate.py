@@ -83,8 +83,8 @@ def _fmt(v, digits: int = 4) -> str:
 
 
 def score_stream(npz: Path, world) -> dict:
-    from irmap.plugins.occupancy import load_npz, map_fitness
-    from irmap.sim_pybullet.world import ground_truth
+    from irmap.framework.mapping.occupancy import load_npz, map_fitness
+    from irmap.framework.mapping.world import ground_truth
 
     logodds, observed, res, origin = load_npz(npz)
     truth = ground_truth(world, res)
@@ -98,7 +98,7 @@ def score_stream(npz: Path, world) -> dict:
 
 def evaluate_rows(out: Path, world_path: str, models: list[str]) -> list[dict]:
     from irmap.learners_onnx.contract import load_model
-    from irmap.sim_pybullet.world import load_world
+    from irmap.framework.mapping.world import load_world
 
     world = load_world(world_path)
     metrics = json.loads((out / "metrics.json").read_text())
@@ -171,8 +171,8 @@ def figure9(out: Path, world_path: str, streams: list[str], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     from irmap.plugins.map_image import map_rgb, truth_on
-    from irmap.plugins.occupancy import load_npz
-    from irmap.sim_pybullet.world import ground_truth, load_world
+    from irmap.framework.mapping.occupancy import load_npz
+    from irmap.framework.mapping.world import ground_truth, load_world
 
     world = load_world(world_path)
     panels = []

@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from irmap.sim_pybullet import khepera3 as k3
+from irmap.framework.mapping import khepera3 as k3
 from irmap.sim_pybullet.sensors import range_from_value
 
 #: The paper's useful IR range (section III-B, 30 cm).
@@ -55,7 +55,7 @@ def cells_in_range(pose, resolution: float, max_range: float = MAX_RANGE) -> np.
     A cell is in range when its centre is within ``max_range`` of at least one
     IR sensor's position and in front of it (at most 90 deg off its heading),
     and not inside the robot's body disc (``BODY_RADIUS`` about the pose's
-    x, y, as ``sim_pybullet.world`` places the robot): a cell under the robot
+    x, y, as ``framework.mapping.world`` places the robot): a cell under the robot
     is free by construction and says nothing about the sensors.
     """
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))

@@ -1,6 +1,6 @@
 """From a classifier's P(occupied) to one scan's log-odds: the learned inverse sensor model's last step.
 
-Pure numpy (and :mod:`plugins.occupancy`'s equation 7): the ``onnx_learner`` node serves with it and ``irmap tune``
+Pure numpy (and :mod:`framework.mapping.occupancy`'s equation 7): the ``onnx_learner`` node serves with it and ``irmap tune``
 (:mod:`learners_onnx.tune`) fits its parameters with it, so what is tuned is
 what is served. ``plugins/onnx_learner.py`` explains why each term exists;
 ``docs/results.md`` ("What each choice does") shows what each does to the
@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from irmap.plugins.occupancy import logodds as logit  # equation (7), clipped away from 0 and 1
+from irmap.framework.mapping.occupancy import logodds as logit  # equation (7), clipped away from 0 and 1
 
 #: ~7 scans per cell moved at cruise speed count as one observation (plugins/onnx_learner.py).
 DEFAULT_GAIN = 0.15

@@ -35,8 +35,8 @@ import numpy as np
 from irmap.framework.errors import IrmapError
 from irmap.learners_onnx.dataset import Dataset, run_standalone
 from irmap.learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
-from irmap.plugins.occupancy import DEFAULT_CLAMP, probability
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, probability
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
 
 #: The search: free_below as a multiple of the model's class prior, occupied_above, gain.
 FREE_BELOW_X_PRIOR = (0.0, 0.25, 0.5, 0.75, 1.0)

@@ -14,7 +14,7 @@ kind after kind and mode after mode (both orders rotating), so that a change
 of load on a shared machine falls on all of them alike (the first turn is a
 warm-up and not counted):
 
-* **integrate**: :meth:`plugins.occupancy.TiledGrid.integrate` in this
+* **integrate**: :meth:`framework.mapping.occupancy.TiledGrid.integrate` in this
   process, what the grid does with a patch once it has it;
 * **decode + integrate**: the same after :func:`framework.codec.decode_as` of
   the encoded message, what the grid's node thread and its bus thread do;
@@ -51,7 +51,7 @@ import numpy as np
 
 from irmap.framework.bench import Benchmark, pin_one_cpu, progress_bar
 from irmap.framework.errors import LaunchError, ManifestError
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION, STEP_S
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION, STEP_S
 
 REPO = Path(__file__).resolve().parents[1]
 RANGE_MODEL = REPO / "deploy" / "range_model.json"
@@ -231,7 +231,7 @@ def measure(patches: dict[str, list], n: int, turn: int, window: int, world: Pat
     """Seconds and cells per (kind, mode), the modes in turns; and the grid node's stream metrics (bus only)."""
     from irmap.framework import codec
     from irmap.framework.messages import IsmPatch
-    from irmap.plugins.occupancy import TiledGrid
+    from irmap.framework.mapping.occupancy import TiledGrid
 
     kinds, modes = list(patches), [m for m in MODES if world is not None or m != "bus"]
     grids = {(k, m): TiledGrid(resolution) for k in kinds for m in modes}
@@ -306,7 +306,7 @@ def table(acc: dict, patches: dict[str, list]) -> list[str]:
 def cmd_bench_grid(args: argparse.Namespace) -> int:
     from irmap.learners_onnx.bench import record_scans, resolve_models
     from irmap.sim_pybullet.bench import resolve_world
-    from irmap.sim_pybullet.world import load_world
+    from irmap.framework.mapping.world import load_world
 
     if args.patches < 1 or args.turn < 1 or args.window < 1 or not args.duration > 0:
         raise ManifestError("bench grid: --patches, --turn, --window and --duration must be > 0")

@@ -17,8 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from irmap.framework.messages import IsmPatch, Name, Progress, Scan
 from irmap.framework.node import Node
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
-from irmap.sim_pybullet.range_model import RangeModelFile
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.range_model import RangeModelFile
 
 
 class Config(BaseModel):

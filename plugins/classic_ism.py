@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from irmap.sim_pybullet.khepera3 import IR_HEADING, IR_LOOKUP, IR_XY, PAPER_RESOLUTION
-from irmap.sim_pybullet.range_model import CLEAR_SIGMAS, RangeModel, content_hash, load_range_model
+from irmap.framework.mapping.khepera3 import IR_HEADING, IR_LOOKUP, IR_XY, PAPER_RESOLUTION
+from irmap.framework.mapping.range_model import CLEAR_SIGMAS, RangeModel, content_hash, load_range_model
 from irmap.sim_pybullet.sensors import range_from_value
 
 _DIST, _VALUE, _NOISE = IR_LOOKUP[:, 0], IR_LOOKUP[:, 1], IR_LOOKUP[:, 2]
@@ -75,7 +75,7 @@ CLEAR_RANGE = _clear_range(INFORMATIVE_RANGE)
 #: 16 ms while the robot moves ~2 mm, so a cell is seen by tens of scans whose
 #: errors are strongly correlated (same surface, same colour, same geometry):
 #: weak evidence per scan keeps one bad glance from saturating the map; 3
-#: agreeing hits reach p = 0.93, 12 the default clamp (plugins/occupancy.py). Free is weaker than
+#: agreeing hits reach p = 0.93, 12 the default clamp (framework/mapping/occupancy.py). Free is weaker than
 #: occupied because a beam frees many cells but hits one, and because the free
 #: claim rests on the white-obstacle assumption above.
 L_OCC = 0.85

@@ -51,9 +51,9 @@ from irmap.framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
 from irmap.framework.statefile import node_state_dir, write_atomic
 from irmap.framework.png import write_png
 from irmap.plugins.map_image import map_rgb, side_by_side, truth_on
-from irmap.plugins.occupancy import DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, map_fitness, save_npz, save_ros_map
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
-from irmap.sim_pybullet.world import WorldFile
+from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, map_fitness, save_npz, save_ros_map
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.world import WorldFile
 
 #: the extent (x0, y0, x1, y1, m) without a world or an ``extent``: 50 m x 50 m around the origin,
 #: 2000 x 2000 cells at 2.5 cm, a 20 MB snapshot at most
@@ -154,7 +154,7 @@ class GridNode(Node):
         self.checkpoint_errors = 0
         self.truth = None
         if cfg.world is not None:
-            from irmap.sim_pybullet.world import ground_truth, load_world
+            from irmap.framework.mapping.world import ground_truth, load_world
 
             self.truth = ground_truth(load_world(cfg.world), cfg.resolution)
         self.bounds = self._bounds()

@@ -16,7 +16,7 @@ from irmap.framework.bus import Bus
 from irmap.framework.errors import DecodeError, LaunchError
 from irmap.framework.messages import MapSnapshot
 from irmap.framework.sessions import find
-from irmap.plugins.occupancy import save_npz, save_ros_map
+from irmap.framework.mapping.occupancy import save_npz, save_ros_map
 
 
 def fetch(session: str | None, robot: str, learner: str, timeout: float) -> tuple[str, list[MapSnapshot]]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from irmap.plugins.occupancy import probability
+from irmap.framework.mapping.occupancy import probability
 
 #: colour of cells that never received an update (a blue-grey, distinct from p = 0.5)
 UNOBSERVED = (150, 160, 185)

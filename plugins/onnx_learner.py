@@ -91,7 +91,7 @@ from irmap.framework.node import Node
 from irmap.learners_onnx.contract import MAX_MODEL_BYTES
 from irmap.learners_onnx.ism import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
 from irmap.plugins.onnx_swap import ModelHistory, Serving
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
 
 if TYPE_CHECKING:
     from irmap.learners_onnx.contract import ServedModel
@@ -106,7 +106,7 @@ SWAP_ANSWER_TIMEOUT_S = 60.0
 #: The default budget of one scan's step for a swapped-in model (ms). The shipped models
 #: take 0.4 to 1.7 ms (median, ``irmap bench learners``; AdaBoost the slowest, p99 up to
 #: 7 ms on a loaded 2-core machine); 10 ms leaves them 6x, and is still under the 16 ms
-#: control step, so a model within it keeps up with the simulator (sim_pybullet/khepera3.py).
+#: control step, so a model within it keeps up with the simulator (framework/mapping/khepera3.py).
 DEFAULT_MAX_STEP_MS = 10.0
 #: How long a prepared swap waits for its commit by default (s): ``irmap swap`` commits at once.
 DEFAULT_PREPARE_TTL_S = 60.0

@@ -59,8 +59,8 @@ from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, No
 from irmap.framework.node import Node
 from irmap.framework.statefile import node_state_dir, read_json, write_json
 from irmap.plugins import rerun_cli
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
-from irmap.sim_pybullet.world import WorldFile
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.world import WorldFile
 
 Port = Annotated[int, Field(ge=0, le=65535)]
 #: at most this long (s) after a stop, messages still queued are recorded (well within a node's grace_s)
@@ -169,7 +169,7 @@ class RerunLoggerNode(Node):
             self.grpc_url = f"rerun+http://{rerun_cli.host(cfg.bind)}:{port}/proxy"
         self.rec.set_sinks(*sinks)
         if cfg.world is not None:
-            from irmap.sim_pybullet.world import ground_truth, load_world
+            from irmap.framework.mapping.world import ground_truth, load_world
 
             truth = ground_truth(load_world(cfg.world), cfg.resolution)
             self.view.log_world(truth.occupied, truth.origin, truth.resolution)

@@ -55,8 +55,8 @@ from rerun.error_utils import catch_and_log_exceptions
 
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
 from irmap.plugins import map_image
-from irmap.plugins.occupancy import probability
-from irmap.sim_pybullet import khepera3
+from irmap.framework.mapping.occupancy import probability
+from irmap.framework.mapping import khepera3
 from irmap.sim_pybullet.sensors import range_from_value
 
 log = logging.getLogger(__name__)

@@ -1,5 +1,5 @@
-"""The PyBullet Khepera III: robot, IR sensors, worlds and the ``sim`` node kind.
+"""The PyBullet simulator: the robot body, its IR sensors, and the ``sim`` node kind.
 
-Importing this package imports no PyBullet: :mod:`sim_pybullet.khepera3` and
-:mod:`sim_pybullet.world` are pure and shared with the mapping side.
+Importing this package imports no PyBullet. The robot and world descriptions it
+simulates are shared data, in :mod:`irmap.framework.mapping`.
 """

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from irmap.framework.bench import Benchmark, pin_one_cpu
 from irmap.framework.errors import ManifestError
-from irmap.sim_pybullet.khepera3 import STEP_S
+from irmap.framework.mapping.khepera3 import STEP_S
 
 WORLDS_DIR = Path("deploy") / "worlds"
 DEFAULT_WORLDS = ("demo", "train_square", "test_unstructured")
@@ -155,7 +155,7 @@ def breakdown(world, duration_s: float, seed: int = 0) -> tuple[dict[str, float]
 
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
-    from irmap.sim_pybullet.world import load_world
+    from irmap.framework.mapping.world import load_world
 
     if args.duration <= 0:
         raise ManifestError("bench sim: --duration must be > 0")

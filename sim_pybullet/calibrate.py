@@ -6,7 +6,7 @@ A white plate faces the front sensor ds3 at 0, 1, ..., 30 cm; ``samples``
 readings are taken at each distance; then the paper's equations (1) to (5)
 turn the readings into mu(v) and sigma(v), the distance's mean and standard
 deviation given a raw value v, and mu(v) is fitted. Writes range_model.json
-(schema: :mod:`sim_pybullet.range_model`) and the paper's Figures 3 and 4.
+(schema: :mod:`framework.mapping.range_model`) and the paper's Figures 3 and 4.
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ import numpy as np
 
 from irmap.framework.errors import ManifestError
 from irmap.framework.paths import shipped
-from irmap.sim_pybullet import khepera3 as k3
-from irmap.sim_pybullet.range_model import (ExponentialFit, Measurements, PolynomialFit, RangeModel, WindowTable,
+from irmap.framework.mapping import khepera3 as k3
+from irmap.framework.mapping.range_model import (ExponentialFit, Measurements, PolynomialFit, RangeModel, WindowTable,
                                       WorldRef, save_range_model)
-from irmap.sim_pybullet.world import Shape, World, load_world
+from irmap.framework.mapping.world import Shape, World, load_world
 
 #: Plate distances (m): "every 1 cm ... for distances of 0 to 30 cm" (the paper, section III-B).
 DISTANCES = np.arange(31) / 100.0
@@ -56,7 +56,7 @@ class Readings:
 
 
 def _nearest_shape(world: World, xy: np.ndarray) -> Shape:
-    from irmap.sim_pybullet.geometry import disc_polygon_distance
+    from irmap.framework.mapping.geometry import disc_polygon_distance
 
     def gap(sh: Shape) -> float:
         if sh.polygon is not None:

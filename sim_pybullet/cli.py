@@ -14,8 +14,8 @@ import numpy as np
 import yaml
 
 from irmap.framework.png import write_png
-from irmap.sim_pybullet.khepera3 import BODY_RADIUS, PAPER_RESOLUTION
-from irmap.sim_pybullet.world import World, ground_truth, load_world, random_world
+from irmap.framework.mapping.khepera3 import BODY_RADIUS, PAPER_RESOLUTION
+from irmap.framework.mapping.world import World, ground_truth, load_world, random_world
 
 
 def dump_world(world: World) -> str:

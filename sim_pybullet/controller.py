@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from irmap.sim_pybullet import khepera3 as k3
+from irmap.framework.mapping import khepera3 as k3
 from irmap.sim_pybullet.sensors import IRModel
 
 _IR = IRModel()

@@ -28,14 +28,14 @@ from irmap.framework.errors import LaunchError
 from irmap.framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
 from irmap.framework.node import Node
 from irmap.framework.replay import MAX_WINDOW
-from irmap.sim_pybullet.khepera3 import STEP_S
+from irmap.framework.mapping.khepera3 import STEP_S
 
 #: the longest drive a config may ask for: a year of simulated time
 MAX_DURATION_S = 365 * 24 * 3600.0
 
 #: a "running" RunState (with the last scan's number) once per simulated second
 RUN_STATE_EVERY = int(round(1.0 / STEP_S))
-from irmap.sim_pybullet.world import WorldFile
+from irmap.framework.mapping.world import WorldFile
 
 
 class IRConeConfig(BaseModel):
@@ -91,7 +91,7 @@ class SimNode(Node):
     def setup(self) -> None:
         from irmap.sim_pybullet.sensors import IRCone
         from irmap.sim_pybullet.simulation import Simulation
-        from irmap.sim_pybullet.world import load_world
+        from irmap.framework.mapping.world import load_world
 
         cfg: Config = self.config
         self.world = load_world(cfg.world)

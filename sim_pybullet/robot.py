@@ -23,7 +23,7 @@ import tempfile
 import numpy as np
 import pybullet as p
 
-from irmap.sim_pybullet import khepera3 as k3
+from irmap.framework.mapping import khepera3 as k3
 
 #: Collision groups (bits). A ray's own group is Bullet's default, 1
 #: (GROUP_RAY), and a body whose mask has that bit gets every ray tested

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from irmap.sim_pybullet.khepera3 import IR_LOOKUP
+from irmap.framework.mapping.khepera3 import IR_LOOKUP
 
 #: Webots' infra-red colour rule (khepera3.md): f = RED_BASE + RED_GAIN * red.
 RED_BASE = 0.2

@@ -24,12 +24,12 @@ from typing import Callable
 import numpy as np
 import pybullet as p
 
-from irmap.sim_pybullet import khepera3 as k3
+from irmap.framework.mapping import khepera3 as k3
 from irmap.sim_pybullet.controller import Wanderer
 from irmap.sim_pybullet.robot import GROUP_FLOOR, GROUP_OBSTACLE, GROUP_RAY, GROUP_ROBOT, RayFan, Robot
 from irmap.sim_pybullet.sensors import RED_BASE, RED_GAIN, IRCone, IRModel
-from irmap.sim_pybullet.geometry import triangulate
-from irmap.sim_pybullet.world import Shape, World
+from irmap.framework.mapping.geometry import triangulate
+from irmap.framework.mapping.world import Shape, World
 
 Controller = Callable[[np.ndarray, float], tuple[float, float]]
 #: Physics substeps per control step: one, of 16 ms (Webots' basic time step,

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from irmap.plugins.occupancy import load_npz, probability
-from irmap.sim_pybullet.world import ground_truth, load_world
+from irmap.framework.mapping.occupancy import load_npz, probability
+from irmap.framework.mapping.world import ground_truth, load_world
 
 REPO = Path(__file__).resolve().parents[2]
 RERUN = Path(sys.executable).parent / "rerun"

@@ -6,7 +6,7 @@ import re
 
 from irmap.framework.cli import main
 from irmap.learners_onnx.bench import MODELS_DIR, shipped_models
-from irmap.sim_pybullet.khepera3 import STEP_S
+from irmap.framework.mapping.khepera3 import STEP_S
 
 ROW = re.compile(r"^(\S+)\s+(\S+ v\d+)\s+(\d+)\s+" + r"\s+".join([r"(\d+\.\d{3})"] * 6) + r"\s+(\d+\.\d\d)\s")
 

@@ -11,8 +11,8 @@ import pytest
 
 from irmap.learners_onnx.dataset import Dataset, DatasetError, make_dataset, register, run_standalone
 from irmap.learners_onnx.features import cells_in_range
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
-from irmap.sim_pybullet.world import ground_truth, load_world, random_world
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.world import ground_truth, load_world, random_world
 
 REPO = Path(__file__).resolve().parents[2]
 SQUARE = REPO / "deploy" / "worlds" / "train_square.yaml"

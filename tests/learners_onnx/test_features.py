@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from irmap.learners_onnx.features import FEATURE_SETS, MAX_RANGE, cells_in_range, get_feature_set
-from irmap.sim_pybullet import khepera3 as k3
+from irmap.framework.mapping import khepera3 as k3
 
 RES = k3.PAPER_RESOLUTION
 POSE = np.array([0.6, 0.5, 0.0])  # heading +x: the robot frame is the world frame shifted

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from irmap.learners_onnx.ism import DEFAULT_GAIN, IsmParams, scan_logodds
-from irmap.plugins.occupancy import DEFAULT_CLAMP, TiledGrid, probability
+from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, TiledGrid, probability
 
 RES = 0.025
 

@@ -15,7 +15,7 @@ from irmap.learners_onnx.dataset import make_dataset
 from irmap.learners_onnx.ism import IsmParams, scan_logodds
 from irmap.learners_onnx.train import train_model
 from irmap.learners_onnx.tune import TuneError, _Fusion, candidates, register, tune
-from irmap.plugins.occupancy import DEFAULT_CLAMP, TiledGrid, fitness, probability
+from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, TiledGrid, fitness, probability
 
 REPO = Path(__file__).resolve().parents[2]
 SQUARE = REPO / "deploy" / "worlds" / "train_square.yaml"

@@ -14,8 +14,8 @@ from irmap.framework.messages import IsmPatch
 from irmap.plugins.classic import Config, build_ism
 from irmap.plugins.classic_ism import (CLEAR_RANGE, INFORMATIVE_RANGE, L_FREE, L_OCC, MAX_RANGE_SIGMA, ClassicISM,
                                  range_from_value)
-from irmap.sim_pybullet.range_model import load_range_model
-from irmap.sim_pybullet.khepera3 import IR_HEADING, IR_LOOKUP, IR_MAX_RANGE, IR_XY, PAPER_RESOLUTION
+from irmap.framework.mapping.range_model import load_range_model
+from irmap.framework.mapping.khepera3 import IR_HEADING, IR_LOOKUP, IR_MAX_RANGE, IR_XY, PAPER_RESOLUTION
 
 RES = PAPER_RESOLUTION
 FAR = 8.0  # between the table's last two values (10 and 7): nothing in range

@@ -87,7 +87,7 @@ def test_an_extent_whose_snapshots_cannot_fit_is_refused_at_check(tmp_path):
 
 
 def test_the_checkpoint_round_trips_every_tile_bit_for_bit(tmp_path):
-    from irmap.plugins.occupancy import TiledGrid
+    from irmap.framework.mapping.occupancy import TiledGrid
 
     rng = np.random.default_rng(3)
     g = TiledGrid(0.025)

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from irmap.plugins.occupancy import load_npz
+from irmap.framework.mapping.occupancy import load_npz
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -27,7 +27,7 @@ from irmap.framework.bus import Received, free_port
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Scan
 from irmap.framework.node import NodeContext
 from irmap.plugins.rerun_logger import Config, RerunLoggerNode
-from irmap.sim_pybullet import khepera3
+from irmap.framework.mapping import khepera3
 
 REPO = Path(__file__).resolve().parents[2]
 RERUN_CLI = Path(sys.executable).parent / "rerun"

@@ -26,9 +26,9 @@ import rerun.blueprint as rrb
 from rerun.error_utils import strict_mode
 
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
-from irmap.plugins.occupancy import probability
+from irmap.framework.mapping.occupancy import probability
 from irmap.plugins.rerun_view import QUALITY_FIELDS, SIM_TIME, UNOBSERVED_RGB, RerunView, ir_range, map_rgb
-from irmap.sim_pybullet import khepera3
+from irmap.framework.mapping import khepera3
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
 LEARNERS = ("classic", "mlp")

@@ -12,10 +12,10 @@ import pytest
 
 from irmap.framework.cli import main
 from irmap.sim_pybullet import calibrate
-from irmap.sim_pybullet.khepera3 import IR_MAX_RANGE
-from irmap.sim_pybullet.range_model import load_range_model
+from irmap.framework.mapping.khepera3 import IR_MAX_RANGE
+from irmap.framework.mapping.range_model import load_range_model
 from irmap.sim_pybullet.sensors import IRModel
-from irmap.sim_pybullet.world import load_world
+from irmap.framework.mapping.world import load_world
 REPO = Path(__file__).resolve().parents[2]
 WORLD = REPO / "deploy" / "worlds" / "calibration.yaml"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from irmap.framework.cli import main
-from irmap.sim_pybullet.world import ground_truth, load_world
+from irmap.framework.mapping.world import ground_truth, load_world
 
 
 def test_random_world_is_valid_deterministic_and_seed_dependent(tmp_path, capsys):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from irmap.sim_pybullet.khepera3 import IR_LOOKUP
+from irmap.framework.mapping.khepera3 import IR_LOOKUP
 from irmap.sim_pybullet.sensors import IRCone, IRModel
 
 N = 10_000

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from irmap.sim_pybullet import khepera3 as k3
+from irmap.framework.mapping import khepera3 as k3
 from irmap.sim_pybullet.sensors import IRCone, IRModel
 from irmap.sim_pybullet.simulation import PHYSICS_BEFORE, Physics, Simulation
-from irmap.sim_pybullet.world import World, load_world
+from irmap.framework.mapping.world import World, load_world
 
 WORLDS = Path(__file__).resolve().parents[2] / "deploy" / "worlds"
 STEPS_60S = round(60 / k3.STEP_S)

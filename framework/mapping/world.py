@@ -24,8 +24,8 @@ from pydantic_core import PydanticCustomError
 from irmap.framework.errors import ManifestError
 from irmap.framework.paths import InFile
 from irmap.framework.yamlconf import SourceMap, load_model, validate
-from irmap.sim_pybullet.geometry import cells_overlapping_polygon, disc_polygon_distance, is_simple, rect, signed_area
-from irmap.sim_pybullet.khepera3 import BODY_RADIUS
+from irmap.framework.mapping.geometry import cells_overlapping_polygon, disc_polygon_distance, is_simple, rect, signed_area
+from irmap.framework.mapping.khepera3 import BODY_RADIUS
 
 # Limits: beyond them a world would not load within about a second and a few
 # tens of MB (ground truth at khepera3.PAPER_RESOLUTION, the simulator's two

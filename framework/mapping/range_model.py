@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict
 
 from irmap.framework.errors import ManifestError
 from irmap.framework.paths import InFile
-from irmap.sim_pybullet.khepera3 import IR_MAX_RANGE
+from irmap.framework.mapping.khepera3 import IR_MAX_RANGE
 
 VERSION = 1
 #: Readings this many standard deviations below their mean still count as

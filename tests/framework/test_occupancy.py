@@ -1,4 +1,4 @@
-"""irmap.plugins.occupancy: equations 7-10, the tiled grid, map files."""
+"""irmap.framework.mapping.occupancy: equations 7-10, the tiled grid, map files."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from irmap.plugins.occupancy import (
+from irmap.framework.mapping.occupancy import (
     DEFAULT_CLAMP,
     PIXEL_FREE,
     PIXEL_OCCUPIED,
@@ -22,7 +22,7 @@ from irmap.plugins.occupancy import (
     save_npz,
     save_ros_map,
 )
-from irmap.sim_pybullet.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
 
 RES = PAPER_RESOLUTION
 
@@ -226,7 +226,7 @@ def test_any_split_gives_the_same_map(rows, cuts):
 
 
 def test_map_fitness_scores_only_cells_inside_the_world():
-    from irmap.plugins.occupancy import map_fitness
+    from irmap.framework.mapping.occupancy import map_fitness
 
     logodds = np.array([[6.0, -6.0, 6.0]], np.float32)  # occupied, free, occupied
     observed = np.ones((1, 3), bool)

@@ -14,8 +14,8 @@ import pydantic
 import pytest
 
 from irmap.framework.errors import ManifestError
-from irmap.sim_pybullet import world as world_mod
-from irmap.sim_pybullet.world import Arena, Box, Start, World, ground_truth, load_world, random_world
+from irmap.framework.mapping import world as world_mod
+from irmap.framework.mapping.world import Arena, Box, Start, World, ground_truth, load_world, random_world
 
 REPO = Path(__file__).resolve().parents[2]
 WORLDS = REPO / "deploy" / "worlds"
