@@ -1,38 +1,85 @@
-"""``irmap``: the command line.
+"""``irmap``: the command line (docs/cli.md).
 
-Framework commands: ``check``, ``launch``, ``nodes``, ``echo``. Packages add
-their own through the ``irmap.commands`` entry-point group: each entry point is a function
-``register(subparsers)`` that adds a subparser whose ``func(args) -> int``
-runs it. A user's mistake prints its message, never a traceback.
+Framework commands: ``check``, ``launch``, ``examples``, ``kinds``, ``nodes``,
+``echo``, ``completion``. Packages add their own through the ``irmap.commands``
+entry-point group: each entry point is a function ``register(subparsers)`` that
+adds a subparser whose ``func(args) -> int`` runs it.
+
+The conventions every command keeps, whoever registered it: results on stdout,
+errors on stderr as ``error: ...`` (an :class:`IrmapError` never shows a
+traceback); the exit status is an :class:`ExitCode`, the error's own when one
+stops the command; every subcommand takes ``--quiet`` (added here, after the
+plugins registered theirs: :func:`irmap.framework.progress.add_quiet`);
+progress bars only on a terminal (:mod:`irmap.framework.progress`).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import queue
 import sys
 import time
 from importlib.metadata import entry_points
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from irmap.framework import codec
+from irmap.framework import codec, progress
 from irmap.framework.bus import Bus
-from irmap.framework.errors import DecodeError, IrmapError
+from irmap.framework.errors import BusError, DecodeError, ExitCode, IrmapError, LaunchError
 from irmap.framework.messages import ROOT, NodeStatus, liveliness_key, node_of, session_key
+
+if TYPE_CHECKING:
+    from irmap.framework.sessions import SessionEntry
 
 COMMANDS_GROUP = "irmap.commands"
 
-EPILOG = """\
+EPILOG = f"""\
 examples:
   irmap examples                    # the shipped sessions; `irmap launch demo` runs one from any folder
   irmap check deploy/demo.yaml
   irmap launch deploy/demo.yaml --out out/demo --set sim.duration_s=30
   irmap nodes                       # live nodes of the running session
   irmap echo k3/scan --count 3      # decoded messages (key relative to the session)
+  irmap completion bash             # the shell completion script (docs/cli.md says how to install it)
+
+exit status (every command):
+  {ExitCode.OK:<3d} ok
+  {ExitCode.FAILURE:<3d} a failure while running (a node failed, a file could not be written)
+  {ExitCode.USAGE:<3d} bad input or usage (a wrong option, a missing or invalid file, no such session)
+  {ExitCode.LOST:<3d} data lost (scans lost; a swap's commit never answered: outcome not known)
+  {ExitCode.REFUSED:<3d} refused by a peer (a learner the swap, the grid the request, the router the credentials)
+  {ExitCode.INTERRUPTED:<3d} interrupted (Ctrl-C)
+
+Results go to stdout, errors to stderr; every command takes --quiet; docs/cli.md has the whole reference.
 """
+
+NODES_EPILOG = """\
+--json prints one object:
+  {"session": "demo", "nodes": [{"node": "grid", "kind": "grid", "pid": 4242, "uptime_s": 12.5,
+    "received": 700, "rejected": 0, "published": 90, "extra": {...}}, ...]}
+A node alive but with no status yet has only "node".
+
+examples:
+  irmap nodes
+  irmap nodes --session demo --json
+"""
+
+COMPLETION_EPILOG = """\
+install (once; a new shell then completes commands, options and files):
+  bash  irmap completion bash > ~/.local/share/bash-completion/completions/irmap
+        (needs the bash-completion package; or add  eval "$(irmap completion bash)"  to ~/.bashrc)
+  zsh   irmap completion zsh > ~/.zfunc/_irmap
+        and in ~/.zshrc, before compinit:  fpath=(~/.zfunc $fpath); autoload -Uz compinit; compinit
+  tcsh  irmap completion tcsh > ~/.irmap.csh  and in ~/.tcshrc:  source ~/.irmap.csh
+"""
+
+#: the shells `irmap completion` writes a script for (those shtab supports)
+SHELLS = ("bash", "zsh", "tcsh")
 
 
 def _add_manifest_args(p: argparse.ArgumentParser) -> None:
@@ -49,8 +96,6 @@ def cmd_check(args: argparse.Namespace) -> int:
     args.manifest = manifest_path(args.manifest)
     m = load_manifest(args.manifest, args.overrides)
     if args.json:
-        import json
-
         print(json.dumps({"manifest": str(args.manifest), "ok": True, "session": m.session,
                           "nodes": {n: {"kind": s.kind, "config": m.configs[n].model_dump(mode="json")}
                                     for n, s in m.nodes.items()}}, indent=2))
@@ -72,7 +117,23 @@ def cmd_launch(args: argparse.Namespace) -> int:
     m = load_manifest(manifest_path(args.manifest), overrides, args.only or [])
     # resolved: the registry then holds an absolute path that other launches can compare with theirs
     out = check_out_dir(args.out or Path("out") / m.session)
-    return launch(m, out, args.only or [], args.log_level)
+    if not args.quiet:
+        return launch(m, out, args.only or [], args.log_level)
+    # quiet: the session's log lines go nowhere (each node's log is still in DIR/logs), its summary is the result
+    from irmap.framework.metrics import summary_line
+
+    with progress.stdout_elsewhere(quiet=True):
+        rc = launch(m, out, args.only or [], args.log_level)
+    try:
+        print(summary_line(json.loads((out / "metrics.json").read_text())))
+    except (OSError, ValueError):
+        pass  # no metrics: the error line below says so
+    if rc == ExitCode.LOST:
+        print(f"error: scans were lost (exit code {rc}); see {out / 'metrics.json'} and {out / 'logs'}",
+              file=sys.stderr)
+    elif rc != ExitCode.OK:
+        print(f"error: the session failed (exit code {rc}); see {out / 'logs'}", file=sys.stderr)
+    return rc
 
 
 def cmd_kinds(args: argparse.Namespace) -> int:
@@ -97,8 +158,6 @@ def cmd_kinds(args: argparse.Namespace) -> int:
                 entry["about"] = doc.splitlines()[0]
         kinds.append(entry)
     if args.json:
-        import json
-
         print(json.dumps(kinds, indent=2))
         return 0
     for k in kinds:
@@ -120,26 +179,39 @@ def cmd_examples(args: argparse.Namespace) -> int:
         about = " ".join(lines).split(". ")[0].rstrip(".") if lines else ""
         rows.append((name, path, about if len(about) <= 100 else about[:99].rsplit(" ", 1)[0] + " ..."))
     if args.json:
-        import json
-
         print(json.dumps([{"name": n, "path": str(p), "about": a} for n, p, a in rows], indent=2))
         return 0
     for name, path, about in rows:
         print(f"{name:<10} {about}")
-    print(f"\nrun one with: irmap launch NAME (the files are in {path.parent})")
+    progress.info(f"\nrun one with: irmap launch NAME (the files are in {path.parent})", quiet=args.quiet)
     return 0
 
 
-def _client(session: str | None) -> tuple[Bus, str, int]:
-    from irmap.framework.sessions import find
+def session_client(name: str | None) -> tuple[Bus, SessionEntry]:
+    """A bus client of the running session ``name`` (or of the only one) and its registry entry.
 
-    entry = find(session)
-    # the session's router accepts only its credentials, kept in its registry entry
-    return Bus.client(entry.endpoints, auth=entry.credentials), entry.session, entry.pid
+    The session's router accepts only its credentials, kept in its registry entry; one that does
+    not let this client in while its launcher runs has refused them (:attr:`ExitCode.REFUSED`).
+    """
+    from irmap.framework.sessions import find, pid_alive
+
+    entry = find(name)
+    try:
+        return Bus.client(entry.endpoints, auth=entry.credentials), entry
+    except BusError as exc:
+        if not pid_alive(entry.pid):
+            raise LaunchError(f"session {entry.session!r} has ended",
+                              ["start one with: irmap launch MANIFEST"]) from None
+        raise BusError(f"the router of session {entry.session!r} (launcher pid {entry.pid}) did not let this client "
+                       f"in: it admits only the session's credentials, and refused those of its registry entry",
+                       [*exc.problems[:1], f"the entry is in {entry.filename} of the session registry "
+                        f"(IRMAP_STATE_DIR): is it this session's, written by its launcher?"],
+                       exit_code=ExitCode.REFUSED) from None
 
 
 def cmd_nodes(args: argparse.Namespace) -> int:
-    bus, session, _ = _client(args.session)
+    bus, entry = session_client(args.session)
+    session = entry.session
     with bus:
         alive = [node_of(k) for k in bus.alive(liveliness_key(session), timeout=args.wait)]
         statuses: dict[str, NodeStatus] = {}
@@ -157,8 +229,6 @@ def cmd_nodes(args: argparse.Namespace) -> int:
         while time.monotonic() < deadline and not set(alive) <= set(statuses):
             time.sleep(0.05)
     if args.json:
-        import json
-
         print(json.dumps({"session": session, "nodes": [
             {"node": name, **({k: getattr(s, k) for k in ("kind", "pid", "uptime_s", "received", "rejected",
                                                          "published", "extra")} if (s := statuses.get(name)) else {})}
@@ -187,7 +257,8 @@ def _show(value: object) -> str:
 def cmd_echo(args: argparse.Namespace) -> int:
     from irmap.framework.sessions import pid_alive
 
-    bus, session, launcher = _client(args.session)
+    bus, entry = session_client(args.session)
+    session, launcher = entry.session, entry.pid
     key = args.key if args.key.startswith(ROOT + "/") else session_key(session, args.key)
     inbox: queue.Queue = queue.Queue()  # not SimpleQueue: see framework.node
     with bus:
@@ -202,7 +273,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
                 sample = inbox.get(timeout=min(left, 0.5) if left is not None else 0.5)
             except queue.Empty:
                 if not pid_alive(launcher):
-                    print(f"session {session} has ended", file=sys.stderr)
+                    progress.info(f"session {session} has ended", quiet=args.quiet)
                     break
                 continue
             try:
@@ -214,6 +285,18 @@ def cmd_echo(args: argparse.Namespace) -> int:
             print(f"{sample.key} {type(msg).__name__} {fields}", flush=True)
             shown += 1
     return 0 if shown or args.count is None else 1
+
+
+def cmd_completion(args: argparse.Namespace) -> int:
+    import shtab
+
+    parser = build_parser()
+    for leaf in progress.subcommand_parsers(parser):  # a path argument completes file names
+        for action in leaf._actions:
+            if action.type is Path and not hasattr(action, "complete"):
+                action.complete = shtab.FILE
+    print(shtab.complete(parser, shell=args.shell), end="")
+    return 0
 
 
 def _version() -> str:
@@ -228,7 +311,7 @@ def _version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="irmap",
-        description="irmap: occupancy mapping with learned inverse sensor models for small robots "
+        description="irmap: occupancy mapping with learned inverse sensor models for small robots\n"
                     "with noisy IR sensors, as independent processes on a Zenoh bus.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -250,7 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder (default out/<session>)")
     p.add_argument("--only", nargs="+", metavar="NODE", help="start only these nodes (the rest run elsewhere)")
     p.add_argument("--session", help="override the session name (to run the same manifest twice at once)")
-    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="the nodes' log level (default INFO)")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="print only the session's summary line and errors (the nodes' logs are still in DIR/logs)")
     p.set_defaults(func=cmd_launch)
 
     p = sub.add_parser("examples", help="list the shipped session manifests (run one: irmap launch NAME)",
@@ -265,7 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON (kind, module, fields: name, type, required, default)")
     p.set_defaults(func=cmd_kinds)
 
-    p = sub.add_parser("nodes", help="list the live nodes of a running session with their counters")
+    p = sub.add_parser("nodes", help="list the live nodes of a running session with their counters",
+                       description="Ask the running session which nodes are alive and show each one's last\n"
+                                   "status: its kind, pid, uptime, messages received, rejected and published,\n"
+                                   "and its own counters (extra).",
+                       epilog=NODES_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--session", help="which session, when several run")
     p.add_argument("--wait", type=float, default=1.5, help="seconds to wait for answers (default 1.5)")
     p.add_argument("--json", action="store_true", help="print JSON (node, kind, pid, uptime_s, counters, extra) for scripts")
@@ -280,11 +370,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, help="stop after S seconds")
     p.set_defaults(func=cmd_echo)
 
+    p = sub.add_parser("completion", help="print the shell completion script (bash, zsh, tcsh)",
+                       description="Print the script that makes SHELL complete irmap's commands, options and "
+                                   "file names. Install it once as shown below.",
+                       epilog=COMPLETION_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("shell", choices=SHELLS, help="the shell to write the script for")
+    p.set_defaults(func=cmd_completion)
+
     for ep in entry_points(group=COMMANDS_GROUP):
         try:
             ep.load()(sub)
         except Exception as exc:  # a broken plugin must not take the CLI down
             print(f"irmap: command plugin {ep.name!r} failed to load: {exc}", file=sys.stderr)
+    progress.add_quiet(parser)
     return parser
 
 
@@ -293,15 +391,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(message)s")
     if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
+        parser.print_help(sys.stderr)
+        return ExitCode.USAGE
     try:
         return int(args.func(args) or 0)
     except IrmapError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
+    except BrokenPipeError:  # whoever read stdout has gone (irmap kinds | head): nothing more to tell them
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so that the exit's flush does not fail
+        return ExitCode.FAILURE
+    except OSError as exc:  # a file that cannot be read or written mid-run: not a bug of ours, no traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return ExitCode.FAILURE
     except KeyboardInterrupt:
-        return 130
+        return ExitCode.INTERRUPTED
 
 
 if __name__ == "__main__":

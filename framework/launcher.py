@@ -38,7 +38,7 @@ from typing import Any
 
 from irmap.framework import codec
 from irmap.framework.bus import Bus, resolve_listen
-from irmap.framework.errors import DecodeError, LaunchError
+from irmap.framework.errors import DecodeError, ExitCode, LaunchError
 from irmap.framework.manifest import Manifest, NodeSpec
 from irmap.framework.messages import Progress, liveliness_key, node_of
 from irmap.framework.metrics import merge_metrics, summary_line
@@ -56,8 +56,8 @@ POLL_S = 0.05
 HANG_CHECK_S = 0.5
 #: after a stop, how long the nodes may take to finish the scans in flight (s)
 DRAIN_S = 10.0
-#: exit codes of ``irmap launch`` (docs/reliability.md): 2 is a refusal before anything started (the CLI)
-EXIT_OK, EXIT_FAILED, EXIT_LOST = 0, 1, 3
+#: exit codes of ``irmap launch`` (docs/cli.md, docs/reliability.md): 2 is a refusal before anything started (the CLI)
+EXIT_OK, EXIT_FAILED, EXIT_LOST = ExitCode.OK, ExitCode.FAILURE, ExitCode.LOST
 _print_lock = threading.Lock()
 
 

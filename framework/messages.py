@@ -20,8 +20,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 #: Every key expression lives under this root: ``irmap/<session>/...``.
 ROOT = "irmap"
-#: Nine IR proximity sensors, ds0..ds8 (../shared/khepera3.md).
-N_IR = 9
+#: A scan carries 1 to this many IR readings: as many as its robot has sensors
+#: (the robot's description says how many, framework/mapping/robot.py).
+MAX_IR = 64
 
 
 def session_key(session: str, *parts: str) -> str:
@@ -97,23 +98,53 @@ class Message(BaseModel):
 
 
 class Scan(Message):
-    """One reading of the nine IR sensors, with the robot's poses at that instant."""
+    """One reading of the robot's IR sensors, with its poses at that instant.
+
+    Version 2: ``ir`` holds as many readings as the robot has sensors, in the
+    order of its description (version 1 held exactly nine, the Khepera III's)."""
 
     schema_name: ClassVar[str] = "irmap.Scan"
-    version: ClassVar[int] = 1
+    version: ClassVar[int] = 2
     key_template: ClassVar[str] = "{robot}/scan"
     replayable: ClassVar[bool] = True
 
     robot: Name
     seq: Annotated[int, Field(ge=0)]
     t: Annotated[Finite, Field(ge=0)]
-    #: raw IR values ds0..ds8 (about 0..4000; the simulated noise can push a
-    #: far reading slightly below 0, as Webots' does)
-    ir: Array("<f4", N_IR)
+    #: raw IR values, one per sensor of the robot's description (the Khepera III's
+    #: ds0..ds8 read about 0..4000; the simulated noise can push a far reading
+    #: slightly below 0, as Webots' does)
+    ir: Array("<f4", None)
     #: ground-truth pose (x m, y m, yaw rad) in the world frame
     pose_true: Array("<f8", 3)
     #: pose integrated from the wheel encoders, same frame
     pose_odom: Array("<f8", 3)
+
+    @pydantic.field_validator("ir")
+    @classmethod
+    def _ir_count(cls, ir: np.ndarray) -> np.ndarray:
+        if not 1 <= len(ir) <= MAX_IR:
+            raise ValueError(f"{len(ir)} readings: a scan holds 1 to {MAX_IR}")
+        return ir
+
+
+class RobotDescriptionMsg(Message):
+    """A robot's description file, served by the simulator as ROS serves ``robot_description``.
+
+    The payload of the reply to a query on ``irmap/<session>/<robot>/description``
+    (never published): the file's YAML text (format ``irmap.robot/1``, docs/robots.md)
+    and the sha256 of its canonical JSON, so that a node on another host needs no file."""
+
+    schema_name: ClassVar[str] = "irmap.RobotDescription"
+    version: ClassVar[int] = 1
+    key_template: ClassVar[str] = "{robot}/description"
+
+    robot: Name
+    #: the description's ``name`` (``khepera3``, ``epuck``): what a model records it was trained for
+    model: Annotated[str, Field(min_length=1, max_length=64)]
+    #: framework/mapping/robot.py ``RobotDescription.content_hash``
+    hash: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+    yaml: Annotated[str, Field(min_length=1, max_length=64 * 1024)]
 
 
 class IsmPatch(Message):
@@ -341,7 +372,7 @@ class SwapReply(Message):
 #: schema name -> message class: the registry the codec decodes with.
 MESSAGES: dict[str, type[Message]] = {
     m.schema_name: m
-    for m in (Scan, IsmPatch, MapSnapshot, MapQuality, Progress, ReplayRequest, RunState, NodeStatus, SwapRequest,
+    for m in (Scan, RobotDescriptionMsg, IsmPatch, MapSnapshot, MapQuality, Progress, ReplayRequest, RunState, NodeStatus, SwapRequest,
               SwapPrepared, SwapCommit, SwapReply)
 }
 

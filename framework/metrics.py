@@ -1,9 +1,12 @@
 """Session metrics: each node's ``metrics()`` merged into one ``metrics.json``.
 
-The launcher merges what the nodes wrote; the keys are the nodes' own (see
-docs/architecture.md, "Outputs"). ``scans_published`` and ``streams`` are the
-two that the summary line knows, by convention between the simulator and grid
-kinds.
+The launcher merges what the nodes wrote (``<out>/metrics/<node>.json``, one
+part per node, made by :func:`node_part`). The kinds of this distribution
+write their documented keys at the top level (docs/architecture.md,
+"Outputs"); ``scans_published``, ``streams`` and ``grids`` are those the
+summary line knows, by convention between the simulator and grid kinds. A
+kind of any other package writes under ``nodes.<node>``, where nothing of
+another node can collide with it.
 """
 
 from __future__ import annotations
@@ -14,6 +17,26 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+#: what the framework writes under ``nodes.<node>``: the runner the node's counters, the launcher its exit codes
+#: and restarts. A third-party node's metric of one of these names is left out, with a warning.
+FRAMEWORK_NODE_KEYS = frozenset({"received", "rejected", "published", "dropped", "exit_codes", "restarts",
+                                 "restart_reasons"})
+#: the distribution whose kinds write their (documented) metrics at the top level
+OWN_DISTRIBUTION = "irmap"
+
+
+def third_party_kind(kind: str) -> bool:
+    """Whether the installed ``kind`` belongs to another distribution than irmap's: its metrics go under
+    ``nodes.<node>``. Judged by the entry point's distribution, not the module's name: ``irmap`` is a
+    namespace package, which another package may add modules to."""
+    from importlib.metadata import entry_points
+
+    from irmap.framework.plugins import GROUP
+
+    found = [ep for ep in entry_points(group=GROUP) if ep.name == kind]
+    dist = found[-1].dist if found else None  # the one the registry loads (plugins.known_kinds keeps the last)
+    return dist is None or dist.name.replace("_", "-").lower() != OWN_DISTRIBUTION
+
 
 def deep_merge(into: dict, new: dict) -> dict:
     for k, v in new.items():
@@ -22,6 +45,23 @@ def deep_merge(into: dict, new: dict) -> dict:
         else:
             into[k] = v
     return into
+
+
+def node_part(name: str, counts: dict[str, Any], metrics: dict[str, Any], *, namespaced: bool,
+              warn: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
+    """One node's part of ``metrics.json``: its counters (``counts``, :meth:`Counters.snapshot`) under
+    ``nodes.<name>``, and its ``metrics()``: at the top level for this distribution's kinds (``namespaced``
+    false), under ``nodes.<name>`` for any other's, less the keys the framework writes there."""
+    part: dict[str, Any] = {"nodes": {name: {"rejected": counts["rejected_by"], "received": counts["received"],
+                                             "published": counts["published"], "dropped": counts["dropped"]}}}
+    if not namespaced:
+        return deep_merge(part, metrics)
+    taken = sorted(FRAMEWORK_NODE_KEYS & set(metrics))
+    if taken:
+        warn(f"metrics {', '.join(taken)} of {name} left out: under nodes.{name} these names are the framework's "
+             f"(the node's counters, exit codes and restarts); rename them")
+    deep_merge(part["nodes"][name], {k: v for k, v in metrics.items() if k not in FRAMEWORK_NODE_KEYS})
+    return part
 
 
 def _finite(value: Any) -> Any:
@@ -49,6 +89,9 @@ def summary_line(metrics: dict[str, Any]) -> str:
         if m.get("coverage") is not None:
             s += f", coverage {m['coverage']:.2f}"
         parts.append(s)
+    for grid, g in sorted((metrics.get("grids") or {}).items()):
+        for learner, n in sorted((g.get("refused_streams") or {}).items()):
+            parts.append(f"{learner}: refused by {grid}, not in its learners ({n} patches dropped)")
     return "; ".join(parts) or "no metrics"
 
 

@@ -27,14 +27,18 @@ import pydantic
 
 from irmap.framework import codec
 from irmap.framework.bus import Bus, Received
-from irmap.framework.errors import BusError, DecodeError
-from irmap.framework.messages import Message, Progress, ReplayRequest, session_key
+from irmap.framework.errors import BusError, DecodeError, ManifestError
+from irmap.framework.mapping.robot import RobotDescription, parse_robot
+from irmap.framework.messages import Message, Progress, ReplayRequest, RobotDescriptionMsg, session_key
 from irmap.framework.replay import CHECKPOINT_LEAD, OrderedStream, ReplayRing
 
 M = TypeVar("M", bound=Message)
 
 #: how often a node's rejected payloads are logged at most (one line per key per period)
 REJECT_LOG_PERIOD_S = 5.0
+#: How long a node asks for a robot's description before it gives up (s): the simulator
+#: serves it before its first scan, so a consumer that has a scan in hand gets it at once.
+ROBOT_DESCRIPTION_TIMEOUT_S = 10.0
 
 
 class Counters:
@@ -112,6 +116,60 @@ class NodeContext:
         self._exempt = 0
         #: how many times this node was restarted within the run (0: a fresh start)
         self.restart = int(os.environ.get("IRMAP_RESTART", "0") or 0)
+        self._robots: dict[str, RobotDescription] = {}
+
+    # -- robots ------------------------------------------------------------------
+    def serve_robot(self, robot: str, description: RobotDescription, text: str) -> None:
+        """Answer queries on ``irmap/<session>/<robot>/description`` with the description's file text."""
+        msg = RobotDescriptionMsg(robot=robot, model=description.name, hash=description.content_hash, yaml=text)
+        self._robots[robot] = description
+        self.serve(session_key(self.session, robot, "description"), lambda _k, _p: [msg])
+
+    def scan_robot(self, scan: Any) -> tuple[RobotDescription | None, str | None]:
+        """(the description of a scan's robot, None), or (None, why the scan cannot be read): no description
+        (``no_robot_description``) or not as many readings as the robot has sensors (``ir_count``)."""
+        try:
+            robot = self.robot_description(scan.robot)
+        except BusError as exc:
+            return None, f"no_robot_description: {exc}"
+        if len(scan.ir) != robot.n_ir:
+            return None, f"ir_count: {len(scan.ir)} readings, the {robot.name} has {robot.n_ir} IR sensors"
+        return robot, None
+
+    def robot_description(self, robot: str, timeout: float = ROBOT_DESCRIPTION_TIMEOUT_S) -> RobotDescription:
+        """The description of ``robot``, asked once of the bus (its simulator or driver serves it) and kept.
+
+        A reply that does not decode, parse, or match its hash is counted as a
+        rejection and logged; with no valid reply within ``timeout`` this raises
+        :class:`BusError` saying what to check.
+        """
+        got = self._robots.get(robot)
+        if got is not None:
+            return got
+        key = session_key(self.session, robot, "description")
+        deadline = time.monotonic() + timeout
+        while True:
+            for r in self.bus.query(key, timeout=min(2.0, timeout)):
+                try:
+                    if r.encoding == "error":
+                        raise DecodeError(f"the server answered an error: {r.payload[:200]!r}")
+                    msg = codec.decode_as(RobotDescriptionMsg, r.payload)
+                    desc = parse_robot(msg.yaml, key)
+                    if desc.content_hash != msg.hash or desc.name != msg.model or msg.robot != robot:
+                        raise DecodeError(f"robot {msg.robot!r} model {msg.model!r} hash {msg.hash[:12]} does not "
+                                          f"match its text ({desc.name!r}, {desc.content_hash[:12]})")
+                except (DecodeError, ManifestError) as exc:
+                    self.reject(key, exc, reason="robot_description")
+                    continue
+                self._robots[robot] = desc
+                self.log.info("robot %s: %s (description %s, %d IR sensors)", robot, desc.name,
+                              desc.content_hash[:12], desc.n_ir)
+                return desc
+            if time.monotonic() >= deadline or self.stop_event.is_set():
+                raise BusError(f"no description of robot {robot!r} on {key} after {timeout:g} s",
+                               ["is the robot's simulator (or driver) running in this session? it serves the "
+                                "description (docs/protocol.md, 'Robot description')"])
+            self.stop_event.wait(0.2)
 
     # -- publishing ------------------------------------------------------------
     def publish(self, msg: Message, *, lossless: bool = True) -> None:

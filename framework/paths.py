@@ -17,7 +17,8 @@ installed wheel alike, so ``irmap launch demo`` runs from any folder.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+from typing import Annotated, Any
 
 import pydantic
 
@@ -36,6 +37,22 @@ def _from_base(value: Any, info: pydantic.ValidationInfo) -> Any:
 
 #: put before a path type: ``Annotated[pydantic.FilePath, InFile, ...]``
 InFile = pydantic.BeforeValidator(_from_base)
+
+
+def ValidFile(load: Callable[[Path], Any], what: str) -> Any:  # noqa: N802 (a type, as pydantic's)
+    """A config field naming a file that ``load`` must read without error (a ``ManifestError``'s
+    problems become the field's), so that ``irmap check`` catches a broken one before anything starts.
+    Relative paths resolve from the manifest's folder (:data:`InFile`)."""
+    from irmap.framework.errors import ManifestError
+
+    def check(path: Path) -> Path:
+        try:
+            load(path)
+        except ManifestError as exc:
+            raise ValueError("\n      ".join([f"{what} {path} is invalid:"] + exc.problems)) from None
+        return path
+
+    return Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(check)]
 
 
 def shipped(name: str) -> Path:

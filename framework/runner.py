@@ -5,7 +5,8 @@ node. It loads the kind, validates the config, opens the process's single
 bus session, runs the node, and gives it a liveliness token
 (``irmap/<session>/@node/<name>``), a ``NodeStatus`` once a second and a clean
 stop on SIGINT/SIGTERM. On the way out it writes the node's metrics to
-``<out>/metrics/<name>.json`` for the launcher to merge.
+``<out>/metrics/<name>.json`` for the launcher to merge (another package's
+kind under ``nodes.<name>``, framework/metrics.py).
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
     from irmap.framework.bus import Bus
     from irmap.framework.errors import IrmapError
     from irmap.framework.messages import liveliness_key
-    from irmap.framework.node import Node, NodeContext
+    from irmap.framework.node import NodeContext
     from irmap.framework.plugins import load_kind
 
     log = logging.getLogger(spec.name)
@@ -210,13 +211,12 @@ def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int
         ctx.log.exception("close failed")
         rc = rc or 1
     try:
-        from irmap.framework.metrics import deep_merge
+        from irmap.framework.metrics import node_part, third_party_kind
         from irmap.framework.statefile import write_atomic
 
-        counts = ctx.counters.snapshot()
-        metrics = deep_merge({"nodes": {ctx.name: {"rejected": counts["rejected_by"], "received": counts["received"],
-                                                   "published": counts["published"], "dropped": counts["dropped"]}}},
-                             node.metrics() or {})
+        # another package's kind writes under nodes.<name>: its keys cannot collide with another node's
+        metrics = node_part(ctx.name, ctx.counters.snapshot(), node.metrics() or {},
+                            namespaced=third_party_kind(ctx.kind), warn=lambda line: ctx.log.warning("%s", line))
         mdir = out_dir / "metrics"
         mdir.mkdir(parents=True, exist_ok=True)
         write_atomic(mdir / f"{ctx.name}.json", json_text(metrics))

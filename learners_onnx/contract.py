@@ -17,7 +17,8 @@ The contract, version ``"1"``:
   is P(occupied | features), column 0 P(free). Other outputs (skl2onnx's
   ``label``) may exist and are never computed.
 * **Metadata props** (:data:`META_KEYS`, all strings as ONNX stores them;
-  :func:`metadata` builds them): ``irmap.version`` (``"1"``),
+  :func:`metadata` builds them, :class:`ModelMetadata` reads them, every
+  problem at once): ``irmap.version`` (``"1"``),
   ``irmap.learner`` (e.g. ``naive_bayes``), ``irmap.feature_set`` and
   ``irmap.feature_version`` (an int: the :mod:`learners_onnx.features` set
   that computes the inputs), ``irmap.feature_params`` (a JSON object given
@@ -25,12 +26,15 @@ The contract, version ``"1"``:
   rows in the training set, in (0, 1): the node needs it to turn the
   classifier's posterior into an inverse sensor model, see
   :mod:`plugins.onnx_learner`), ``irmap.heldout_mse`` (a float),
-  ``irmap.dataset_sha256`` and ``irmap.trained_on`` (provenance strings);
-  optionally ``irmap.ism`` (:data:`ISM_KEY`), a JSON object with the
-  parameters of :func:`learners_onnx.ism.scan_logodds` fitted for this
-  model by ``irmap tune`` (``gain``, ``max_abs_logodds``, ``free_below``,
-  ``occupied_above``, and provenance such as ``tuned_on``): the node serves
-  the model with them unless its config says otherwise.
+  ``irmap.dataset_sha256`` and ``irmap.trained_on`` (provenance strings),
+  ``irmap.robot`` (the robot the model was trained for: a robot
+  description's ``name``, e.g. ``khepera3``; the node compares it with the
+  robot of the scans it serves, :attr:`ServedModel.robot`); optionally
+  ``irmap.ism`` (:data:`ISM_KEY`), a JSON object with the parameters of
+  :func:`learners_onnx.ism.scan_logodds` fitted for this model by ``irmap
+  tune`` (``gain``, ``max_abs_logodds``, ``free_below``, ``occupied_above``,
+  and provenance such as ``tuned_on``): the node serves the model with them
+  unless its config says otherwise.
 * **Behaviour**: one test inference at load, on zero rows and on features the
   feature set computes for a synthetic scan, must return finite probabilities
   in [0, 1] whose rows sum to 1.
@@ -51,17 +55,22 @@ import hashlib
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError
 
 from irmap.framework.errors import ModelError
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import DEFAULT_ROBOT, RobotName
+from irmap.learners_onnx.ism import IsmParams
 
 #: The contract version this module reads and :func:`metadata` writes.
 CONTRACT_VERSION = "1"
 INPUT_NAME = "features"
 OUTPUT_NAME = "probabilities"
+#: The robot the model was trained for (a robot description's ``name``): the node compares it with the scans'.
+ROBOT_KEY = "irmap.robot"
 META_KEYS = (
     "irmap.version",
     "irmap.learner",
@@ -72,6 +81,7 @@ META_KEYS = (
     "irmap.heldout_mse",
     "irmap.dataset_sha256",
     "irmap.trained_on",
+    ROBOT_KEY,
 )
 #: Optional: the fitted inverse-sensor-model parameters (learners_onnx/tune.py).
 ISM_KEY = "irmap.ism"
@@ -98,7 +108,8 @@ _FIX = "export it again with `irmap train`"
 
 
 def metadata(*, learner: str, feature_set: str, feature_version: int, feature_params: dict[str, Any],
-             class_prior: float, heldout_mse: float, dataset_sha256: str, trained_on: str) -> dict[str, str]:
+             class_prior: float, heldout_mse: float, dataset_sha256: str, trained_on: str,
+             robot: str = DEFAULT_ROBOT) -> dict[str, str]:
     """The metadata props of a model file, as strings (``onnx.helper.set_model_props(model, metadata(...))``).
 
     Checked like :func:`load_model` checks them (except that the feature set is
@@ -115,6 +126,7 @@ def metadata(*, learner: str, feature_set: str, feature_version: int, feature_pa
         "irmap.heldout_mse": repr(float(heldout_mse)),
         "irmap.dataset_sha256": str(dataset_sha256),
         "irmap.trained_on": str(trained_on),
+        ROBOT_KEY: str(robot),
     }
     _, problems = parse_metadata(props)
     if problems:
@@ -122,74 +134,76 @@ def metadata(*, learner: str, feature_set: str, feature_version: int, feature_pa
     return props
 
 
-def parse_metadata(props: dict[str, str]) -> tuple[dict[str, Any], list[str]]:
-    """Typed values of the ``irmap.*`` props and the problems found (every one, not the first)."""
-    out: dict[str, Any] = {}
-    problems: list[str] = []
-    missing = [k for k in META_KEYS if k not in props]
-    if missing:
-        problems.append(f"metadata {', '.join(missing)} missing (has: {', '.join(sorted(props)) or 'none'}): "
-                        f"write every key of learners_onnx.contract.metadata() when exporting, or {_FIX}")
+# -- the metadata props, typed: one pydantic model ---------------------------------------------------------------
+#
+# ONNX stores every prop as a string. Each field parses its string (a
+# BeforeValidator) and says in its error what it wants, so that one
+# validation reports every key that is wrong or missing, not the first.
 
-    def check(key: str, parse, want: str) -> None:
-        if key not in props:
-            return
-        raw = props[key]
+
+def _parsing(parse, want: str) -> BeforeValidator:
+    """A validator that parses a prop's string with ``parse``; its error is the whole reason (``not <want>``)."""
+
+    def check(raw: Any) -> Any:
+        if not isinstance(raw, str):
+            raise ValueError(f"not a string but a {type(raw).__name__}, so not {want}")
         try:
-            out[key] = parse(raw)
+            return parse(raw)
         except (ValueError, TypeError):
-            problems.append(f"metadata {key} is {raw!r}, not {want}")
+            raise ValueError(f"not {want}") from None
 
-    def text(s: str) -> str:
-        if not s.strip():
-            raise ValueError
-        return s
-
-    def integer(s: str) -> int:
-        if not s.strip().lstrip("-").isdigit():  # int("1.0") fails, int(" 1") would pass
-            raise ValueError
-        return int(s)
-
-    def obj(s: str) -> dict:
-        v = json.loads(s)
-        if not isinstance(v, dict):
-            raise ValueError
-        return v
-
-    def real(s: str) -> float:
-        v = float(s)
-        if not math.isfinite(v):
-            raise ValueError
-        return v
-
-    def prior(s: str) -> float:
-        v = real(s)
-        if not 0.0 < v < 1.0:
-            raise ValueError
-        return v
-
-    if "irmap.version" in props and props["irmap.version"] != CONTRACT_VERSION:
-        problems.append(f"metadata irmap.version is {props['irmap.version']!r}, this irmap reads "
-                        f"{CONTRACT_VERSION!r}: {_FIX} of this version")
-    elif "irmap.version" in props:
-        out["irmap.version"] = CONTRACT_VERSION
-    check("irmap.learner", text, "a non-empty name")
-    check("irmap.feature_set", text, "a non-empty feature set name")
-    check("irmap.feature_version", integer, "an integer")
-    check("irmap.feature_params", obj, "a JSON object")
-    check("irmap.class_prior", prior, "a float in (0, 1) (the share of occupied training rows)")
-    check("irmap.heldout_mse", real, "a finite float")
-    check("irmap.dataset_sha256", text, "a non-empty string")
-    check("irmap.trained_on", text, "a non-empty string")
-    check(ISM_KEY, ism_params, "a JSON object of valid learners_onnx.ism.IsmParams fields (gain, max_abs_logodds, "
-                               "free_below, occupied_above): tune the model again with `irmap tune`")
-    return out, problems
+    return BeforeValidator(check)
 
 
-def ism_params(s: str):
+def _text(s: str) -> str:
+    if not s.strip():
+        raise ValueError
+    return s
+
+
+def _integer(s: str) -> int:
+    if not s.strip().lstrip("-").isdigit():  # int("1.0") fails, int(" 1") would pass
+        raise ValueError
+    return int(s)
+
+
+def _object(s: str) -> dict:
+    v = json.loads(s)
+    if not isinstance(v, dict):
+        raise ValueError
+    return v
+
+
+def _real(s: str) -> float:
+    v = float(s)
+    if not math.isfinite(v):
+        raise ValueError
+    return v
+
+
+def _prior(s: str) -> float:
+    v = _real(s)
+    if not 0.0 < v < 1.0:
+        raise ValueError
+    return v
+
+
+def _robot(s: str) -> str:
+    try:
+        _ROBOT_NAME.validate_python(s)
+    except ValidationError:
+        raise ValueError from None
+    return s
+
+
+def _version(raw: Any) -> str:
+    if raw != CONTRACT_VERSION:
+        raise ValueError(f"this irmap reads {CONTRACT_VERSION!r}: {_FIX} of this version")
+    return raw
+
+
+def ism_params(s: str) -> IsmParams:
     """The :class:`~learners_onnx.ism.IsmParams` in an ``irmap.ism`` prop (provenance keys are kept in the prop only)."""
-    from irmap.learners_onnx.ism import IsmParams
-
     v = json.loads(s)
     if not isinstance(v, dict):
         raise ValueError
@@ -200,6 +214,84 @@ def ism_params(s: str):
     return IsmParams(**fields)
 
 
+_ROBOT_NAME = TypeAdapter(RobotName)
+
+
+class FeatureSetRef(BaseModel):
+    """The two props that name a model's feature set.
+
+    Read on their own too (:func:`load_model`): a model whose other metadata is
+    broken still has its input checked against the feature set it names, so
+    that one refusal lists every problem.
+    """
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    feature_set: Annotated[str, _parsing(_text, "a non-empty feature set name"), Field(alias="irmap.feature_set")]
+    feature_version: Annotated[int, _parsing(_integer, "an integer"), Field(alias="irmap.feature_version")]
+
+
+class ModelMetadata(FeatureSetRef):
+    """The ``irmap.*`` metadata props of a model file, typed (:func:`parse_metadata` builds it from the strings).
+
+    Each field's alias is its prop's key (:data:`META_KEYS`, :data:`ISM_KEY`).
+    Props other than these (an exporter's own) are ignored.
+    """
+
+    version: Annotated[str, BeforeValidator(_version), Field(alias="irmap.version")]
+    learner: Annotated[str, _parsing(_text, "a non-empty name"), Field(alias="irmap.learner")]
+    feature_params: Annotated[dict[str, Any], _parsing(_object, "a JSON object"), Field(alias="irmap.feature_params")]
+    #: the share of occupied rows in the training set: the node turns the posterior into an ISM with it
+    class_prior: Annotated[float, _parsing(_prior, "a float in (0, 1) (the share of occupied training rows)"),
+                           Field(alias="irmap.class_prior")]
+    heldout_mse: Annotated[float, _parsing(_real, "a finite float"), Field(alias="irmap.heldout_mse")]
+    dataset_sha256: Annotated[str, _parsing(_text, "a non-empty string"), Field(alias="irmap.dataset_sha256")]
+    trained_on: Annotated[str, _parsing(_text, "a non-empty string"), Field(alias="irmap.trained_on")]
+    #: the robot the model was trained for: a robot description's ``name`` (deploy/robots/), e.g. ``khepera3``
+    robot: Annotated[str, _parsing(_robot, "a robot name (a robot description's name, e.g. "
+                                           f"{DEFAULT_ROBOT!r}: a letter, then letters, digits, _ or -)"),
+                     Field(alias=ROBOT_KEY)]
+    #: the parameters ``irmap tune`` fitted for this model (None: never tuned)
+    ism: Annotated[IsmParams | None, _parsing(ism_params, "a JSON object of valid learners_onnx.ism.IsmParams "
+                                                          "fields (gain, max_abs_logodds, free_below, "
+                                                          "occupied_above): tune the model again with `irmap tune`"),
+                   Field(alias=ISM_KEY)] = None
+
+
+def _add_robot(where: str) -> str:
+    """How to give a model file without ``irmap.robot`` the key, without retraining it."""
+    return (f"metadata {ROBOT_KEY} missing: the robot the model was trained for (a robot description's name, "
+            f"e.g. {DEFAULT_ROBOT!r}, the robot of every irmap dataset recorded before the key existed); add it "
+            f"to the file without retraining (the onnx package, irmap's train extra): python -c \"import onnx; m = onnx.load({where!r}); "
+            f"m.metadata_props.add(key={ROBOT_KEY!r}, value={DEFAULT_ROBOT!r}); onnx.save(m, {where!r})\", "
+            f"or {_FIX}")
+
+
+def parse_metadata(props: dict[str, str], where: str | Path = "MODEL.onnx") -> tuple[ModelMetadata | None, list[str]]:
+    """The typed ``irmap.*`` props and the problems found (every one, not the first); None when there is one.
+
+    ``where`` is the model file, for the messages that say how to mend it.
+    """
+    try:
+        return ModelMetadata.model_validate(props), []
+    except ValidationError as exc:
+        errors = exc.errors()
+    missing = sorted((str(e["loc"][0]) for e in errors if e["type"] == "missing"), key=META_KEYS.index)
+    problems = []
+    others = [k for k in missing if k != ROBOT_KEY]
+    if others:
+        problems.append(f"metadata {', '.join(others)} missing (has: {', '.join(sorted(props)) or 'none'}): "
+                        f"write every key of learners_onnx.contract.metadata() when exporting, or {_FIX}")
+    if ROBOT_KEY in missing:
+        problems.append(_add_robot(str(where)))
+    for e in errors:
+        if e["type"] != "missing":
+            key = str(e["loc"][0])
+            reason = e["ctx"]["error"] if "ctx" in e and "error" in e["ctx"] else e["msg"]
+            problems.append(f"metadata {key} is {props.get(key)!r}, {reason}")
+    return None, problems
+
+
 def file_hash(data: bytes) -> str:
     """The model hash patches carry: the first 16 hex digits of the file's sha256."""
     return hashlib.sha256(data).hexdigest()[:16]
@@ -208,23 +300,27 @@ def file_hash(data: bytes) -> str:
 class ServedModel:
     """A loaded model that fits the contract. Built by :func:`load_model` only.
 
-    ``meta`` holds every metadata prop as stored (strings); the typed ones are
-    attributes. ``feature_set`` is the :class:`learners_onnx.features.FeatureSet`
-    that computes the model's inputs.
+    ``meta`` holds every metadata prop as stored (strings), ``metadata`` the
+    typed ``irmap.*`` ones (:class:`ModelMetadata`), and the ones a server
+    uses are attributes. ``feature_set`` is the
+    :class:`learners_onnx.features.FeatureSet` that computes the model's inputs.
     """
 
-    def __init__(self, *, path: Path, hash: str, session: Any, meta: dict[str, str], parsed: dict[str, Any],
+    def __init__(self, *, path: Path, hash: str, session: Any, meta: dict[str, str], metadata: ModelMetadata,
                  feature_set: Any):
         self.path = path
         self.hash = hash
         self.meta = meta
-        self.learner: str = parsed["irmap.learner"]
+        self.metadata = metadata
+        self.learner: str = metadata.learner
+        #: the robot the model was trained for (``irmap.robot``), e.g. ``khepera3``: a robot description's name
+        self.robot: str = metadata.robot
         self.feature_set = feature_set
-        self.feature_params: dict[str, Any] = parsed["irmap.feature_params"]
-        self.class_prior: float = parsed["irmap.class_prior"]
-        self.heldout_mse: float = parsed["irmap.heldout_mse"]
+        self.feature_params: dict[str, Any] = metadata.feature_params
+        self.class_prior: float = metadata.class_prior
+        self.heldout_mse: float = metadata.heldout_mse
         #: the parameters ``irmap tune`` fitted for this model (None: never tuned)
-        self.ism = parsed.get(ISM_KEY)
+        self.ism: IsmParams | None = metadata.ism
         self.n_inputs = len(feature_set.input_names)
         self._session = session
 
@@ -292,13 +388,27 @@ def _check_signature(session, n_inputs: int | None, fs_label: str, fs_columns: s
     return problems
 
 
-def _probe(feature_set, params: dict, resolution: float) -> np.ndarray:
+def _probe_robot(name: str):
+    """The robot a synthetic scan is made for: the model's, when irmap ships it, else the default (a feature
+    set's inputs do not depend on the robot, so the graph is checked either way), and its readings."""
+    from irmap.framework.mapping.robot import shipped_robot, shipped_robots
+
+    robot = shipped_robot(name if name in shipped_robots() else DEFAULT_ROBOT)
+    if robot.name == DEFAULT_ROBOT:
+        return robot, _PROBE_IR
+    values = robot.ir_lookup[:, 1]  # the table's values spread over the sensors, near to far
+    return robot, np.interp(np.linspace(0, len(values) - 1, robot.n_ir), np.arange(len(values)),
+                            values).astype(np.float32)
+
+
+def _probe(feature_set, params: dict, resolution: float, robot_name: str = DEFAULT_ROBOT) -> np.ndarray:
     """Plausible inputs: two zero rows and rows the feature set computes for a synthetic scan."""
     from irmap.learners_onnx.features import cells_in_range
 
+    robot, ir = _probe_robot(robot_name)
     pose = np.zeros(3, np.float64)
-    cells = cells_in_range(pose, resolution)
-    rows = np.asarray(feature_set.compute(_PROBE_IR, pose, cells, resolution, params), dtype=np.float32)
+    cells = cells_in_range(pose, resolution, robot=robot)
+    rows = np.asarray(feature_set.compute(ir, pose, cells, resolution, params, robot=robot), dtype=np.float32)
     k = len(feature_set.input_names)
     if rows.ndim != 2 or rows.shape[1] != k:
         raise ValueError(f"compute returned shape {rows.shape}, expected [N, {k}]")
@@ -320,12 +430,13 @@ def step_ms(model: ServedModel, resolution: float = PAPER_RESOLUTION, *,
 
     from irmap.learners_onnx.features import cells_in_range
 
+    robot, ir = _probe_robot(model.robot)
     pose = np.zeros(3, np.float64)
     best, spent, rows = float("inf"), 0.0, 0
     for _ in range(STEP_PROBE_RUNS):
         t0 = time.perf_counter()
-        cells = cells_in_range(pose, resolution)
-        model.predict(model.feature_set.compute(_PROBE_IR, pose, cells, resolution, model.feature_params))
+        cells = cells_in_range(pose, resolution, robot=robot)
+        model.predict(model.feature_set.compute(ir, pose, cells, resolution, model.feature_params, robot=robot))
         ms = (time.perf_counter() - t0) * 1e3
         best, spent, rows = min(best, ms), spent + ms, len(cells)
         if spent >= give_up_ms:
@@ -386,11 +497,17 @@ def load_model(path: str | Path, *, resolution: float = PAPER_RESOLUTION) -> Ser
                                     f"the file is truncated or not an .onnx file; {_FIX}"]) from None
 
     props = dict(session.get_modelmeta().custom_metadata_map)
-    parsed, problems = parse_metadata(props)
+    parsed, problems = parse_metadata(props, path)
+    ref = parsed
+    if ref is None:
+        try:
+            ref = FeatureSetRef.model_validate(props)
+        except ValidationError:
+            pass  # parse_metadata has said why
     feature_set = None
     fs_label, fs_columns = "?", ""
-    if "irmap.feature_set" in parsed and "irmap.feature_version" in parsed:
-        name, version = parsed["irmap.feature_set"], parsed["irmap.feature_version"]
+    if ref is not None:
+        name, version = ref.feature_set, ref.feature_version
         fs_label = f"{name} v{version}"
         try:
             feature_set = get_feature_set(name, version)
@@ -405,7 +522,7 @@ def load_model(path: str | Path, *, resolution: float = PAPER_RESOLUTION) -> Ser
         raise ModelError(headline, problems)
 
     try:
-        x = _probe(feature_set, parsed["irmap.feature_params"], resolution)
+        x = _probe(feature_set, parsed.feature_params, resolution, parsed.robot)
     except Exception as exc:  # the feature set's own code, given the model's params
         raise ModelError(headline, [f"feature set {fs_label} cannot compute features with irmap.feature_params "
                                     f"{props['irmap.feature_params']} at resolution {resolution} m "
@@ -413,5 +530,5 @@ def load_model(path: str | Path, *, resolution: float = PAPER_RESOLUTION) -> Ser
     problems = _check_inference(session, x)
     if problems:
         raise ModelError(headline, problems)
-    return ServedModel(path=path, hash=file_hash(data), session=session, meta=props, parsed=parsed,
+    return ServedModel(path=path, hash=file_hash(data), session=session, meta=props, metadata=parsed,
                        feature_set=feature_set)

@@ -30,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from irmap.framework.errors import IrmapError
+from irmap.framework.mapping.robot import DEFAULT_ROBOT, RobotDescription, robot_arg, shipped_robot, shipped_robots
 from irmap.learners_onnx.features import cells_in_range
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.world import World, ground_truth, load_world, random_world
 
 _ARRAYS = ("ir", "pose", "world", "scan_index", "cells", "labels")
@@ -108,12 +109,13 @@ def world_sha256(world: World, path: str | Path | None = None) -> str:
     return hashlib.sha256(dump_world(world).encode()).hexdigest()
 
 
-def _drive(world: World, sim_seed: int, duration_s: float, every: int, resolution: float, bar):
+def _drive(world: World, sim_seed: int, duration_s: float, every: int, resolution: float, bar,
+           robot: RobotDescription):
     from irmap.sim_pybullet.simulation import Simulation
 
     gt = ground_truth(world, resolution)
     irs, poses, cells, sidx = [], [], [], []
-    with Simulation(world, sim_seed) as sim:
+    with Simulation(world, sim_seed, robot=robot) as sim:
         n_steps = int(round(duration_s / sim.step_s))
         for step in range(1, n_steps + 1):
             s = sim.step()
@@ -121,24 +123,28 @@ def _drive(world: World, sim_seed: int, duration_s: float, every: int, resolutio
                 bar.update(1)
             if step % every:
                 continue
-            c = cells_in_range(s.pose_true, resolution)
+            c = cells_in_range(s.pose_true, resolution, robot=robot)
             c = c[gt.inside(c)]  # beyond the walls is outside the world, not free space
             sidx.append(np.full(len(c), len(irs), np.int32))
             irs.append(s.ir.astype(np.float32))
             poses.append(s.pose_true.astype(np.float64))
             cells.append(c)
     cells_arr = np.concatenate(cells) if cells else np.zeros((0, 2), np.int32)
-    return (np.array(irs, np.float32).reshape(-1, 9), np.array(poses, np.float64).reshape(-1, 3),
+    return (np.array(irs, np.float32).reshape(-1, robot.n_ir), np.array(poses, np.float64).reshape(-1, 3),
             np.concatenate(sidx) if sidx else np.zeros(0, np.int32), cells_arr,
             gt.lookup(cells_arr).astype(np.uint8))
 
 
 def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
-                 resolution: float = PAPER_RESOLUTION, progress: bool = False) -> Dataset:
+                 resolution: float = PAPER_RESOLUTION, progress: bool = False,
+                 robot: RobotDescription | None = None) -> Dataset:
     """Drive each world for ``duration_s`` simulated seconds (sim seed ``seed + k``) and record every ``every``-th scan.
 
-    ``worlds``: World objects or paths of world files, in order.
+    ``worlds``: World objects or paths of world files, in order. ``robot``: the robot that drives
+    (default the shipped Khepera III); its name is recorded in ``meta["robot"]`` (absent for the Khepera
+    III), and ``irmap train`` writes it into the model's ``irmap.robot``.
     """
+    robot = robot or shipped_robot()
     if every < 1 or not duration_s > 0:
         raise ValueError(f"need every >= 1 and duration_s > 0, got {every}, {duration_s}")
     loaded: list[tuple[World, Path | None]] = []
@@ -147,7 +153,7 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
             loaded.append((w, None))
         else:
             loaded.append((load_world(w), Path(w)))
-    from irmap.framework.mapping.khepera3 import STEP_S
+    from irmap.framework.mapping.robot import STEP_S
 
     bar = None
     if progress:
@@ -159,7 +165,7 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
         for k, (w, path) in enumerate(loaded):
             if bar is not None:
                 bar.set_postfix_str(w.name)
-            parts.append(_drive(w, seed + k, duration_s, every, resolution, bar))
+            parts.append(_drive(w, seed + k, duration_s, every, resolution, bar, robot))
     finally:
         if bar is not None:
             bar.close()
@@ -174,6 +180,8 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
         "seed": int(seed), "duration_s": float(duration_s), "resolution": float(resolution),
         "every": int(every), "irmap_version": irmap_version(),
     }
+    if robot.name != DEFAULT_ROBOT:  # absent: the Khepera III, so the shipped datasets keep their sha256
+        meta["robot"] = robot.name
     return Dataset(np.concatenate(ir), np.concatenate(pose), np.concatenate(widx), np.concatenate(sidx).astype(np.int32),
                    np.concatenate(cells).astype(np.int32), np.concatenate(labels).astype(np.uint8), meta)
 
@@ -186,7 +194,10 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     worlds += [random_world(args.seed + len(worlds) + k) for k in range(args.random_worlds)]
     if not worlds:
         raise DatasetError("no world: give --world FILE and/or --random-worlds N")
-    ds = make_dataset(worlds, args.duration, args.seed, args.every, progress=not args.quiet)
+    from irmap.framework.progress import enabled
+
+    ds = make_dataset(worlds, args.duration, args.seed, args.every, progress=enabled(args.quiet),
+                      robot=robot_arg(args.robot))
     sha = ds.save(args.out)
     occ = float(ds.labels.mean()) if len(ds.labels) else float("nan")
     print(f"{args.out}: {ds.n_scans} scans, {len(ds.labels)} cells ({occ:.3f} occupied) from "
@@ -194,9 +205,32 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+DATASET_DESCRIPTION = """\
+Record training data for the learned inverse sensor models (the paper's
+section IV-A). The simulated robot wanders each world; every k-th scan
+records the nine raw IR readings, the true pose, the cells in range on the
+paper's 2.5 cm lattice and each cell's ground-truth occupancy, all into one
+npz. World k (0 = the first --world) is driven with simulator seed seed + k;
+--random-worlds N adds generated arenas. The same arguments write the same
+bytes."""
+
+DATASET_EPILOG = """\
+the npz holds:
+  ir (S, 9) f4, pose (S, 3) f8, world (S,) i2        one row per scan
+  scan_index (N,) i4, cells (N, 2) i4, labels (N,) u1  one row per (scan, cell); 1 = occupied
+  meta                                                JSON: worlds with their sha256, seed, ...
+
+example:
+  irmap dataset --world deploy/worlds/train_square.yaml --duration 240 --every 4 --seed 0 --out data.npz
+
+Needs the training stack (the train extra). A progress bar is drawn on a terminal only.
+"""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("dataset", help="record IR scans, cells in range and their ground truth for training",
-                       description=__doc__.split("\n\n")[0])
+                       description=DATASET_DESCRIPTION, epilog=DATASET_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--world", type=Path, action="append", metavar="FILE", help="world file to drive (repeatable)")
     p.add_argument("--random-worlds", "--worlds", dest="random_worlds", type=int, default=0, metavar="N",
                    help="also drive N generated arenas, random_world(seed + k)")
@@ -204,24 +238,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--every", type=int, default=1, help="record every k-th scan (default 1)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed of the first world (default 0)")
     p.add_argument("--out", type=Path, required=True, help="the npz to write")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_dataset)
+    p.add_argument("--robot", default=DEFAULT_ROBOT, metavar="NAME|FILE",
+                   help=f"the robot that drives: a shipped one ({', '.join(shipped_robots())}) or a description "
+                        f"file (docs/robots.md; default {DEFAULT_ROBOT})")
+    p.set_defaults(func=cmd_dataset)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 
 def run_standalone(register_fn, argv: list[str] | None) -> int:
-    """Run one command registered by ``register_fn`` outside ``irmap`` (``python -m ...``)."""
+    """Run one command registered by ``register_fn`` outside ``irmap`` (``python -m ...``), as ``irmap`` would."""
     import sys
+
+    from irmap.framework.progress import add_quiet
 
     parser = argparse.ArgumentParser(prog="irmap")
     sub = parser.add_subparsers(dest="command", required=True)
     register_fn(sub)
+    add_quiet(parser)
     name = next(iter(sub.choices))
     args = parser.parse_args([name, *(sys.argv[1:] if argv is None else argv)])
     try:
         return int(args.func(args) or 0)
     except IrmapError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
 
 
 if __name__ == "__main__":

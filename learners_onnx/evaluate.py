@@ -151,11 +151,13 @@ def table_markdown(rows: list[dict], header_line: str) -> str:
 
 def on_truth_lattice(logodds, observed, origin, res: float, truth) -> tuple[np.ndarray, np.ndarray]:
     """A map's cells copied onto the ground truth's lattice (the world), so that every panel lines up."""
+    from irmap.framework.mapping.occupancy import origin_cell
+
     h, w = truth.occupied.shape
     l = np.zeros((h, w), np.float64)
     o = np.zeros((h, w), bool)
-    di = int(round(origin[1] / res)) - truth.i0
-    dj = int(round(origin[0] / res)) - truth.j0
+    i0, j0 = origin_cell(origin, res)
+    di, dj = i0 - truth.i0, j0 - truth.j0
     mh, mw = observed.shape
     r0, r1 = max(0, di), min(h, di + mh)
     c0, c1 = max(0, dj), min(w, dj + mw)
@@ -203,23 +205,64 @@ def figure9(out: Path, world_path: str, streams: list[str], path: Path) -> None:
     plt.close(fig)
 
 
+def _json_number(v):
+    """A number for JSON: a plain float or int; NaN and the infinities (no such JSON number) as null."""
+    if v is None or isinstance(v, str):
+        return v
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _json_report(args: argparse.Namespace, out: Path, models: list[str], rows: list[dict], manifest_path: Path,
+                 command: str) -> dict:
+    """What ``irmap evaluate --json`` prints (docs/cli.md): the run, where its files are, a row per stream."""
+    keys = {"heldout_mse": "mse", "fitness_all": "fitness_all", "fitness_occupied": "fitness_occupied",
+            "thr_all": "thr_all", "thr_occupied": "thr_occupied", "coverage": "coverage",
+            "cells_scored": "cells_scored", "step_ms_median": "step_median", "step_ms_p99": "step_p99"}
+    streams = []
+    for r in rows:
+        p = paper_row(r["stream"])
+        streams.append({"stream": r["stream"], **{k: _json_number(r.get(v)) for k, v in keys.items()},
+                        "ism": r.get("ism"),
+                        "paper": None if p is None else {"method": p[0], "mse": p[1], "fitness_all": p[2],
+                                                         "fitness_occupied": p[3], "time_step_s": p[4]}})
+    return {"world": str(args.world), "duration_s": args.duration, "seed": args.seed, "models": models,
+            "command": command, "out": str(out),
+            "files": {"table": str(out / "table2.md"), "figure": str(out / "figure9.png"),
+                      "manifest": str(manifest_path), "metrics": str(out / "metrics.json"),
+                      "maps": str(out / "maps")},
+            "rows": streams}
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    import sys
+
+    from irmap.framework.errors import ExitCode, ModelError
     from irmap.framework.launcher import launch
     from irmap.framework.manifest import load_manifest
+    from irmap.framework.progress import stdout_elsewhere
 
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
     models = list(dict.fromkeys(args.models))
-    for m in models:
-        if m == "classic" or not (MODELS_DIR / f"{m}.onnx").exists():
-            print(f"error: no model {MODELS_DIR / f'{m}.onnx'}")
-            return 2
+    unknown = [m for m in models if m == "classic" or not (MODELS_DIR / f"{m}.onnx").exists()]
+    if unknown:
+        known = sorted(p.stem for p in MODELS_DIR.glob("*.onnx"))
+        raise ModelError(f"no model {', '.join(unknown)} in {MODELS_DIR}", [f"the models: {' '.join(known)}"])
+    out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.yaml"
     manifest_path.write_text(yaml.safe_dump(build_manifest(args.world, args.duration, args.seed, models),
                                             sort_keys=False))
-    rc = launch(load_manifest(manifest_path), out)
-    if rc != 0:
-        print(f"evaluate: the session failed (exit code {rc}); see {out}")
+    # the session's log is how far it is, not the result: stderr (nowhere with --quiet); DIR/logs keeps it
+    with stdout_elsewhere(quiet=args.quiet):
+        rc = launch(load_manifest(manifest_path), out)
+    if rc != ExitCode.OK:
+        what = "lost scans" if rc == ExitCode.LOST else "failed"
+        print(f"error: the session {what} (exit code {rc}); no table was written; see {out / 'logs'}",
+              file=sys.stderr)
         return rc
 
     rows = evaluate_rows(out, args.world, models)
@@ -231,20 +274,49 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     text = table_markdown(rows, header)
     (out / "table2.md").write_text(text)
     figure9(out, args.world, ["classic", *models], out / "figure9.png")
+    if args.json:
+        print(json.dumps(_json_report(args, out, models, rows, manifest_path, command), indent=2, allow_nan=False))
+        return 0
     print(text)
     print(f"table: {out / 'table2.md'}\nfigure: {out / 'figure9.png'}\nmanifest: {manifest_path}\n"
           f"metrics: {out / 'metrics.json'}, maps: {out / 'maps'}")
     return 0
 
 
+EVALUATE_DESCRIPTION = """\
+Run one simulated session that feeds the classic model and every learner the
+same scans (the fair comparison), then score each stream: held-out MSE (from
+the model's metadata), equation (10) over the observed cells inside the
+world, on the probability map and on the map thresholded at 0.5, coverage
+and time per step. Writes DIR/manifest.yaml, DIR/table2.md (beside the
+paper's Table 2) and DIR/figure9.png, beside the session's metrics.json and
+maps/. The session's log goes to stderr; the table (or --json) to stdout."""
+
+EVALUATE_EPILOG = """\
+--json prints one object:
+  {"world": "...", "duration_s": 120.0, "seed": 1, "models": ["nb", ...], "command": "irmap evaluate ...",
+   "out": "out/evaluate", "files": {"table": ..., "figure": ..., "manifest": ..., "metrics": ..., "maps": ...},
+   "rows": [{"stream": "nn", "heldout_mse": 0.11, "fitness_all": 0.89, "fitness_occupied": 0.79,
+             "thr_all": ..., "thr_occupied": ..., "coverage": 0.98, "cells_scored": 1900,
+             "step_ms_median": 0.4, "step_ms_p99": 0.9, "ism": "gain 0.5, ...",
+             "paper": {"method": "Neural Network", "mse": 0.1269, "fitness_all": 0.8641,
+                       "fitness_occupied": 0.741, "time_step_s": 1.43}}, ...]}
+(classic has no held-out MSE, step times nor paper row: null; a value that is not finite is null)
+
+example:
+  irmap evaluate --world deploy/worlds/test_unstructured.yaml --duration 120 --seed 1 --out out/evaluate
+"""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="the paper's Table 2 and Figure 9: every learner on one session",
-                       description="Run one simulated session feeding the classic model and every learner the "
-                                   "same scans, then write DIR/table2.md and DIR/figure9.png.")
+                       description=EVALUATE_DESCRIPTION, epilog=EVALUATE_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--world", default=str(shipped("worlds/test_unstructured.yaml")), help="world file (default: the shipped test_unstructured)")
     p.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
     p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
     p.add_argument("--models", nargs="+", default=DEFAULT_MODELS, metavar="NAME",
                    help=f"models in learners_onnx/models (default: {' '.join(DEFAULT_MODELS)})")
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default out/evaluate)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON (the shape below) for scripts")
     p.set_defaults(func=cmd_evaluate)

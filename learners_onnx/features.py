@@ -14,7 +14,9 @@ version, never silently change an existing one.
 
 Conventions (docs/protocol.md): global cell ``(i, j)`` covers
 ``x in [j*res, (j+1)*res)``, ``y in [i*res, (i+1)*res)``; a pose is
-``x, y (m), yaw (rad)``; sensor poses are ``khepera3.IR_XY`` / ``IR_HEADING``.
+``x, y (m), yaw (rad)``; sensor poses, the body radius and the lookup table are
+the robot description's (framework/mapping/robot.py; every function takes
+``robot``, default the shipped Khepera III, the robot the shipped models are for).
 """
 
 from __future__ import annotations
@@ -23,25 +25,20 @@ import math
 
 import numpy as np
 
-from irmap.framework.mapping import khepera3 as k3
-from irmap.sim_pybullet.sensors import range_from_value
+from irmap.framework.mapping.robot import RobotDescription, shipped_robot
 
-#: The paper's useful IR range (section III-B, 30 cm).
-MAX_RANGE = k3.IR_MAX_RANGE
 #: Rows per chunk in compute_many: bounds the (rows x 9) temporaries to ~20 MB.
 _CHUNK = 1 << 18
 
-_N_IR = len(k3.IR_XY)
-_REACH = float(np.hypot(*k3.IR_XY.T).max())  # farthest sensor from the robot's origin
 
-
-def _sensor_frames(pose: np.ndarray):
-    """Sensor positions (..., 9, 2) and headings (..., 9) in the world frame, for poses (..., 3)."""
+def _sensor_frames(pose: np.ndarray, robot: RobotDescription):
+    """Sensor positions (..., n, 2) and headings (..., n) in the world frame, for poses (..., 3)."""
     x, y, yaw = pose[..., 0:1], pose[..., 1:2], pose[..., 2:3]
     c, s = np.cos(yaw), np.sin(yaw)
-    sx = x + c * k3.IR_XY[:, 0] - s * k3.IR_XY[:, 1]
-    sy = y + s * k3.IR_XY[:, 0] + c * k3.IR_XY[:, 1]
-    return sx, sy, yaw + k3.IR_HEADING
+    xy = robot.ir_xy
+    sx = x + c * xy[:, 0] - s * xy[:, 1]
+    sy = y + s * xy[:, 0] + c * xy[:, 1]
+    return sx, sy, yaw + robot.ir_heading
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -49,36 +46,40 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def cells_in_range(pose, resolution: float, max_range: float = MAX_RANGE) -> np.ndarray:
+def cells_in_range(pose, resolution: float, max_range: float | None = None,
+                   robot: RobotDescription | None = None) -> np.ndarray:
     """The global cells one scan can say something about: ``int32[N, 2]`` of ``(i, j)``, sorted, unique.
 
     A cell is in range when its centre is within ``max_range`` of at least one
     IR sensor's position and in front of it (at most 90 deg off its heading),
-    and not inside the robot's body disc (``BODY_RADIUS`` about the pose's
+    and not inside the robot's body disc (``body.radius`` about the pose's
     x, y, as ``framework.mapping.world`` places the robot): a cell under the robot
-    is free by construction and says nothing about the sensors.
+    is free by construction and says nothing about the sensors. ``max_range``
+    defaults to the robot's useful range (the paper's 30 cm for the Khepera III).
     """
+    robot = robot or shipped_robot()
+    max_range = robot.ir_max_range if max_range is None else max_range
     x, y, yaw = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
     res = float(resolution)
-    reach = _REACH + float(max_range)
+    reach = robot.reach + float(max_range)
     j = np.arange(math.floor((x - reach) / res), math.floor((x + reach) / res) + 1)
     i = np.arange(math.floor((y - reach) / res), math.floor((y + reach) / res) + 1)
     ii, jj = np.meshgrid(i, j, indexing="ij")  # row-major over (i, j): already sorted
     cx, cy = (jj.ravel() + 0.5) * res, (ii.ravel() + 0.5) * res
-    sx, sy, h = _sensor_frames(np.array([x, y, yaw]))
-    dx, dy = cx[:, None] - sx, cy[:, None] - sy  # (cells, 9)
+    sx, sy, h = _sensor_frames(np.array([x, y, yaw]), robot)
+    dx, dy = cx[:, None] - sx, cy[:, None] - sy  # (cells, sensors)
     front = dx * np.cos(h) + dy * np.sin(h) >= 0.0
     near = dx * dx + dy * dy <= max_range * max_range
-    keep = np.any(front & near, axis=1) & ((cx - x) ** 2 + (cy - y) ** 2 > k3.BODY_RADIUS**2)
+    keep = np.any(front & near, axis=1) & ((cx - x) ** 2 + (cy - y) ** 2 > robot.body.radius**2)
     return np.stack([ii.ravel()[keep], jj.ravel()[keep]], axis=1).astype(np.int32)
 
 
-def _geometry(pose: np.ndarray, cells: np.ndarray, resolution: float):
-    """Per row: offsets (dx, dy) from each sensor to the cell centre, (N, 9) each, and sensor headings (N, 9)."""
+def _geometry(pose: np.ndarray, cells: np.ndarray, resolution: float, robot: RobotDescription):
+    """Per row: offsets (dx, dy) from each sensor to the cell centre, (N, n) each, and sensor headings (N, n)."""
     cells = np.asarray(cells)
     cx = (cells[:, 1].astype(np.float64) + 0.5) * resolution
     cy = (cells[:, 0].astype(np.float64) + 0.5) * resolution
-    sx, sy, h = _sensor_frames(pose)
+    sx, sy, h = _sensor_frames(pose, robot)
     return cx[:, None] - sx, cy[:, None] - sy, h
 
 
@@ -93,31 +94,35 @@ class FeatureSet:
     def n_inputs(self) -> int:
         return len(self.input_names)
 
-    def fit(self, ir, pose, scan_index, cells, labels, resolution) -> dict:
+    def fit(self, ir, pose, scan_index, cells, labels, resolution, robot: RobotDescription | None = None) -> dict:
         """Parameters learnt from training data (JSON-able); ``{}`` when the set has none."""
         return {}
 
-    def compute(self, ir, pose, cells, resolution, params) -> np.ndarray:
-        """Inputs of one scan: ``ir`` float[9], ``pose`` float[3], ``cells`` int[N, 2] -> float32[N, n_inputs]."""
-        ir = np.asarray(ir, dtype=np.float64).reshape(1, _N_IR)
+    def compute(self, ir, pose, cells, resolution, params, robot: RobotDescription | None = None) -> np.ndarray:
+        """Inputs of one scan: ``ir`` float[n sensors], ``pose`` float[3], ``cells`` int[N, 2] -> float32[N, n_inputs]."""
+        robot = robot or shipped_robot()
+        ir = np.asarray(ir, dtype=np.float64).reshape(1, robot.n_ir)
         pose = np.asarray(pose, dtype=np.float64).reshape(1, 3)
         cells = np.asarray(cells).reshape(-1, 2)
-        return self._rows(ir, pose, cells, float(resolution), params)
+        return self._rows(ir, pose, cells, float(resolution), params, robot)
 
-    def compute_many(self, ir, pose, scan_index, cells, resolution, params) -> np.ndarray:
+    def compute_many(self, ir, pose, scan_index, cells, resolution, params,
+                     robot: RobotDescription | None = None) -> np.ndarray:
         """Inputs of many scans: row n is cell ``cells[n]`` seen by scan ``scan_index[n]``."""
-        ir = np.asarray(ir, dtype=np.float64).reshape(-1, _N_IR)
+        robot = robot or shipped_robot()
+        ir = np.asarray(ir, dtype=np.float64).reshape(-1, robot.n_ir)
         pose = np.asarray(pose, dtype=np.float64).reshape(-1, 3)
         scan_index = np.asarray(scan_index, dtype=np.int64).reshape(-1)
         cells = np.asarray(cells).reshape(-1, 2)
         out = np.empty((len(cells), self.n_inputs), np.float32)
         for a in range(0, len(cells), _CHUNK):
             s = scan_index[a:a + _CHUNK]
-            out[a:a + _CHUNK] = self._rows(ir[s], pose[s], cells[a:a + _CHUNK], float(resolution), params)
+            out[a:a + _CHUNK] = self._rows(ir[s], pose[s], cells[a:a + _CHUNK], float(resolution), params, robot)
         return out
 
-    def _rows(self, ir: np.ndarray, pose: np.ndarray, cells: np.ndarray, res: float, params: dict) -> np.ndarray:
-        """``ir`` (S, 9) and ``pose`` (S, 3) with S = 1 (broadcast) or S = N (one per row)."""
+    def _rows(self, ir: np.ndarray, pose: np.ndarray, cells: np.ndarray, res: float, params: dict,
+              robot: RobotDescription) -> np.ndarray:
+        """``ir`` (S, n sensors) and ``pose`` (S, 3) with S = 1 (broadcast) or S = N (one per row)."""
         raise NotImplementedError
 
     def __repr__(self) -> str:
@@ -144,34 +149,35 @@ class PaperFeatures(FeatureSet):
     input_names = ["z_t", "d", "theta"]
     K = 4
 
-    def _nearest(self, ir, pose, cells, res):
-        dx, dy, h = _geometry(pose, cells, res)
+    def _nearest(self, ir, pose, cells, res, robot):
+        dx, dy, h = _geometry(pose, cells, res, robot)
         d2 = dx * dx + dy * dy
         order = np.argsort(d2, axis=1, kind="stable")[:, : self.K]  # (N, 4) sensor indices
         rows = np.arange(len(cells))[:, None]
-        z = np.broadcast_to(ir, (len(cells), _N_IR))[rows, order]  # (N, 4) readings, nearest first
+        z = np.broadcast_to(ir, (len(cells), robot.n_ir))[rows, order]  # (N, 4) readings, nearest first
         k = order[:, 0]
         r = rows[:, 0]
         ddx, ddy = dx[r, k], dy[r, k]
         hk = np.broadcast_to(h, dx.shape)[r, k]
         return z, np.sqrt(ddx * ddx + ddy * ddy), _wrap(np.arctan2(ddy, ddx) - hk)
 
-    def fit(self, ir, pose, scan_index, cells, labels, resolution) -> dict:
+    def fit(self, ir, pose, scan_index, cells, labels, resolution, robot: RobotDescription | None = None) -> dict:
+        robot = robot or shipped_robot()
         ir = np.asarray(ir, np.float64)
         pose = np.asarray(pose, np.float64)
         s = np.asarray(scan_index, np.int64)
         zs = []
         for a in range(0, len(cells), _CHUNK):
             z, _, _ = self._nearest(ir[s[a:a + _CHUNK]], pose[s[a:a + _CHUNK]], np.asarray(cells)[a:a + _CHUNK],
-                                    float(resolution))
+                                    float(resolution), robot)
             zs.append(z)
         z = np.concatenate(zs) if zs else np.zeros((0, self.K))
         a_mat = np.column_stack([np.ones(len(z)), z])
         coef, *_ = np.linalg.lstsq(a_mat, np.asarray(labels, np.float64), rcond=None)
         return {"c": float(coef[0]), "alpha": [float(v) for v in coef[1:]]}
 
-    def _rows(self, ir, pose, cells, res, params):
-        z, d, theta = self._nearest(ir, pose, cells, res)
+    def _rows(self, ir, pose, cells, res, params, robot):
+        z, d, theta = self._nearest(ir, pose, cells, res, robot)
         a = params["alpha"]
         # Written out (not a matmul) so the result per row does not depend on how many rows there are.
         zt = params["c"] + a[0] * z[:, 0] + a[1] * z[:, 1] + a[2] * z[:, 2] + a[3] * z[:, 3]
@@ -187,7 +193,8 @@ class BeamFeatures(FeatureSet):
 
     - ``log1p(v)`` of its raw reading (the readings span 7 to 3983);
     - ``r``, the range the reading implies for a white surface
-      (``sensors.range_from_value``, the mean curve inverted, 0 to 0.4455 m);
+      (the robot's ``range_from_value``, its lookup table's mean curve inverted:
+      0 to 0.4455 m for the Khepera III);
     - ``along`` and ``across``: the cell centre's coordinates in the beam's
       frame (m; ``across`` as an absolute value: left and right are alike);
     - ``along - r``: negative before the implied hit, about 0 at it,
@@ -203,8 +210,8 @@ class BeamFeatures(FeatureSet):
     K = 3
     input_names = [f"{f}{k}" for k in range(K) for f in ("log_v", "range", "along", "across", "behind")]
 
-    def _rows(self, ir, pose, cells, res, params):
-        dx, dy, h = _geometry(pose, cells, res)
+    def _rows(self, ir, pose, cells, res, params, robot):
+        dx, dy, h = _geometry(pose, cells, res, robot)
         ch, sh = np.cos(h), np.sin(h)
         along = dx * ch + dy * sh
         across = np.abs(dy * ch - dx * sh)
@@ -212,8 +219,8 @@ class BeamFeatures(FeatureSet):
         order = np.argsort(off, axis=1, kind="stable")[:, : self.K]
         rows = np.arange(len(cells))[:, None]
         n = len(cells)
-        v = np.broadcast_to(ir, (n, _N_IR))[rows, order]
-        r = range_from_value(v)
+        v = np.broadcast_to(ir, (n, robot.n_ir))[rows, order]
+        r = robot.range_from_value(v)
         al, ac = along[rows, order], across[rows, order]
         out = np.stack([np.log1p(np.maximum(v, 0.0)), r, al, ac, al - r], axis=2)  # (N, K, 5)
         return out.reshape(n, self.K * 5).astype(np.float32)

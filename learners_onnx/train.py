@@ -44,7 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-from irmap.framework.errors import IrmapError
+from irmap.framework.errors import IrmapError, ManifestError
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import DEFAULT_ROBOT, shipped_robot
 from irmap.learners_onnx.dataset import Dataset, run_standalone
 from irmap.learners_onnx.features import FEATURE_SETS, FeatureSet, get_feature_set
 
@@ -304,6 +306,14 @@ def _with_metadata(data: bytes, props: dict[str, str], name: str) -> bytes:
     return model.SerializeToString()
 
 
+def dataset_robot(dataset: Dataset) -> str:
+    """The robot a dataset was recorded with (its ``robot``: a name or a description with one), else the default."""
+    robot = dataset.meta.get("robot")
+    if isinstance(robot, dict):
+        robot = robot.get("name")
+    return str(robot) if robot else DEFAULT_ROBOT
+
+
 def train_model(dataset: Dataset, learner: str, feature_set: str | FeatureSet = "paper", seed: int = 0, *,
                 epochs: int = NN_EPOCHS, hidden: tuple[int, ...] = NN_HIDDEN, dataset_sha256: str | None = None,
                 learner_name: str | None = None, progress: bool = False) -> tuple[bytes, dict]:
@@ -322,15 +332,20 @@ def train_model(dataset: Dataset, learner: str, feature_set: str | FeatureSet = 
     fs = feature_set if isinstance(feature_set, FeatureSet) else FEATURE_SETS.get(feature_set)
     if fs is None:
         raise TrainError(f"unknown feature set {feature_set!r} (known: {', '.join(FEATURE_SETS)})")
-    res = float(dataset.meta.get("resolution", 0.025))
+    res = float(dataset.meta.get("resolution", PAPER_RESOLUTION))
     test_scans = split_scans(dataset.n_scans, seed)
     test = test_scans[dataset.scan_index]
     train = ~test
     y = dataset.labels.astype(np.int64)
     if len(np.unique(y[train])) < 2:
         raise TrainError("the training split holds one class only: record a longer dataset")
-    params = fs.fit(dataset.ir, dataset.pose, dataset.scan_index[train], dataset.cells[train], y[train], res)
-    x = fs.compute_many(dataset.ir, dataset.pose, dataset.scan_index, dataset.cells, res, params)
+    try:  # the features read the sensors of the robot that recorded the dataset
+        robot = shipped_robot(dataset_robot(dataset))
+    except ManifestError as exc:
+        raise TrainError(f"the dataset was recorded with robot {dataset_robot(dataset)!r}, which irmap does not ship",
+                         exc.problems) from None
+    params = fs.fit(dataset.ir, dataset.pose, dataset.scan_index[train], dataset.cells[train], y[train], res, robot)
+    x = fs.compute_many(dataset.ir, dataset.pose, dataset.scan_index, dataset.cells, res, params, robot)
     x_train, y_train, x_test, y_test = x[train], y[train], x[test], y[test]
 
     if learner == "nn":
@@ -353,16 +368,17 @@ def train_model(dataset: Dataset, learner: str, feature_set: str | FeatureSet = 
     mse = float(np.mean((p_test - y_test) ** 2)) if len(y_test) else float("nan")
     prior = float(y_train.mean())
     trained_on = ",".join(w["name"] for w in dataset.meta.get("worlds", []))
+    robot = dataset_robot(dataset)
     sha = dataset_sha256 or hashlib.sha256(dataset.to_bytes()).hexdigest()
     name = learner_name or learner
     data = _with_metadata(raw, metadata(learner=name, feature_set=fs.name, feature_version=fs.version,
                                         feature_params=params, class_prior=prior, heldout_mse=mse,
-                                        dataset_sha256=sha, trained_on=trained_on), name)
+                                        dataset_sha256=sha, trained_on=trained_on, robot=robot), name)
     report = {
         "learner": name, "feature_set": fs.name, "feature_version": fs.version, "feature_params": params,
         "class_prior": prior, "heldout_mse": mse, "prior_mse": float(np.mean((prior - y_test) ** 2)),
         "n_train": int(train.sum()), "n_test": int(test.sum()), "n_scans_test": int(test_scans.sum()),
-        "trained_on": trained_on, "dataset_sha256": sha, "seed": int(seed), "bytes": len(data),
+        "trained_on": trained_on, "robot": robot, "dataset_sha256": sha, "seed": int(seed), "bytes": len(data),
         "predict_proba": predict_proba, "features": x_test,
     }
     return data, report
@@ -385,11 +401,13 @@ def serve_ms_per_scan(data: bytes, n_cells: int, n_inputs: int, repeat: int = 20
 def cmd_train(args: argparse.Namespace) -> int:
     if not args.data.is_file():
         raise TrainError(f"dataset {args.data} does not exist (make one with `irmap dataset`)")
+    from irmap.framework.progress import enabled
+
     raw = args.data.read_bytes()
     ds = Dataset.load(args.data)
     data, rep = train_model(ds, args.learner, args.features, args.seed, epochs=args.epochs, hidden=args.hidden,
                             dataset_sha256=hashlib.sha256(raw).hexdigest(), learner_name=args.name,
-                            progress=not args.quiet)
+                            progress=enabled(args.quiet))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_bytes(data)
     ms = serve_ms_per_scan(data, int(round(len(ds.labels) / max(ds.n_scans, 1))), get_feature_set(
@@ -415,10 +433,32 @@ def _widths(text: str) -> tuple[int, ...]:
     return widths
 
 
+TRAIN_DESCRIPTION = f"""\
+Fit one learned inverse sensor model on a dataset written by irmap dataset
+and export it as an ONNX file that the onnx_learner node serves (the paper's
+section IV-A, Table 2). The learners are the paper's four: nb (naive Bayes
+over binned inputs), dt (a decision tree), ada (AdaBoost of shallow trees,
+Platt-scaled) and nn (an MLP with the training set's normalisation built in).
+Features are those of --features, fitted on the training split only; {HELDOUT:.0%}
+of the scans are held out, seeded, for the held-out MSE, which is measured on
+the exported model through ONNX Runtime. The same data and seed write the
+same bytes."""
+
+TRAIN_EPILOG = """\
+examples:
+  irmap train --learner nn --data data.npz --features paper --seed 0 --out nn.onnx
+  irmap train --learner dt --data data.npz --features beams --name dt_plus --out dt_plus.onnx --report dt_plus.json
+
+Needs the training stack (the train extra). nn shows a progress bar, on a terminal only.
+The file follows the learner contract (learners_onnx/contract.py).
+"""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a learned inverse sensor model and export it as ONNX",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("--learner", choices=LEARNERS, required=True)
+                       description=TRAIN_DESCRIPTION, epilog=TRAIN_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--learner", choices=LEARNERS, required=True, help="which learner to fit")
     p.add_argument("--data", type=Path, required=True, help="npz written by `irmap dataset`")
     p.add_argument("--features", default="paper", choices=sorted(FEATURE_SETS), help="feature set (default paper)")
     p.add_argument("--seed", type=int, default=0, help="split and training seed (default 0)")
@@ -428,8 +468,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", help="irmap.learner written in the file (default: --learner), e.g. nn_plus")
     p.add_argument("--report", type=Path, help="also write the report as JSON")
     p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=cmd_train)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 
 if __name__ == "__main__":

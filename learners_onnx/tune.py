@@ -35,8 +35,8 @@ import numpy as np
 from irmap.framework.errors import IrmapError
 from irmap.learners_onnx.dataset import Dataset, run_standalone
 from irmap.learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
-from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, probability
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, add_logodds, fitness, probability
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 
 #: The search: free_below as a multiple of the model's class prior, occupied_above, gain.
 FREE_BELOW_X_PRIOR = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -52,9 +52,10 @@ class TuneError(IrmapError):
 class _Fusion:
     """Equation (8) over a dataset, per world, as the grid computes it (clamped after each scan), but dense.
 
-    The dataset's rows are (scan, cell) pairs with the cell's true label; the
-    cells of one scan are unique, so one scan's update is a gather, an add
-    and a clip.
+    The dataset's rows are (scan, cell) pairs with the cell's true label; each
+    world's cells are numbered once, and one scan's update is the grid's own
+    :func:`~framework.mapping.occupancy.add_logodds` on those numbers, its
+    score the grid's :func:`~framework.mapping.occupancy.fitness` (equation 10).
     """
 
     def __init__(self, ds: Dataset, clamp: tuple[float, float] = DEFAULT_CLAMP):
@@ -79,7 +80,6 @@ class _Fusion:
 
     def score(self, l: np.ndarray, keep: np.ndarray) -> list[tuple[float, float]]:
         """(fitness all, fitness occupied) per world for per-row log-odds ``l`` (only ``keep`` rows sent)."""
-        lo, hi = self.clamp
         out = []
         for _, flat, truth, blocks in self.worlds:
             acc = np.zeros(len(truth), np.float32)
@@ -88,12 +88,10 @@ class _Fusion:
                 k = keep[a:b]
                 idx = flat[a:b][k]
                 if len(idx):
-                    acc[idx] = np.clip(acc[idx] + l[a:b][k], lo, hi)
+                    add_logodds(acc, idx, l[a:b][k], self.clamp)
                     seen[idx] = True
             p, t = probability(acc[seen]), truth[seen]
-            err = np.abs(p - t)
-            out.append((float(1 - err.mean()) if len(err) else float("nan"),
-                        float(1 - err[t].mean()) if t.any() else float("nan")))
+            out.append((fitness(p, t), fitness(p[t], t[t])))
         return out
 
 
@@ -167,7 +165,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if int(ds.meta.get("every", 1)) != 1:
         raise TuneError(f"{args.data} records every {ds.meta['every']}th scan: the gain weighs scans 16 ms apart, "
                         f"so record the tuning data with `irmap dataset ... --every 1`")
-    best, rows = tune(args.model, ds, progress=not args.quiet)
+    from irmap.framework.progress import enabled
+
+    best, rows = tune(args.model, ds, progress=enabled(args.quiet))
     top = rows[0]
     worlds = ",".join(w["name"] for w in ds.meta.get("worlds", []))
     ism = {**best.as_dict(), "tuned_on": worlds, "dataset_sha256": hashlib.sha256(raw).hexdigest(),
@@ -189,16 +189,41 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+TUNE_DESCRIPTION = """\
+Fit a learned model's inverse-sensor-model parameters on training arenas and
+store them in the model file's irmap.ism metadata; the onnx_learner node then
+serves the model with them. A classifier's P(occupied) becomes one scan's
+log-odds with Thrun's prior correction, a gain for correlated scans, a
+per-scan clamp and a dead zone (free_below, occupied_above) where the model
+is unsure. This command runs the model on every scan of the dataset, fuses
+each candidate gain and dead zone exactly as the grid does (equation 8,
+clamped after every scan), scores each world's map with equation (10), and
+keeps the candidate with the best mean of "fitness all" plus "fitness
+occupied" over the worlds (ties: the first in the search order)."""
+
+TUNE_EPILOG = """\
+Record the data with --every 1: the gain weighs scans one control step
+apart, so the scan rate must be the one served. Tune on training arenas only, never on the
+arena you report: the fitness is what the search maximises. make models
+tunes each shipped model on the arenas it was trained in.
+
+example:
+  irmap dataset --world deploy/worlds/train_square.yaml --duration 120 --every 1 --seed 0 --out tune.npz
+  irmap tune --model learners_onnx/models/nn.onnx --data tune.npz --show 5
+
+A progress bar is drawn on a terminal only.
+"""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("tune", help="fit a model's inverse-sensor-model parameters on training arenas",
-                       description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
+                       description=TUNE_DESCRIPTION, epilog=TUNE_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", type=Path, required=True, help="the .onnx file to tune")
     p.add_argument("--data", type=Path, required=True, help="npz from `irmap dataset ... --every 1` (training arenas)")
     p.add_argument("--out", type=Path, help="where to write the tuned model (default: over --model)")
     p.add_argument("--show", type=int, default=0, metavar="N", help="print the N best candidates")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_tune)
+    p.set_defaults(func=cmd_tune)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 
 if __name__ == "__main__":

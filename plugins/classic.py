@@ -5,6 +5,12 @@ and a ``Progress``. No learning: see :mod:`plugins.classic_ism`. With
 ``range_model`` (a file written by ``irmap calibrate``) ranges come from the
 calibrated range model instead of the lookup table; the file's sha256 is part
 of the model hash, so maps made with different range models never mix.
+
+The robot's sensor poses and lookup table come from its description, asked of
+the bus when the first scan arrives (``NodeContext.robot_description``): the node
+needs no robot file. A scan whose robot has no description, whose reading count
+is not the description's, or whose robot the range model was not calibrated for,
+is refused with a logged reason and counted lost.
 """
 
 from __future__ import annotations
@@ -15,9 +21,10 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from irmap.framework.mapping.robot import RobotDescription
 from irmap.framework.messages import IsmPatch, Name, Progress, Scan
 from irmap.framework.node import Node
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.range_model import RangeModelFile
 
 
@@ -32,15 +39,19 @@ class Config(BaseModel):
     range_model: RangeModelFile | None = None
 
 
-def build_ism(cfg: Config):
-    """The inverse sensor model a config describes, and its model hash (range model file included)."""
+def build_ism(cfg: Config, robot: RobotDescription | None = None):
+    """The inverse sensor model a config describes for a robot (default the Khepera III), and its model
+    hash (range model file included; ValueError: a range model calibrated for another robot)."""
     from irmap.plugins.classic_ism import ClassicISM
 
     if cfg.range_model is None:
-        ism = ClassicISM(resolution=cfg.resolution)
+        ism = ClassicISM(resolution=cfg.resolution, robot=robot)
     else:
-        ism = ClassicISM.from_range_model(cfg.range_model, resolution=cfg.resolution)
-    params = json.dumps({"model": "classic", "resolution": cfg.resolution, **ism.params()}, sort_keys=True)
+        ism = ClassicISM.from_range_model(cfg.range_model, resolution=cfg.resolution, robot=robot)
+    fields = {"model": "classic", "resolution": cfg.resolution, **ism.params()}
+    if ism.robot.name != "khepera3":  # the Khepera III's hash is the one it had before robots were data
+        fields["robot"] = ism.robot.content_hash
+    params = json.dumps(fields, sort_keys=True)
     return ism, "classic-" + hashlib.sha256(params.encode()).hexdigest()[:16]
 
 
@@ -49,11 +60,30 @@ class ClassicNode(Node):
 
     def setup(self) -> None:
         cfg: Config = self.config
-        self.ism, self.model_hash = build_ism(cfg)
+        self.ism = None  # built for the robot's description at the first scan
+        self.model_hash = ""
         self.last_seq = -1
         # every scan once, in order; after a restart, from the slowest consumer's progress on (framework/replay.py)
         self.ctx.subscribe_stream(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot),
-                                  start_seq=self.ctx.resume_point(cfg.robot))
+                                  start_seq=self.ctx.resume_point(cfg.robot), gate=self._gate,
+                                  on_lost=self._lost)
+
+    def _lost(self, first: int, n: int) -> None:
+        """A refused or lost scan is processed too: the simulator's pacing must not wait for it."""
+        self.last_seq = max(self.last_seq, first + n - 1)
+        self.ctx.publish(Progress(robot=self.config.robot, node=self.ctx.name, seq=self.last_seq))
+
+    def _gate(self, scan: Scan, _replayed: bool = False) -> str | None:
+        """Why a scan cannot be mapped (its robot is unknown or is not what it says), or None."""
+        robot, why = self.ctx.scan_robot(scan)
+        if why is not None:
+            return why
+        if self.ism is None:
+            try:
+                self.ism, self.model_hash = build_ism(self.config, robot)
+            except ValueError as exc:
+                return f"wrong_robot: {exc}"
+        return None
 
     def _on_scan(self, scan: Scan) -> None:
         cfg: Config = self.config

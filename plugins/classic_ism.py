@@ -3,9 +3,10 @@ sensor model that turns one IR scan into log-odds for the cells in range.
 
 Each beam's raw value becomes a range in one of two ways:
 
-- by default, inverted through the lookup table's mean curve
-  (../shared/khepera3.md), with the table's relative noise deciding which
-  ranges are informative;
+- by default, inverted through the robot's lookup table's mean curve (its
+  description, framework/mapping/robot.py; ../shared/khepera3.md for the
+  Khepera III), with the table's relative noise deciding which ranges are
+  informative;
 - with a range model (``range_model.json`` of ``irmap calibrate``, see
   docs/calibration.md), as the paper's section III-B does: the range is mu(v),
   the mean distance given the value, from the fitted polynomial (v clamped to
@@ -27,17 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from irmap.framework.mapping.khepera3 import IR_HEADING, IR_LOOKUP, IR_XY, PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.range_model import CLEAR_SIGMAS, RangeModel, content_hash, load_range_model
-from irmap.sim_pybullet.sensors import range_from_value
-
-_DIST, _VALUE, _NOISE = IR_LOOKUP[:, 0], IR_LOOKUP[:, 1], IR_LOOKUP[:, 2]
-if not np.all(np.diff(_VALUE) < 0):  # range_from_value's np.interp needs a monotone curve
-    raise ImportError("IR_LOOKUP values must decrease strictly with distance")
+from irmap.framework.mapping.robot import RobotDescription, shipped_robot
 
 #: Relative noise above which a table row no longer tells distance: up to
-#: 0.1035 m the table's noise stays within 0.27, the next row (0.153 m) has
-#: 0.52, where one sigma spans 0.12 to 0.25 m of inverted range.
+#: 0.1035 m the Khepera III's table noise stays within 0.27, the next row (0.153 m)
+#: has 0.52, where one sigma spans 0.12 to 0.25 m of inverted range.
 _MAX_REL_NOISE = 0.3
 #: Sigmas an obstacle's reading may fall below its mean before we would miss it.
 _CLEAR_SIGMAS = CLEAR_SIGMAS
@@ -49,28 +46,32 @@ _CLEAR_SIGMAS = CLEAR_SIGMAS
 MAX_RANGE_SIGMA = 0.02
 
 
-def _informative_range() -> float:
-    """The last table distance before the relative noise first exceeds _MAX_REL_NOISE."""
-    first_bad = int(np.argmax(_NOISE > _MAX_REL_NOISE))
-    return float(_DIST[first_bad - 1])
+def table_informative_range(robot: RobotDescription) -> float:
+    """The last table distance before the relative noise first exceeds _MAX_REL_NOISE
+    (the table's last distance when it never does), within the robot's useful range."""
+    dist, noise = robot.ir_lookup[:, 0], robot.ir_lookup[:, 2]
+    bad = noise > _MAX_REL_NOISE
+    last = float(dist[int(np.argmax(bad)) - 1]) if bad.any() else float(dist[-1])
+    return min(last, robot.ir_max_range)
 
 
-def _clear_range(informative: float) -> float:
+def table_clear_range(robot: RobotDescription, informative: float) -> float:
     """Farthest distance up to which every white obstacle reads informative
     (value above the informative value) at _CLEAR_SIGMAS below its mean."""
+    dist, value, noise = robot.ir_lookup.T
     d = np.linspace(0.0, informative, 2001)
-    v = np.interp(d, _DIST, _VALUE)
-    s = np.interp(d, _DIST, _NOISE)
-    seen = v * (1.0 - _CLEAR_SIGMAS * s) > np.interp(informative, _DIST, _VALUE)
+    v = np.interp(d, dist, value)
+    s = np.interp(d, dist, noise)
+    seen = v * (1.0 - _CLEAR_SIGMAS * s) > np.interp(informative, dist, value)
     return float(d[np.argmin(seen) - 1]) if not seen.all() else informative
 
 
-#: 0.1035 m from the table (not the paper's 30 cm: above ~12 cm the relative
-#: noise is 50-100%, the reading says "nothing near" and not where).
-INFORMATIVE_RANGE = _informative_range()
-#: About 0.087 m from the table. It holds for white surfaces only: a black one
-#: (khepera3.md: f = 0.2) looks five times farther and is freed when near.
-CLEAR_RANGE = _clear_range(INFORMATIVE_RANGE)
+#: The Khepera III's: 0.1035 m from the table (not the paper's 30 cm: above ~12 cm
+#: the relative noise is 50-100%, the reading says "nothing near" and not where).
+INFORMATIVE_RANGE = table_informative_range(shipped_robot())
+#: The Khepera III's: about 0.087 m from the table. It holds for white surfaces only:
+#: a black one (khepera3.md: f = 0.2) looks five times farther and is freed when near.
+CLEAR_RANGE = table_clear_range(shipped_robot(), INFORMATIVE_RANGE)
 #: Log-odds of a hit and of a pass-through (p = 0.70 and 0.40). Scans come every
 #: 16 ms while the robot moves ~2 mm, so a cell is seen by tens of scans whose
 #: errors are strongly correlated (same surface, same colour, same geometry):
@@ -87,7 +88,7 @@ _MIN_HIT = 1e-6
 
 
 class ClassicISM:
-    """Inverse sensor model of the nine IR beams, one ray each.
+    """Inverse sensor model of a robot's IR beams (its description's), one ray each.
 
     A real TCRT5000 beam has a few degrees of width; like Webots' default
     sensor we keep one ray per beam, so cells beside the ray get nothing.
@@ -102,17 +103,26 @@ class ClassicISM:
         clear_range: float | None = None,
         range_model: RangeModel | None = None,
         max_sigma: float = MAX_RANGE_SIGMA,
+        robot: RobotDescription | None = None,
     ):
-        """Without ``range_model``, ranges invert the table and the two ranges default to
-        INFORMATIVE_RANGE and CLEAR_RANGE; with it, they come from the model:
-        informative below mu(v*) where sigma(v) < ``max_sigma`` for all v > v*,
-        clear where a white plate reads above v* at _CLEAR_SIGMAS below its mean."""
+        """Without ``range_model``, ranges invert the robot's table and the two ranges default to
+        :func:`table_informative_range` and :func:`table_clear_range` of it (INFORMATIVE_RANGE and CLEAR_RANGE for
+        the Khepera III); with it, they come from the model: informative below mu(v*) where
+        sigma(v) < ``max_sigma`` for all v > v*, clear where a white plate reads above v* at
+        _CLEAR_SIGMAS below its mean. ``robot`` defaults to the shipped Khepera III; a range model
+        calibrated for another robot is refused."""
+        self.robot = robot = robot or shipped_robot()
+        if range_model is not None and range_model.robot != robot.name:
+            raise ValueError(f"the range model was calibrated for the {range_model.robot}, not the {robot.name}: "
+                             f"calibrate one on it (docs/robots.md) or map without one")
         self.range_model = range_model
         #: sha256 of the range model file's bytes, set by from_range_model
         self.range_model_sha256: str | None = None
         if range_model is None:
-            informative_range = INFORMATIVE_RANGE if informative_range is None else informative_range
-            clear_range = CLEAR_RANGE if clear_range is None else clear_range
+            if informative_range is None:
+                informative_range = table_informative_range(robot)
+            if clear_range is None:
+                clear_range = table_clear_range(robot, informative_range)
         else:
             if not range_model.is_monotone():
                 # informative = (range < informative range) needs mu(v) not to rise
@@ -159,15 +169,16 @@ class ClassicISM:
         """Range (m) of each raw value: mu(v) of the range model, or the table inverted."""
         if self.range_model is not None:
             return self.range_model.range(ir)
-        return range_from_value(ir)
+        return self.robot.range_from_value(ir)
 
     def beams(self, ir, pose):
         """Per beam: start xy (m, world), unit direction, inverted range, informative flag."""
-        ir = np.asarray(ir, dtype=np.float64).reshape(len(IR_XY))
+        xy = self.robot.ir_xy
+        ir = np.asarray(ir, dtype=np.float64).reshape(len(xy))
         x, y, yaw = np.asarray(pose, dtype=np.float64).reshape(3)
         c, s = np.cos(yaw), np.sin(yaw)
-        start = np.stack([x + c * IR_XY[:, 0] - s * IR_XY[:, 1], y + s * IR_XY[:, 0] + c * IR_XY[:, 1]], axis=1)
-        heading = yaw + IR_HEADING
+        start = np.stack([x + c * xy[:, 0] - s * xy[:, 1], y + s * xy[:, 0] + c * xy[:, 1]], axis=1)
+        heading = yaw + self.robot.ir_heading
         direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)
         rng = self.ranges(ir)
         return start, direction, rng, rng < self.informative_range

@@ -31,19 +31,28 @@ last scan of a finished run (``after_end``). Refusal comes before a patch
 takes its seq's place in the stream, so a bad patch never displaces the good
 one of the same scan; a scan whose every copy is refused (replayed once, to
 be sure) is counted lost and the run goes on.
+
+**A stream it does not map is refused, not ignored** (docs/protocol.md, "How
+a learner stream joins"). The grid maps the streams of ``learners`` and no
+other: the first patch on ``<robot>/ism/<learner>`` of any other learner is
+logged once (which stream, and what to add to the manifest), and every one is
+counted as a rejection (``unknown_learner``) and per stream
+(``grids.<node>.refused_streams``), without being decoded; its status
+(``<learner>.refused``) tells the Rerun logger the stream is refused.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import time
+import threading
 from typing import Annotated
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from irmap.framework import codec
+from irmap.framework.bus import Received
 from irmap.framework.errors import ManifestError
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, Progress, RunState
 from irmap.framework.node import Node
@@ -51,8 +60,9 @@ from irmap.framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
 from irmap.framework.statefile import node_state_dir, write_atomic
 from irmap.framework.png import write_png
 from irmap.plugins.map_image import map_rgb, side_by_side, truth_on
-from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, map_fitness, save_npz, save_ros_map
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import (DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, dense_cells, map_fitness, save_npz,
+                                           save_ros_map)
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.world import WorldFile
 
 #: the extent (x0, y0, x1, y1, m) without a world or an ``extent``: 50 m x 50 m around the origin,
@@ -62,6 +72,8 @@ DEFAULT_EXTENT = (-25.0, -25.0, 25.0, 25.0)
 SNAPSHOT_BYTES_PER_CELL = 5
 #: checkpoint file format version
 CHECKPOINT_VERSION = 1
+#: the rejection reason of a patch of a learner stream the grid does not map
+UNKNOWN_LEARNER = "unknown_learner"
 
 
 class Config(BaseModel):
@@ -148,6 +160,8 @@ class GridNode(Node):
     def setup(self) -> None:
         cfg: Config = self.config
         self.streams = {name: Stream(name, cfg) for name in cfg.learners}
+        self.refused: dict[str, int] = {}  # learners not mapped -> patches dropped (a new dict per new learner)
+        self._refused_lock = threading.Lock()
         self.run_last_seq: int | None = None
         self.run_done = False
         self.done_seq = -1  # the last_seq of the "done" state heard, if any
@@ -173,12 +187,35 @@ class GridNode(Node):
                 IsmPatch, self._on_patch, IsmPatch.key_pattern(self.ctx.session, robot=cfg.robot, learner=name),
                 start_seq=s.last_seq + 1, gate=self._gate,
                 on_lost=lambda first, n, s=s: self._progress(s, first + n - 1))  # lost is processed too
+        # any other learner's stream is refused out loud (docs/protocol.md, "How a learner stream joins"); on
+        # the bus thread, before decoding, so the streams it maps are not decoded twice
+        self.ctx.bus.subscribe(IsmPatch.key_pattern(self.ctx.session, robot=cfg.robot), self._on_any_patch)
         # the current maps on request (`irmap map get|save`, a late-joining viewer)
         self.ctx.serve(MapSnapshot.key_pattern(self.ctx.session, robot=cfg.robot), self._on_map_query)
         # where the grid stands, from the start (-1: nothing yet): a learner restarted before the grid's
         # first progress hears it, and resumes early enough
         self._progress_sent = min(s.last_seq for s in self.streams.values())
         self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=self._progress_sent))
+
+    def _on_any_patch(self, sample: Received) -> None:
+        """A sample on ``<robot>/ism/*`` (a bus thread): one of a learner not in ``learners`` is refused and
+        counted; the others are the learners' own subscriptions' business."""
+        learner = sample.key.rsplit("/", 1)[-1]
+        if learner in self.streams:
+            return
+        with self._refused_lock:
+            n = self.refused.get(learner, 0) + 1
+            if n == 1:  # a new dict: status_extra() iterates the old one without a lock
+                self.refused = {**self.refused, learner: n}
+            else:
+                self.refused[learner] = n
+        self.ctx.counters.add_rejected(UNKNOWN_LEARNER)
+        if n == 1:
+            self.ctx.log.warning(
+                "refused stream %s: %s is not in %s.learners [%s]; add it to the manifest "
+                "(nodes.%s.config.learners) to map it. Its patches are dropped and counted (%s)",
+                sample.key.split("/", 2)[-1], learner, self.ctx.name, ", ".join(self.streams), self.ctx.name,
+                UNKNOWN_LEARNER)
 
     def _bounds(self) -> tuple[int, int, int, int]:
         """Cells (i0, j0, i1, j1), end-exclusive, that a patch may touch; refused if its snapshot cannot fit."""
@@ -287,7 +324,7 @@ class GridNode(Node):
                 arrays[f"s{n}_{k}"] = v
         meta = {"version": CHECKPOINT_VERSION, "streams": streams, "order": list(self.streams),
                 "run_last_seq": self.run_last_seq, "run_done": self.run_done, "checkpoints": self.checkpoints + 1,
-                "rejected_by": self.ctx.counters.snapshot()["rejected_by"]}
+                "rejected_by": self.ctx.counters.snapshot()["rejected_by"], "refused": self._refused_copy()}
         buf = io.BytesIO()
         np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
         try:
@@ -316,6 +353,7 @@ class GridNode(Node):
                 s.models = {h: list(v) for h, v in m["models"].items()}
                 s.base_duplicated, s.base_lost = int(m["duplicated"]), int(m["lost"])
         self.run_last_seq, self.run_done = meta["run_last_seq"], bool(meta["run_done"])
+        self.refused = {k: int(v) for k, v in meta.get("refused", {}).items()}
         self.checkpoints = int(meta["checkpoints"])
         self._ckpt_seq = min(s.last_seq for s in self.streams.values())
         self.restored_from = self._ckpt_seq
@@ -364,9 +402,7 @@ class GridNode(Node):
         out = map_fitness(logodds, observed, origin, self.config.resolution, self.truth.lookup, self.truth.inside)
         # coverage: the share of the ground truth's cells (arena and walls) observed
         res, t = self.config.resolution, self.truth
-        rows, cols = np.nonzero(observed)
-        i = rows + int(round(origin[1] / res)) - t.i0
-        j = cols + int(round(origin[0] / res)) - t.j0
+        i, j = (dense_cells(observed, origin, res) - (t.i0, t.j0)).T
         h, w = t.occupied.shape
         out["coverage"] = float(np.count_nonzero((i >= 0) & (i < h) & (j >= 0) & (j < w)) / (h * w))
         return out
@@ -388,6 +424,9 @@ class GridNode(Node):
             else:
                 self.ctx.log.warning("stream %s integrated nothing: no ROS map written", s.name)
         self.ctx.log.info("maps written to %s", maps)
+        for learner, n in sorted(self._refused_copy().items() if hasattr(self, "refused") else ()):
+            self.ctx.log.warning("refused stream %s/ism/%s: %d patches dropped, not in %s.learners",
+                                 self.config.robot, learner, n, self.ctx.name)
 
     def metrics(self) -> dict:
         out = {}
@@ -406,11 +445,19 @@ class GridNode(Node):
             }
             m.update(self._fitness(s))
             out[s.name] = m
+        refused = self._refused_copy() if hasattr(self, "refused") else {}
         return {"streams": out, "grids": {self.ctx.name: {"checkpoints": getattr(self, "checkpoints", 0),
-                                                          "restored_from_seq": getattr(self, "restored_from", None)}}}
+                                                          "restored_from_seq": getattr(self, "restored_from", None),
+                                                          "refused_streams": refused}}}
+
+    def _refused_copy(self) -> dict[str, int]:
+        with self._refused_lock:
+            return dict(self.refused)
 
     def status_extra(self) -> dict[str, float]:
-        return {f"{s.name}.integrated": float(s.integrated) for s in self.streams.values()}
+        extra = {f"{s.name}.integrated": float(s.integrated) for s in self.streams.values()}
+        extra.update({f"{learner}.refused": float(n) for learner, n in self.refused.items()})
+        return extra
 
 
 NODE = GridNode

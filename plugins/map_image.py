@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from irmap.framework.mapping.occupancy import probability
+from irmap.framework.mapping.occupancy import dense_cells, probability
 
 #: colour of cells that never received an update (a blue-grey, distinct from p = 0.5)
 UNOBSERVED = (150, 160, 185)
@@ -38,9 +38,6 @@ def side_by_side(panels: list[np.ndarray], scale: int = 4) -> np.ndarray:
 
 def truth_on(shape: tuple[int, int], origin, resolution: float, lookup) -> np.ndarray:
     """The ground truth rendered on a map's own lattice (``lookup``: global cells -> occupied)."""
-    rows, cols = np.indices(shape)
-    cells = np.stack([rows.ravel() + int(round(origin[1] / resolution)),
-                      cols.ravel() + int(round(origin[0] / resolution))], axis=1)
-    occ = lookup(cells).reshape(shape)
+    occ = lookup(dense_cells(np.ones(shape, bool), origin, resolution)).reshape(shape)
     grey = np.where(occ, 0, 255).astype(np.uint8)
     return np.repeat(grey[..., None], 3, axis=2)[::-1]

@@ -91,7 +91,7 @@ from irmap.framework.node import Node
 from irmap.learners_onnx.contract import MAX_MODEL_BYTES
 from irmap.learners_onnx.ism import DEFAULT_GAIN, DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
 from irmap.plugins.onnx_swap import ModelHistory, Serving
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 
 if TYPE_CHECKING:
     from irmap.learners_onnx.contract import ServedModel
@@ -106,7 +106,7 @@ SWAP_ANSWER_TIMEOUT_S = 60.0
 #: The default budget of one scan's step for a swapped-in model (ms). The shipped models
 #: take 0.4 to 1.7 ms (median, ``irmap bench learners``; AdaBoost the slowest, p99 up to
 #: 7 ms on a loaded 2-core machine); 10 ms leaves them 6x, and is still under the 16 ms
-#: control step, so a model within it keeps up with the simulator (framework/mapping/khepera3.py).
+#: control step, so a model within it keeps up with the simulator (framework/mapping/robot.py STEP_S).
 DEFAULT_MAX_STEP_MS = 10.0
 #: How long a prepared swap waits for its commit by default (s): ``irmap swap`` commits at once.
 DEFAULT_PREPARE_TTL_S = 60.0
@@ -198,8 +198,10 @@ class OnnxLearnerNode(Node):
         for at_s, m in self.models.schedule:
             self.ctx.log.info("scheduled: %s (hash %s) from simulated t = %g s", m.path, m.hash, at_s)
         # every scan once, in order; after a restart, from the slowest consumer's progress on (framework/replay.py)
+        self.robot = None  # the scans' robot description, asked of the bus at the first scan
         self.ctx.subscribe_stream(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot),
-                                  start_seq=self.ctx.resume_point(cfg.robot))
+                                  start_seq=self.ctx.resume_point(cfg.robot), gate=self._gate,
+                                  on_lost=self._lost)
         self.ctx.serve(self.models.key(SwapRequest), self.models.prepare, timeout=SWAP_ANSWER_TIMEOUT_S)
         self.ctx.serve(self.models.key(SwapCommit), self.models.commit, timeout=SWAP_ANSWER_TIMEOUT_S)
 
@@ -220,14 +222,32 @@ class OnnxLearnerNode(Node):
     def _serving_of(self, model: ServedModel) -> Serving:
         return Serving(model, self._prior_of(model), self._ism_of(model))
 
+    def _lost(self, first: int, n: int) -> None:
+        """A refused or lost scan is processed too: the simulator's pacing must not wait for it."""
+        self.last_seq = max(self.last_seq, first + n - 1)
+        self.ctx.publish(Progress(robot=self.config.robot, node=self.ctx.name, seq=self.last_seq))
+
+    def _gate(self, scan: Scan, _replayed: bool = False) -> str | None:
+        """Why a scan cannot be served (its robot is unknown, is not what it says, or is not the robot
+        the model in service was trained for), or None."""
+        robot, why = self.ctx.scan_robot(scan)
+        if why is not None:
+            return why
+        trained_for = self.models.current.model.robot
+        if trained_for != robot.name:
+            return (f"wrong_robot: {self.models.current.model.path} was trained for the {trained_for}, the scans "
+                    f"come from a {robot.name}: serve a model trained for it (docs/robots.md)")
+        self.robot = robot
+        return None
+
     def _on_scan(self, scan: Scan) -> None:
         cfg: Config = self.config
         s = self.models.for_scan(scan)  # a swap due by the schedule happens here
         m = s.model
         pose = scan.pose_true if cfg.pose == "true" else scan.pose_odom
         t0 = time.perf_counter()
-        cells = self._cells_in_range(pose, cfg.resolution)
-        p = m.predict(m.feature_set.compute(scan.ir, pose, cells, cfg.resolution, m.feature_params))
+        cells = self._cells_in_range(pose, cfg.resolution, robot=self.robot)
+        p = m.predict(m.feature_set.compute(scan.ir, pose, cells, cfg.resolution, m.feature_params, robot=self.robot))
         step_ms = (time.perf_counter() - t0) * 1e3
         self.steps_ms.append(step_ms)
         with self._recent_lock:

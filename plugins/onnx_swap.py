@@ -54,7 +54,7 @@ from irmap.framework.messages import Scan, SwapCommit, SwapPrepared, SwapReply, 
 from irmap.framework.statefile import node_state_dir, read_json, write_atomic, write_json
 from irmap.learners_onnx.contract import MAX_MODEL_BYTES
 from irmap.learners_onnx.ism import IsmParams
-from irmap.framework.mapping.khepera3 import STEP_S
+from irmap.framework.mapping.robot import STEP_S
 
 if TYPE_CHECKING:
     from irmap.framework.node import NodeContext

@@ -14,9 +14,20 @@ behind it drops messages and counts them (``max_pending``); maps, the large
 messages, are logged at most ``map_hz`` times a second per learner (the latest
 one wins, and the last of the run is logged when the node closes).
 
+**A learner stream is shown serving once a grid maps it** (docs/protocol.md,
+"How a learner stream joins"): its MapSnapshot, or a grid's status counting it
+(``<learner>.integrated``). A grid's status saying it refuses the stream
+(``<learner>.refused``) makes it an event (``grid refused stream ...``), and
+the stream's patches are no longer drawn; its model events are held until
+one or the other is known, so a refused stream is never shown serving. A
+stream no grid spoke of by the end is shown serving (with no map).
+
 **A recording that survives its logger** (docs/architecture.md, "The
 recording across logger restarts"). The recording id is the launch's run id
-(``IRMAP_RUN_ID``; a fresh uuid outside the launcher), its name the session.
+(``IRMAP_RUN_ID``: one per ``irmap launch``, the same for every process and
+restart of it; a fresh uuid outside the launcher), so two runs' recordings
+opened together stay two; the application id and the recording's name are
+the session's name, so runs of one session share their layout in the viewer.
 The first process writes ``session.rrd``. A restarted one (``IRMAP_RESTART``
 = k > 0) first repairs what the dead one left without a footer: ``rerun rrd
 merge`` of ``session.rrd`` and any ``session.segment<j>.rrd`` (it reads a
@@ -55,16 +66,20 @@ from urllib.parse import quote
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from irmap.framework.bus import LOOPBACK, free_port
+from irmap.framework.errors import BusError
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, NodeStatus, RunState, Scan
 from irmap.framework.node import Node
 from irmap.framework.statefile import node_state_dir, read_json, write_json
 from irmap.plugins import rerun_cli
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.world import WorldFile
 
 Port = Annotated[int, Field(ge=0, le=65535)]
 #: at most this long (s) after a stop, messages still queued are recorded (well within a node's grace_s)
 DRAIN_S = 3.0
+#: How long the logger asks for the robot's description at its first scan (s); without it,
+#: it draws the Khepera III.
+ROBOT_TIMEOUT_S = 2.0
 #: the state file is written at most this often (s), and at close
 STATE_PERIOD_S = 1.0
 #: how long (s) the web viewer's process gets to listen
@@ -131,6 +146,7 @@ class RerunLoggerNode(Node):
         self.segments = int(prev.get("segments", 0))
         self.unmerged: list[str] = []
         self.last_seq = -1  # the last scan this process logged
+        self._robot_asked = False
         self._gap_from: int | None = None  # restarted: the last scan the recording holds, until the first new one
         self._run_last_seq: int | None = None
         if self.restart:
@@ -147,10 +163,15 @@ class RerunLoggerNode(Node):
         self.grpc_url: str | None = None
         self.viewer: subprocess.Popen | None = None
         self._models: dict[str, str] = {}
+        #: learner -> "pending" (no grid spoke of it yet), "mapped" or "refused"; the events held while pending
+        self._joined: dict[str, str] = {}
+        self._held: dict[str, list[tuple[str, int]]] = {}
+        self.refused_streams: dict[str, list[str]] = {}  # learner -> the grids that refused it
         self._maps_due: dict[str, tuple[float, MapSnapshot | None]] = {}  # learner: (next log time, pending)
         self.maps_logged = 0
         self._state_due = 0.0
-        self.rec = rr.RecordingStream("irmap", recording_id=self.recording_id)
+        # application: the session (its runs share a layout); recording: this run (its segments merge)
+        self.rec = rr.RecordingStream(self.ctx.session, recording_id=self.recording_id)
         self.rec.send_recording_name(self.ctx.session)
         self.view = RerunView(self.rec)
         # one set_sinks call: each of save, connect_grpc and serve_grpc replaces the sinks before it
@@ -182,7 +203,7 @@ class RerunLoggerNode(Node):
         self.ctx.subscribe(IsmPatch, self._on_patch, IsmPatch.key_pattern(s, robot=r), max_pending=mp)
         self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(s, robot=r), max_pending=mp)
         self.ctx.subscribe(MapQuality, self.view.log_quality, MapQuality.key_pattern(s, robot=r), max_pending=mp)
-        self.ctx.subscribe(NodeStatus, self.view.log_status, NodeStatus.key_pattern(s), max_pending=mp)
+        self.ctx.subscribe(NodeStatus, self._on_status, NodeStatus.key_pattern(s), max_pending=mp)
         self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(s, robot=r))
 
     # -- the recording's segments ------------------------------------------------
@@ -299,6 +320,13 @@ class RerunLoggerNode(Node):
             self._save_state()
 
     def _on_scan(self, scan: Scan) -> None:
+        if not self._robot_asked:
+            # once: which robot the scans come from, for its outline and beams (the simulator serves it)
+            self._robot_asked = True
+            try:
+                self.view.set_robot(self.ctx.robot_description(scan.robot, timeout=ROBOT_TIMEOUT_S))
+            except BusError as exc:
+                self.ctx.log.warning("drawing the default robot's beams: %s", exc)
         if scan.seq % self.config.scan_every == 0:
             self.view.log_scan(scan)
             self.last_seq = max(self.last_seq, scan.seq)
@@ -306,6 +334,7 @@ class RerunLoggerNode(Node):
             self._count_gap(scan.seq)
 
     def _on_patch(self, patch: IsmPatch) -> None:
+        state = self._joined.setdefault(patch.learner, "pending")
         old = self._models.get(patch.learner)
         if patch.model_hash != old:  # every patch is checked, whatever scan_every says
             self._models[patch.learner] = patch.model_hash
@@ -313,12 +342,53 @@ class RerunLoggerNode(Node):
                 text = f"{patch.learner}: serving model {patch.model_hash} from scan {patch.seq}"
             else:
                 text = f"{patch.learner}: model {old} -> {patch.model_hash} at scan {patch.seq}"
-            self.ctx.log.info("%s", text)
-            self.view.log_text(text, seq=patch.seq)
-        if patch.seq % self.config.scan_every == 0:
+            self._stream_event(patch.learner, text, patch.seq)
+        if state != "refused" and patch.seq % self.config.scan_every == 0:
             self.view.log_patch(patch)
 
+    # -- how a learner stream joins (docs/protocol.md) ------------------------------------------------------------
+    def _stream_event(self, learner: str, text: str, seq: int) -> None:
+        """A model event of ``learner``: logged once a grid maps the stream, held until then."""
+        if self._joined.get(learner) == "mapped":
+            self.ctx.log.info("%s", text)
+            self.view.log_text(text, seq=seq)
+        else:
+            self._held.setdefault(learner, []).append((text, seq))
+
+    def _mapped(self, learner: str) -> None:
+        if self._joined.get(learner) != "mapped":
+            self._joined[learner] = "mapped"
+            for text, seq in self._held.pop(learner, []):
+                self._stream_event(learner, text, seq)
+
+    def _refused(self, learner: str, grid: str) -> None:
+        if grid in self.refused_streams.setdefault(learner, []):
+            return  # its status comes every second
+        self.refused_streams[learner].append(grid)
+        text = (f"{grid} refused stream {self.config.robot}/ism/{learner}: not in {grid}.learners, "
+                f"its patches are not mapped")
+        self.ctx.log.warning("%s", text)
+        self.view.log_text(text, level="WARN")
+        if self._joined.get(learner) != "mapped":  # another grid may map it
+            self._joined[learner] = "refused"
+
+    def _on_status(self, status: NodeStatus) -> None:
+        self.view.log_status(status)
+        for key, value in status.extra.items():  # a grid's: <learner>.integrated, <learner>.refused
+            learner, _, what = key.rpartition(".")
+            if learner and what == "integrated":
+                self._mapped(learner)
+            elif learner and what == "refused" and value > 0:
+                self._refused(learner, status.node)
+
+    def _settle_streams(self) -> None:
+        """At the end: a stream no grid spoke of is shown serving (held events logged); a refused one is not."""
+        for learner, state in list(self._joined.items()):
+            if state == "pending":
+                self._mapped(learner)
+
     def _on_map(self, snap: MapSnapshot) -> None:
+        self._mapped(snap.learner)
         if snap.learner not in self.learners:
             self.learners.append(snap.learner)
             self.view.send_blueprint(self.learners)
@@ -345,6 +415,7 @@ class RerunLoggerNode(Node):
         if rec is None:
             return
         self._log_due_maps(all_pending=True)  # the run's last maps
+        self._settle_streams()
         if self._gap_from is not None and self._run_last_seq is not None:  # restarted after the run's last scan
             self._count_gap(self._run_last_seq + 1)
         try:
@@ -367,6 +438,7 @@ class RerunLoggerNode(Node):
         return {"rerun": {"file": str(self.path), "recording_id": self.recording_id, "segments": self.segments,
                           "restarts": self.restart, "gap_scans": self.gap_scans, "unmerged": self.unmerged,
                           "viewer": self.viewer_url, "grpc": self.grpc_url,
+                          "refused_streams": {k: sorted(v) for k, v in sorted(self.refused_streams.items())},
                           "dropped": self.ctx.counters.dropped, **counters}}
 
     def status_extra(self) -> dict[str, float]:

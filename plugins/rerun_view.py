@@ -56,8 +56,7 @@ from rerun.error_utils import catch_and_log_exceptions
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
 from irmap.plugins import map_image
 from irmap.framework.mapping.occupancy import probability
-from irmap.framework.mapping import khepera3
-from irmap.sim_pybullet.sensors import range_from_value
+from irmap.framework.mapping.robot import RobotDescription, shipped_robot
 
 log = logging.getLogger(__name__)
 
@@ -77,12 +76,10 @@ QUALITY_FIELDS = ("fitness_all", "fitness_occupied", "coverage")
 _F = TypeVar("_F", bound=Callable[..., Any])
 
 
-def ir_range(raw: np.ndarray) -> np.ndarray:
-    """Distance (m) each raw IR value implies: the mean lookup table inverted, clipped to the useful range.
-
-    The table's value falls with distance (khepera3.md), so it is read reversed.
-    """
-    return np.clip(range_from_value(raw), 0.0, khepera3.IR_MAX_RANGE)
+def ir_range(raw: np.ndarray, robot: RobotDescription | None = None) -> np.ndarray:
+    """Distance (m) each raw IR value implies: the robot's mean lookup table inverted, clipped to its useful range."""
+    robot = robot or shipped_robot()
+    return np.clip(robot.range_from_value(raw), 0.0, robot.ir_max_range)
 
 
 def map_rgb(logodds: np.ndarray, observed: np.ndarray) -> np.ndarray:
@@ -135,10 +132,15 @@ class RerunView:
     """Logs irmap messages into ``stream`` (application id ``irmap``; its recording id is the caller's).
 
     ``ir_every`` thins the raw IR scalars (one scan in ``ir_every``); ``seq_memory``
-    bounds how many scans' times are kept to stamp patches and maps with.
+    bounds how many scans' times are kept to stamp patches and maps with. The
+    robot's outline and beams are drawn from ``robot``'s description (default the
+    shipped Khepera III; :meth:`set_robot` changes it, as the logger does once the
+    bus has told it which robot the scans come from).
     """
 
-    def __init__(self, stream: rr.RecordingStream, *, ir_every: int = 1, seq_memory: int = 4096):
+    def __init__(self, stream: rr.RecordingStream, *, ir_every: int = 1, seq_memory: int = 4096,
+                 robot: RobotDescription | None = None):
+        self.robot = robot or shipped_robot()
         self._stream = stream
         self._ir_every = max(1, int(ir_every))
         self._seq_memory = max(1, int(seq_memory))
@@ -186,15 +188,21 @@ class RerunView:
         if self._static_sent:
             return
         self._log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        cx, cy, _ = khepera3.BODY_CENTER
-        z = float(khepera3.IR_POSES[0, 2])
+        robot = self.robot
+        cx, cy, _ = robot.body.center
+        z = float(robot.ir_poses[0, 2])
         a = np.linspace(0.0, 2 * np.pi, 49)
-        r = khepera3.BODY_RADIUS
+        r = robot.body.radius
         outline = np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a), np.full_like(a, z)])
         heading = np.array([[cx, cy, z], [cx + r, cy, z]])
         self._log("world/robot/body", rr.LineStrips3D([outline, heading], radii=0.001), static=True)
-        self._log("scan/ir", rr.SeriesLines(names=list(khepera3.IR_NAMES)), static=True)
+        self._log("scan/ir", rr.SeriesLines(names=list(robot.ir_names)), static=True)
         self._static_sent = True
+
+    def set_robot(self, robot: RobotDescription) -> None:
+        """Draw ``robot`` from now on (its outline is logged again when it differs)."""
+        if robot.content_hash != self.robot.content_hash:
+            self.robot, self._static_sent = robot, False
 
     # -- the public API ------------------------------------------------------------
 
@@ -223,7 +231,7 @@ class RerunView:
 
     @_never_raises
     def log_scan(self, scan: Scan) -> None:
-        """The robot's true pose, its nine beams (as long as the readings imply), odometry, raw values."""
+        """The robot's true pose, its beams (as long as the readings imply), odometry, raw values."""
         self._send_static()
         seq, t = int(scan.seq), float(scan.t)
         with self._lock:
@@ -238,14 +246,17 @@ class RerunView:
             ROBOT_ENTITY,
             rr.Transform3D(translation=[x, y, 0.0], rotation_axis_angle=rr.RotationAxisAngle([0, 0, 1], radians=yaw)),
         )
-        rng = ir_range(scan.ir)
-        start = khepera3.IR_POSES[:, :3]
-        direction = np.column_stack([np.cos(khepera3.IR_HEADING), np.sin(khepera3.IR_HEADING), np.zeros(9)])
-        beams = np.stack([start, start + rng[:, None] * direction], axis=1)
-        colors = np.where((rng < khepera3.IR_MAX_RANGE)[:, None], BEAM_HIT_RGB, BEAM_MISS_RGB).astype(np.uint8)
-        self._log("world/robot/ir", rr.LineStrips3D(beams, radii=0.0015, colors=colors, labels=list(khepera3.IR_NAMES)))
+        robot = self.robot
+        if len(scan.ir) == robot.n_ir:  # beams only for the robot the view knows
+            rng = ir_range(scan.ir, robot)
+            start = robot.ir_poses[:, :3]
+            direction = np.column_stack([np.cos(robot.ir_heading), np.sin(robot.ir_heading), np.zeros(robot.n_ir)])
+            beams = np.stack([start, start + rng[:, None] * direction], axis=1)
+            colors = np.where((rng < robot.ir_max_range)[:, None], BEAM_HIT_RGB, BEAM_MISS_RGB).astype(np.uint8)
+            self._log("world/robot/ir", rr.LineStrips3D(beams, radii=0.0015, colors=colors,
+                                                        labels=list(robot.ir_names)))
         ox, oy, oyaw = (float(v) for v in scan.pose_odom)
-        arrow = khepera3.BODY_RADIUS * np.array([[np.cos(oyaw), np.sin(oyaw), 0.0]])
+        arrow = robot.body.radius * np.array([[np.cos(oyaw), np.sin(oyaw), 0.0]])
         self._log("world/odom", rr.Arrows3D(origins=[[ox, oy, 0.0]], vectors=arrow, colors=[(0, 200, 120)]))
         if seq % self._ir_every == 0:
             self._log("scan/ir", rr.Scalars(np.asarray(scan.ir, dtype=float)))

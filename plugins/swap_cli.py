@@ -29,19 +29,16 @@ from pathlib import Path
 
 import pydantic
 
-from irmap.framework import codec
+from irmap.framework import codec, progress
 from irmap.framework.bus import Bus, Received
-from irmap.framework.errors import DecodeError, LaunchError, ModelError
+from irmap.framework.errors import DecodeError, ExitCode, LaunchError, ModelError
 from irmap.framework.messages import Message, SwapCommit, SwapPrepared, SwapReply, SwapRequest
-from irmap.framework.sessions import find
 from irmap.learners_onnx.contract import MAX_MODEL_BYTES
 
 #: How long to wait for each answer by default (s): the node answers between two scans, after checking the model.
 DEFAULT_TIMEOUT_S = 30.0
 #: How many times a commit is asked before giving up (asking again is safe: a commit is idempotent).
 COMMIT_TRIES = 3
-#: The exit status when the commit got no answer: whether the node switched is not known.
-EXIT_UNKNOWN = 3
 #: The error reply Zenoh 1.x makes up itself when a query times out (no replier): not a refusal by the node.
 ZENOH_TIMEOUT = b"Timeout"
 
@@ -58,15 +55,25 @@ Limits: a file over --max-bytes (default {MAX_MODEL_BYTES}, 16 MiB) is refused
 here before it is read; the node refuses one over its max_model_bytes, and one
 whose step is over its max_step_ms (the reply gives both figures).
 
-exit status: 0 swapped, already serving it, or prepared (--no-commit);
-2 refused, or no answer before anything was committed: nothing changed;
-{EXIT_UNKNOWN} the commit got no answer {COMMIT_TRIES} times: the node may have switched or not
-(ask again with --commit TOKEN).
+exit status:
+  {ExitCode.OK:d}  swapped, already serving it, or prepared (--no-commit)
+  {ExitCode.USAGE:d}  bad input (a file over --max-bytes, no MODEL.onnx nor --commit TOKEN), or no answer
+     from NODE before anything was committed (no such learner?): nothing changed
+  {ExitCode.LOST:d}  the commit got no answer {COMMIT_TRIES} times: the node may have switched or not
+     (ask again with --commit TOKEN)
+  {ExitCode.REFUSED:d}  the node refused (the model does not fit its contract or its max_step_ms, the token
+     expired or is unknown): nothing changed, the reason is printed
+
+examples:
+  irmap swap nn learners_onnx/models/nn_plus.onnx
+  irmap swap nn candidate.onnx --no-commit      # then: irmap swap nn --commit TOKEN
 """
 
 
 class SwapUnknown(LaunchError):
     """The commit was sent and never answered: the node may serve the new model or the old one."""
+
+    exit_code = ExitCode.LOST
 
 
 @dataclass
@@ -121,12 +128,13 @@ def _message(cls: type[Message], **fields) -> Message:
 
 
 def _answer(replies: list[Received], cls: type[Message], node: str, refused: str) -> Message | None:
-    """The node's answer among ``replies``; an error reply raises ModelError(refused, its reason)."""
+    """The node's answer among ``replies``; an error reply raises ModelError(refused, its reason), exit code 4."""
     for r in replies:
         if r.encoding == "error" and r.payload == ZENOH_TIMEOUT:
             continue  # Zenoh's own, not the node's: no answer came in time, which says nothing of what it did
         if r.encoding == "error":
-            raise ModelError(refused, r.payload.decode(errors="replace").strip().splitlines() or ["(no reason given)"])
+            raise ModelError(refused, r.payload.decode(errors="replace").strip().splitlines() or ["(no reason given)"],
+                             exit_code=ExitCode.REFUSED)
         try:
             msg = codec.decode(r.payload, r.encoding)
         except DecodeError as exc:
@@ -141,8 +149,8 @@ def swap(session: str | None, robot: str, node: str, model: Path | None, timeout
          say: Callable[[str], None] | None = None) -> Outcome:
     """Prepare ``model`` on ``node`` and (``commit``) commit it; or, with ``token``, commit what was prepared so.
 
-    Raises IrmapError when nothing changed (refused, or no answer to the prepare) and
-    :class:`SwapUnknown` when the commit was never answered. ``say`` gets the progress lines.
+    Raises IrmapError when nothing changed (refused: exit code 4; no answer to the prepare: 2) and
+    :class:`SwapUnknown` (3) when the commit was never answered. ``say`` gets the progress lines.
     """
     say = say or (lambda line: print(line, file=sys.stderr, flush=True))
     request = payload = None
@@ -158,8 +166,10 @@ def swap(session: str | None, robot: str, node: str, model: Path | None, timeout
     else:
         raise LaunchError("irmap swap: nothing to do", ["give MODEL.onnx, or --commit TOKEN"])
     what = model.name if model is not None else f"the model prepared as {token}"
-    entry = find(session)
-    with Bus.client(entry.endpoints, auth=entry.credentials) as bus:
+    from irmap.framework.cli import session_client
+
+    bus, entry = session_client(session)
+    with bus:
         prepared = None
         if request is not None:
             replies = bus.query(request.key(entry.session), payload, timeout=timeout)
@@ -215,12 +225,9 @@ def cmd_swap(args: argparse.Namespace) -> int:
                            "printed by irmap swap --no-commit (or asks again for one whose answer did not come)"])
     if args.no_commit and args.model is None:
         raise LaunchError("irmap swap: --no-commit needs MODEL.onnx", ["it prepares MODEL.onnx and prints its token"])
-    try:
-        out = swap(args.session, args.robot, args.node, args.model, args.timeout, token=args.commit,
-                   commit=not args.no_commit, max_bytes=args.max_bytes)
-    except SwapUnknown as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_UNKNOWN
+    out = swap(args.session, args.robot, args.node, args.model, args.timeout, token=args.commit,
+               commit=not args.no_commit, max_bytes=args.max_bytes,
+               say=lambda line: progress.info(line, quiet=args.quiet))
     p, r = out.prepared, out.reply
     if r is None:
         print(f"{p.learner}: prepared {p.new_hash} as token {p.token}; nothing changes until it is committed, "

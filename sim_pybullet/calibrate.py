@@ -22,7 +22,7 @@ import numpy as np
 
 from irmap.framework.errors import ManifestError
 from irmap.framework.paths import shipped
-from irmap.framework.mapping import khepera3 as k3
+from irmap.framework.mapping.robot import RobotDescription, shipped_robot
 from irmap.framework.mapping.range_model import (ExponentialFit, Measurements, PolynomialFit, RangeModel, WindowTable,
                                       WorldRef, save_range_model)
 from irmap.framework.mapping.world import Shape, World, load_world
@@ -67,7 +67,8 @@ def _nearest_shape(world: World, xy: np.ndarray) -> Shape:
     return min(world.footprints(), key=gap)
 
 
-def measure(world: World, sensor: str, samples: int, seed: int, distances=DISTANCES, progress: bool = True) -> Readings:
+def measure(world: World, sensor: str, samples: int, seed: int, distances=DISTANCES, progress: bool = True,
+            robot: RobotDescription | None = None) -> Readings:
     """Readings of ``sensor`` facing the surface it sees from the world's start pose, at each distance.
 
     The robot is placed (``Robot.reset``) so that the sensor looks straight at
@@ -83,22 +84,26 @@ def measure(world: World, sensor: str, samples: int, seed: int, distances=DISTAN
     from irmap.sim_pybullet.sensors import IRModel
     from irmap.sim_pybullet.simulation import Simulation
 
-    k = k3.IR_NAMES.index(sensor)
-    model = IRModel()
+    robot = robot or shipped_robot()
+    if sensor not in robot.ir_names:
+        raise ManifestError(f"the {robot.name} has no IR sensor {sensor!r}", [f"its sensors: {', '.join(robot.ir_names)}"])
+    k = robot.ir_names.index(sensor)
+    ir_xy, ir_heading, ray_length = robot.ir_xy, robot.ir_heading, robot.ir_ray_length
+    model = IRModel(robot.ir_lookup)
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
-    sim = Simulation(world, seed)
+    sim = Simulation(world, seed, robot=robot)
     try:
         def cast(pose):
             x, y, yaw = pose
             c, s = math.cos(yaw), math.sin(yaw)
-            sx, sy = k3.IR_XY[k]
-            start = np.array([x + c * sx - s * sy, y + s * sx + c * sy, k3.IR_HEIGHT])
-            h = yaw + k3.IR_HEADING[k]
-            end = start + k3.IR_RAY_LENGTH * np.array([math.cos(h), math.sin(h), 0.0])
+            sx, sy = ir_xy[k]
+            start = np.array([x + c * sx - s * sy, y + s * sx + c * sy, robot.ir_height])
+            h = yaw + ir_heading[k]
+            end = start + ray_length * np.array([math.cos(h), math.sin(h), 0.0])
             body, _link, frac, pos, normal = p.rayTestBatch([start.tolist()], [end.tolist()],
                                                             collisionFilterMask=GROUP_OBSTACLE,
                                                             physicsClientId=sim.client)[0]
-            return (frac * k3.IR_RAY_LENGTH if body >= 0 else math.inf), np.array(pos), np.array(normal)
+            return (frac * ray_length if body >= 0 else math.inf), np.array(pos), np.array(normal)
 
         d0, hit, normal = cast(sim.robot.pose())
         if not math.isfinite(d0):
@@ -106,9 +111,9 @@ def measure(world: World, sensor: str, samples: int, seed: int, distances=DISTAN
                                 ["put a plate in front of it (deploy/worlds/calibration.yaml does)"])
         red = _nearest_shape(world, hit[:2]).red
         heading = math.atan2(-normal[1], -normal[0])  # straight at the face
-        yaw = heading - k3.IR_HEADING[k]
+        yaw = heading - ir_heading[k]
         c, s = math.cos(yaw), math.sin(yaw)
-        offset = np.array([c * k3.IR_XY[k, 0] - s * k3.IR_XY[k, 1], s * k3.IR_XY[k, 0] + c * k3.IR_XY[k, 1]])
+        offset = np.array([c * ir_xy[k, 0] - s * ir_xy[k, 1], s * ir_xy[k, 0] + c * ir_xy[k, 1]])
         values = np.empty((len(distances), samples), np.float32)
         ray = np.empty(len(distances))
         for i, d in enumerate(tqdm(distances, desc=f"calibrate {sensor}", unit="distance", disable=not progress)):
@@ -192,7 +197,8 @@ def fit_exponential(v, mu) -> tuple[float, float, float, float]:
 
 
 def build_model(readings: Readings, world: World, world_sha: str, seed: int,
-                degree: int = POLY_DEGREE) -> tuple[RangeModel, tuple[np.ndarray, np.ndarray]]:
+                degree: int = POLY_DEGREE, robot: RobotDescription | None = None
+                ) -> tuple[RangeModel, tuple[np.ndarray, np.ndarray]]:
     """Equations (1) to (5) and the fits; returns the model and the ensemble (for Figure 4)."""
     samples = readings.values.shape[1]
     values = readings.values.astype(np.float64)
@@ -205,8 +211,9 @@ def build_model(readings: Readings, world: World, world_sha: str, seed: int,
     coef, r2 = fit_polynomial(v, mu_v, degree, WINDOW)
     a, b, c, r2_exp = fit_exponential(v, mu_v)
     plain = np.polynomial.Polynomial.fit(v, mu_v, degree)
+    robot = robot or shipped_robot()
     model = RangeModel(
-        sensor=readings.sensor, seed=seed, samples=samples,
+        robot=robot.name, sensor=readings.sensor, seed=seed, samples=samples,
         world=WorldRef(name=world.name, sha256=world_sha), surface_red=readings.red, window=WINDOW,
         measurements=Measurements(distance_m=readings.distance.tolist(), ray_distance_m=readings.ray_distance.tolist(),
                                   mean=mu_i.tolist(), std=sigma_i.tolist()),
@@ -215,6 +222,7 @@ def build_model(readings: Readings, world: World, world_sha: str, seed: int,
                                  domain=(float(v[0]), float(v[-1])), r2=r2),
         exponential=ExponentialFit(a=a, b=b, c=c, r2=r2_exp),
         polynomial_in_v_r2=r_squared(mu_v, plain(v)),
+        range_clip_m=(0.0, robot.ir_max_range),
     )
     return model, omega
 
@@ -270,11 +278,12 @@ def plot_range_model(model: RangeModel, omega, path: Path) -> None:
 
 
 def run(world_path: Path, out: Path, seed: int, samples: int, sensor: str = "ds3",
-        progress: bool = True) -> RangeModel:
+        progress: bool = True, robot: RobotDescription | None = None) -> RangeModel:
     """The whole command: measure, model, write the JSON and both figures into ``out``."""
     world = load_world(world_path)
-    readings = measure(world, sensor, samples, seed, progress=progress)
-    model, omega = build_model(readings, world, hashlib.sha256(Path(world_path).read_bytes()).hexdigest(), seed)
+    readings = measure(world, sensor, samples, seed, progress=progress, robot=robot)
+    model, omega = build_model(readings, world, hashlib.sha256(Path(world_path).read_bytes()).hexdigest(), seed,
+                               robot=robot)
     out.mkdir(parents=True, exist_ok=True)
     save_range_model(model, out / "range_model.json")
     plot_histogram(readings, out / "calibration_histogram.png")
@@ -283,8 +292,10 @@ def run(world_path: Path, out: Path, seed: int, samples: int, sensor: str = "ds3
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    from irmap.framework.progress import enabled
+
     t0 = time.perf_counter()
-    m = run(args.world, args.out, args.seed, args.samples, args.sensor)
+    m = run(args.world, args.out, args.seed, args.samples, args.sensor, progress=enabled(args.quiet))
     p, e = m.polynomial, m.exponential
     print(f"{m.sensor}: {len(m.measurements.distance_m)} distances x {m.samples} readings, seed {m.seed}, "
           f"{len(m.table.v)} of {len(VALUE_CENTRES)} window centres with N > 0")
@@ -305,13 +316,19 @@ def _positive(text: str) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="the IR range model of the paper's section III-B, from the simulator",
-                       description="A white plate at 0..30 cm from the front sensor, N readings at each cm; "
-                                   "the ensemble and sliding window of the paper's equations (1)-(5); "
-                                   "polynomial and exponential fits of mu(v). See docs/calibration.md.")
+                       description="Measure the IR range model of the paper's section III-B in the simulator: a\n"
+                                   "white plate faces the sensor at 0, 1, ..., 30 cm, N readings are taken at\n"
+                                   "each distance, the paper's equations (1) to (5) turn them into mu(v) and\n"
+                                   "sigma(v), the distance's mean and standard deviation given a raw value v,\n"
+                                   "and mu(v) is fitted (a polynomial and an exponential). Writes\n"
+                                   "range_model.json and the paper's Figures 3 and 4. See docs/calibration.md.",
+                       epilog="example:\n  irmap calibrate --out out/calibration --seed 0 --samples 10000\n\n"
+                              "A progress bar is drawn on a terminal only.",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     p.add_argument("--seed", type=int, default=0, help="the same seed gives the same files (default 0)")
     p.add_argument("--samples", type=_positive, default=10_000, help="readings per distance (default 10000)")
     p.add_argument("--world", type=Path, default=DEFAULT_WORLD,
                    help=f"world whose start pose shows the sensor a plate (default {DEFAULT_WORLD})")
-    p.add_argument("--sensor", choices=k3.IR_NAMES, default="ds3", help="which IR sensor (default ds3, front left)")
+    p.add_argument("--sensor", choices=shipped_robot().ir_names, default="ds3", help="which IR sensor (default ds3, front left)")
     p.set_defaults(func=cmd_calibrate)

@@ -14,8 +14,12 @@ import numpy as np
 import yaml
 
 from irmap.framework.png import write_png
-from irmap.framework.mapping.khepera3 import BODY_RADIUS, PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import shipped_robot
 from irmap.framework.mapping.world import World, ground_truth, load_world, random_world
+
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
 
 
 def dump_world(world: World) -> str:
@@ -58,7 +62,7 @@ def render(world: World, resolution: float, scale: int = 4) -> np.ndarray:
     cx = gt.origin[0] + (xx + 0.5) * resolution
     cy = gt.origin[1] + (yy + 0.5) * resolution
     sx, sy, _ = world.start.pose
-    rgb[(cx - sx) ** 2 + (cy - sy) ** 2 <= BODY_RADIUS**2] = (240, 140, 30)
+    rgb[(cx - sx) ** 2 + (cy - sy) ** 2 <= K3.body.radius**2] = (240, 140, 30)
     return np.kron(rgb[::-1], np.ones((scale, scale, 1), dtype=np.uint8))
 
 
@@ -70,12 +74,26 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+WORLD_EPILOG = """\
+examples:
+  irmap world random --seed 7 --out my_arena.yaml
+  irmap world check my_arena.yaml
+  irmap world show my_arena.yaml --out my_arena.png
+"""
+
+
 def register_world(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("world", help="make, check and look at world files",
-                       description="World files are YAML (docs/worlds.md). Errors name file:line and field.")
+                       description="Make, check and look at world files. World files are YAML (docs/worlds.md);\n"
+                                   "errors name file:line and field.",
+                       epilog=WORLD_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ws = p.add_subparsers(dest="world_command", metavar="ACTION", required=True)
 
-    r = ws.add_parser("random", help="write a random valid arena (boxes, cylinders, polygons)")
+    r = ws.add_parser("random", help="write a random valid arena (boxes, cylinders, polygons)",
+                      description="Write a random arena of boxes, cylinders and star polygons that loads as\n"
+                                  "a valid world (docs/worlds.md). The same seed writes the same file.",
+                      epilog="example:\n  irmap world random --seed 7 --out my_arena.yaml",
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("--seed", type=int, required=True, help="the same seed gives the same world")
     r.add_argument("--out", type=Path, required=True, help="YAML file to write")
     r.add_argument("--size", type=float, nargs=2, default=[1.6, 1.2], metavar=("SX", "SY"),
@@ -84,12 +102,20 @@ def register_world(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--name", help="world name (default random_<seed>)")
     r.set_defaults(func=cmd_random)
 
-    c = ws.add_parser("check", help="validate world files")
-    c.add_argument("files", type=Path, nargs="+")
+    c = ws.add_parser("check", help="validate world files",
+                      description="Load each world file as a session would and print its size and obstacles,\n"
+                                  "or every problem with its file:line and field (exit status 2).",
+                      epilog="example:\n  irmap world check deploy/worlds/*.yaml",
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("files", type=Path, nargs="+", metavar="FILE", help="world files (YAML)")
     c.set_defaults(func=cmd_check)
 
-    s = ws.add_parser("show", help="draw a world's ground truth as a PNG")
-    s.add_argument("file", type=Path)
+    s = ws.add_parser("show", help="draw a world's ground truth as a PNG",
+                      description="Draw the world's ground-truth grid as a PNG: obstacles black, free space\n"
+                                  "white, the robot's start disc orange; +y up.",
+                      epilog="example:\n  irmap world show deploy/worlds/test_unstructured.yaml --out world.png",
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("file", type=Path, metavar="FILE", help="the world file (YAML)")
     s.add_argument("--out", type=Path, help="PNG to write (default: beside the world file)")
     s.add_argument("--resolution", type=float, default=PAPER_RESOLUTION, help="cell size in metres (default 0.025)")
     s.set_defaults(func=cmd_show)

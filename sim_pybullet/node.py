@@ -28,7 +28,7 @@ from irmap.framework.errors import LaunchError
 from irmap.framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
 from irmap.framework.node import Node
 from irmap.framework.replay import MAX_WINDOW
-from irmap.framework.mapping.khepera3 import STEP_S
+from irmap.framework.mapping.robot import DEFAULT_ROBOT, STEP_S, RobotFile, robot_file
 
 #: the longest drive a config may ask for: a year of simulated time
 MAX_DURATION_S = 365 * 24 * 3600.0
@@ -62,7 +62,11 @@ class Config(BaseModel):
 
     #: world file (YAML, see docs/worlds.md)
     world: WorldFile
+    #: the robot's name on the bus (its key: ``irmap/<session>/<robot>/scan``)
     robot: Name = "k3"
+    #: the robot description file it simulates (docs/robots.md): the shipped Khepera III by default,
+    #: ``robots/epuck.yaml`` for the e-puck; served on the bus for the other nodes
+    description: RobotFile = robot_file(DEFAULT_ROBOT)
     #: simulated seconds to drive
     duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S, allow_inf_nan=False)] = 60.0
     #: pace to the wall clock instead of running as fast as the consumers allow
@@ -93,10 +97,15 @@ class SimNode(Node):
         from irmap.sim_pybullet.simulation import Simulation
         from irmap.framework.mapping.world import load_world
 
+        from irmap.framework.mapping.robot import load_robot
+
         cfg: Config = self.config
         self.world = load_world(cfg.world)
+        self.description = load_robot(cfg.description)
         cone = IRCone(**cfg.ir_cone.model_dump()) if cfg.ir_cone is not None else None
-        self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone)
+        self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone, robot=self.description)
+        # before any scan: a consumer asks for it when its first scan arrives (docs/protocol.md)
+        self.ctx.serve_robot(cfg.robot, self.description, cfg.description.read_text())
         self.progress = {name: -1 for name in cfg.consumers}
         self.seq = -1
         self.t = 0.0
@@ -225,7 +234,8 @@ class SimNode(Node):
             return {}  # setup failed: nothing ran
         # stopped while re-simulating after a restart: what was published before the crash is at least resume_seq
         return {"scans_published": max(self.seq + 1, self.resume_seq),
-                "sim": {"simulated_s": round(self.t, 6), "world": str(self.config.world), "seed": self.config.seed}}
+                "sim": {"simulated_s": round(self.t, 6), "world": str(self.config.world), "seed": self.config.seed,
+                        "robot": self.description.name}}
 
     def status_extra(self) -> dict[str, float]:
         return {"seq": float(self.seq), "t": float(self.t)}

@@ -1,9 +1,10 @@
-"""The Khepera III as a PyBullet body, built from ``khepera3`` (../shared/khepera3.md).
+"""A robot as a PyBullet body, built from its description (framework/mapping/robot.py).
 
-A URDF string, written to a temporary file once per process: a base link with
-the body cylinder and the caster sphere, two continuous wheel joints. The robot
-frame is khepera3.md's: x forward, y left, z up, the floor contact plane at
-``z = WHEEL_Z - WHEEL_RADIUS`` (so the frame's origin sits that far below the floor).
+A URDF string, written to a temporary file once per process and robot: a base
+link with the body cylinder and the caster spheres, two continuous wheel joints.
+The robot frame is the description's: x forward, y left, z up, the floor contact
+plane at ``z = wheels.z - wheels.radius`` (for the Khepera III the frame's origin
+sits that far below the floor, khepera3.md).
 
 The wheels collide as spheres of the wheel radius, and with the floor only.
 What the floor feels of a wheel is one contact point under its centre, which a
@@ -23,7 +24,7 @@ import tempfile
 import numpy as np
 import pybullet as p
 
-from irmap.framework.mapping import khepera3 as k3
+from irmap.framework.mapping.robot import RobotDescription
 
 #: Collision groups (bits). A ray's own group is Bullet's default, 1
 #: (GROUP_RAY), and a body whose mask has that bit gets every ray tested
@@ -32,8 +33,6 @@ from irmap.framework.mapping import khepera3 as k3
 #: the sensors sit, in Bullet's broadphase. With the robot in the rays' mask a
 #: ray test in the physics client took 3 times as long.
 GROUP_RAY, GROUP_ROBOT, GROUP_FLOOR, GROUP_OBSTACLE = 1, 2, 4, 8
-#: Height of the robot frame's origin above the floor: negative (khepera3.md, "Frame").
-FRAME_Z = -k3.FLOOR_Z
 
 
 def _cyl_inertia(m: float, r: float, h: float) -> tuple[float, float]:
@@ -41,84 +40,87 @@ def _cyl_inertia(m: float, r: float, h: float) -> tuple[float, float]:
     return m * r * r / 2, m * (3 * r * r + h * h) / 12
 
 
-def _urdf() -> str:
-    body_mass = k3.MASS - 2 * k3.WHEEL_MASS  # khepera3.md's 0.69 kg is the whole robot
-    bz, bd = _cyl_inertia(body_mass, k3.BODY_RADIUS, k3.BODY_HEIGHT)
+def _urdf(robot: RobotDescription) -> str:
+    body, wh = robot.body, robot.wheels
+    body_mass = body.mass - 2 * wh.mass  # the description's mass is the whole robot's
+    bz, bd = _cyl_inertia(body_mass, body.radius, body.height)
     # The wheels' inertia is the real (cylindrical) wheel's, whatever shape collides.
-    wa, wd = _cyl_inertia(k3.WHEEL_MASS, k3.WHEEL_RADIUS, k3.WHEEL_WIDTH)
-    bx, by, bzc = k3.BODY_CENTER
-    cx, cy, cz = k3.CASTER_CENTER
+    wa, wd = _cyl_inertia(wh.mass, wh.radius, wh.width)
+    bx, by, bzc = body.center
+    com = body.center_of_mass
+    casters = "".join(f"""
+    <collision><origin xyz="{c.center[0]} {c.center[1]} {c.center[2]}"/>
+      <geometry><sphere radius="{c.radius}"/></geometry></collision>""" for c in robot.casters)
 
     def wheel(name: str, y: float) -> str:
         return f"""
   <link name="{name}_wheel">
-    <inertial><mass value="{k3.WHEEL_MASS}"/>
+    <inertial><mass value="{wh.mass}"/>
       <inertia ixx="{wd}" iyy="{wa}" izz="{wd}" ixy="0" ixz="0" iyz="0"/></inertial>
-    <collision><geometry><sphere radius="{k3.WHEEL_RADIUS}"/></geometry></collision>
+    <collision><geometry><sphere radius="{wh.radius}"/></geometry></collision>
   </link>
   <joint name="{name} wheel motor" type="continuous">
     <parent link="body"/><child link="{name}_wheel"/>
-    <origin xyz="0 {y} {k3.WHEEL_Z}"/><axis xyz="0 1 0"/>
+    <origin xyz="0 {y} {wh.z}"/><axis xyz="0 1 0"/>
   </joint>"""
 
     return f"""<?xml version="1.0"?>
-<robot name="khepera3">
+<robot name="{robot.name}">
   <link name="body">
-    <inertial><origin xyz="{k3.COM[0]} {k3.COM[1]} {k3.COM[2]}"/><mass value="{body_mass}"/>
+    <inertial><origin xyz="{com[0]} {com[1]} {com[2]}"/><mass value="{body_mass}"/>
       <inertia ixx="{bd}" iyy="{bd}" izz="{bz}" ixy="0" ixz="0" iyz="0"/></inertial>
     <collision><origin xyz="{bx} {by} {bzc}"/>
-      <geometry><cylinder radius="{k3.BODY_RADIUS}" length="{k3.BODY_HEIGHT}"/></geometry></collision>
-    <collision><origin xyz="{cx} {cy} {cz}"/>
-      <geometry><sphere radius="{k3.CASTER_RADIUS}"/></geometry></collision>
-  </link>{wheel("left", k3.WHEEL_Y)}{wheel("right", -k3.WHEEL_Y)}
+      <geometry><cylinder radius="{body.radius}" length="{body.height}"/></geometry></collision>{casters}
+  </link>{wheel("left", wh.y)}{wheel("right", -wh.y)}
 </robot>
 """
 
 
-_URDF_PATH: str | None = None
+_URDF_PATHS: dict[str, str] = {}
 
 
-def _urdf_path() -> str:
-    global _URDF_PATH
-    if _URDF_PATH is None or not os.path.exists(_URDF_PATH):
-        fd, path = tempfile.mkstemp(prefix="khepera3_", suffix=".urdf")
+def _urdf_path(robot: RobotDescription) -> str:
+    path = _URDF_PATHS.get(robot.content_hash)
+    if path is None or not os.path.exists(path):
+        fd, path = tempfile.mkstemp(prefix=f"{robot.name}_", suffix=".urdf")
         with os.fdopen(fd, "w") as f:
-            f.write(_urdf())
-        _URDF_PATH = path
-    return _URDF_PATH
+            f.write(_urdf(robot))
+        _URDF_PATHS[robot.content_hash] = path
+    return path
 
 
-def sensor_poses(pose) -> tuple[np.ndarray, np.ndarray]:
-    """World (x, y) of the nine IR sensors and their headings (rad) for a robot pose (x, y, yaw)."""
+def sensor_poses(robot: RobotDescription, pose) -> tuple[np.ndarray, np.ndarray]:
+    """World (x, y) of the robot's IR sensors and their headings (rad) for a pose (x, y, yaw)."""
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)
-    xy = k3.IR_XY @ np.array([[c, s], [-s, c]]) + (x, y)
-    return xy, k3.IR_HEADING + yaw
+    xy = robot.ir_xy @ np.array([[c, s], [-s, c]]) + (x, y)
+    return xy, robot.ir_heading + yaw
 
 
 class RayFan:
     """The IR rays in the robot frame: ``n`` per sensor at heading offsets ``offsets`` (rad), sensor-major.
 
-    ``world(pose)`` gives their start and end points (lists of ``9 n``
-    ``(x, y, z)``), horizontal at the sensors' height. Each ray reaches
-    ``IR_RAY_LENGTH`` past its sensor and starts ``backoff`` behind it.
+    ``world(pose)`` gives their start and end points (lists of ``sensors x n``
+    ``(x, y, z)``), horizontal at the sensors' height. Each ray reaches the
+    robot's ``ir_ray_length`` past its sensor and starts ``backoff`` behind it.
     Plain floats: for a few dozen rays a Python loop beats numpy's per-call cost.
     """
 
-    def __init__(self, offsets=(0.0,), backoff: float = 0.0):
+    def __init__(self, robot: RobotDescription, offsets=(0.0,), backoff: float = 0.0):
         offsets = np.asarray(offsets, float).ravel()
         self.n, self.backoff = len(offsets), float(backoff)
-        self.length = k3.IR_RAY_LENGTH + self.backoff
-        heading = (k3.IR_HEADING[:, None] + offsets[None, :]).ravel()
+        self.length = robot.ir_ray_length + self.backoff
+        self.z = robot.ir_height
+        heading = (robot.ir_heading[:, None] + offsets[None, :]).ravel()
         unit = np.column_stack([np.cos(heading), np.sin(heading)])
-        start = np.repeat(k3.IR_XY, self.n, axis=0) - self.backoff * unit
+        start = np.repeat(robot.ir_xy, self.n, axis=0) - self.backoff * unit
         self._rays = [(float(sx), float(sy), float(ux), float(uy))
                       for (sx, sy), (ux, uy) in zip(start, self.length * unit)]
 
     def world(self, pose) -> tuple[list[tuple[float, float, float]], list[tuple[float, float, float]]]:
         x, y, yaw = (float(v) for v in pose)
         c, s = math.cos(yaw), math.sin(yaw)
-        z = k3.IR_HEIGHT
+        z = self.z
         start, end = [], []
         for sx, sy, vx, vy in self._rays:
             px, py = x + c * sx - s * sy, y + s * sx + c * sy
@@ -127,27 +129,29 @@ class RayFan:
         return start, end
 
 
-_CENTRE_RAYS = RayFan()
-
-
 class Robot:
-    """One Khepera III in a PyBullet client; wheels 0 (left) and 1 (right)."""
+    """One robot in a PyBullet client, built from its description; wheels 0 (left) and 1 (right)."""
 
-    def __init__(self, client: int, pose):
+    def __init__(self, client: int, pose, robot: RobotDescription):
         self.client = client
-        self.id = p.loadURDF(_urdf_path(), flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        self.description = robot
+        #: height of the robot frame's origin above the floor: negative for the Khepera III (khepera3.md, "Frame")
+        self.frame_z = -robot.floor_z
+        self._centre_rays = RayFan(robot)
+        self.id = p.loadURDF(_urdf_path(robot), flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
         self.wheels = (0, 1)
         self._wheel_list = list(self.wheels)
-        self._forces = [k3.MAX_WHEEL_TORQUE] * 2
+        self._forces = [robot.wheels.max_torque] * 2
+        self._max_speed = robot.wheels.max_speed
         # The body and caster meet walls, obstacles and the floor; the wheels the floor only (module doc).
         p.setCollisionFilterGroupMask(self.id, -1, GROUP_ROBOT, GROUP_OBSTACLE | GROUP_FLOOR, physicsClientId=client)
         for w in self.wheels:
             p.setCollisionFilterGroupMask(self.id, w, GROUP_ROBOT, GROUP_FLOOR, physicsClientId=client)
-        # Webots' contact friction (khepera3.md): wheels 0.45, body and caster 0.1.
+        # Webots' contact friction (khepera3.md for the Khepera III: wheels 0.45, body and caster 0.1).
         # Bullet multiplies the two bodies' coefficients; floor and walls are 1.
-        p.changeDynamics(self.id, -1, lateralFriction=k3.BODY_FRICTION, physicsClientId=client)
+        p.changeDynamics(self.id, -1, lateralFriction=robot.body.friction, physicsClientId=client)
         for w in self.wheels:
-            p.changeDynamics(self.id, w, lateralFriction=k3.WHEEL_FRICTION, physicsClientId=client)
+            p.changeDynamics(self.id, w, lateralFriction=robot.wheels.friction, physicsClientId=client)
         # The base's PyBullet position is its centre of mass, not the robot frame.
         self._com = tuple(p.getDynamicsInfo(self.id, -1, physicsClientId=client)[3])
         self.reset(pose)
@@ -157,14 +161,14 @@ class Robot:
         x, y, yaw = pose
         quat = p.getQuaternionFromEuler((0, 0, yaw))
         rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
-        com = np.array([x, y, FRAME_Z]) + rot @ np.asarray(self._com)
+        com = np.array([x, y, self.frame_z]) + rot @ np.asarray(self._com)
         p.resetBasePositionAndOrientation(self.id, com.tolist(), quat, physicsClientId=self.client)
         for w in self.wheels:
             p.resetJointState(self.id, w, 0.0, 0.0, physicsClientId=self.client)
 
     def set_wheels(self, left: float, right: float) -> None:
         """Wheel speeds (rad/s), clipped to the motors' maximum, at the motors' torque."""
-        m = k3.MAX_WHEEL_SPEED
+        m = self._max_speed
         v = [min(max(float(left), -m), m), min(max(float(right), -m), m)]
         p.setJointMotorControlArray(self.id, self._wheel_list, p.VELOCITY_CONTROL, targetVelocities=v,
                                     forces=self._forces, physicsClientId=self.client)
@@ -199,6 +203,6 @@ class Robot:
         return left, right
 
     def rays(self, pose) -> tuple[np.ndarray, np.ndarray]:
-        """Start and end points (9 x 3) of the horizontal IR rays, at the sensors' height."""
-        start, end = _CENTRE_RAYS.world(pose)
+        """Start and end points (sensors x 3) of the horizontal IR rays, at the sensors' height."""
+        start, end = self._centre_rays.world(pose)
         return np.array(start), np.array(end)

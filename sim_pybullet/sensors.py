@@ -1,8 +1,8 @@
-"""The Khepera III infra-red sensor model, with Webots' DistanceSensor semantics.
+"""The infra-red sensor model, with Webots' DistanceSensor semantics.
 
 Pure numpy. The semantics are those listed in ../shared/khepera3.md ("How a
 reading is made from the table"): value and relative noise interpolated
-linearly in distance from ``khepera3.IR_LOOKUP``, end rows held outside the
+linearly in distance from the robot description's lookup table, end rows held outside the
 table, reading ``v * (1 + noise * N(0, 1))``, and the surface's red level
 scaling the distance by ``1 / (0.2 + 0.8 * red)`` before the lookup.
 :class:`IRCone` is the option of several rays per sensor, weighted as Webots does.
@@ -12,27 +12,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from irmap.framework.mapping.khepera3 import IR_LOOKUP
+from irmap.framework.mapping.robot import range_from_value
 
 #: Webots' infra-red colour rule (khepera3.md): f = RED_BASE + RED_GAIN * red.
 RED_BASE = 0.2
 RED_GAIN = 0.8
 
 
-def range_from_value(value, table: np.ndarray = IR_LOOKUP) -> np.ndarray:
-    """Distance whose mean reading is ``value`` (white surface): the mean curve inverted.
-
-    The curve strictly decreases with distance, so the inverse is the same
-    piecewise-linear table read the other way; values above the first row
-    give 0, below the last row its distance (the end rows hold).
-    """
-    return np.interp(np.asarray(value, dtype=np.float64), table[::-1, 1], table[::-1, 0])
-
-
 class IRModel:
     """Lookup-table sensor: ``mean``/``rel_noise`` of a distance, ``sample`` a reading."""
 
-    def __init__(self, table: np.ndarray = IR_LOOKUP):
+    def __init__(self, table: np.ndarray):
         table = np.asarray(table, float)
         if np.any(np.diff(table[:, 0]) <= 0):
             raise ValueError("lookup table distances must increase")

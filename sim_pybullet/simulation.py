@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 import pybullet as p
 
-from irmap.framework.mapping import khepera3 as k3
+from irmap.framework.mapping.robot import STEP_S, RobotDescription, shipped_robot
 from irmap.sim_pybullet.controller import Wanderer
 from irmap.sim_pybullet.robot import GROUP_FLOOR, GROUP_OBSTACLE, GROUP_RAY, GROUP_ROBOT, RayFan, Robot
 from irmap.sim_pybullet.sensors import RED_BASE, RED_GAIN, IRCone, IRModel
@@ -68,21 +68,22 @@ PHYSICS_BEFORE = Physics(substeps=4, solver_iterations=10, cone_friction=True)
 @dataclass(frozen=True, slots=True)
 class SimStep:
     t: float  # seconds after this step
-    ir: np.ndarray  # float32[9] raw readings, ds0..ds8
+    ir: np.ndarray  # float32[n] raw readings, one per sensor of the robot
     pose_true: np.ndarray  # float64[3] x, y (m), yaw (rad)
     pose_odom: np.ndarray  # float64[3] from the wheel encoders
 
 
 class Odometry:
-    """Differential-drive dead reckoning from encoder ticks (khepera3.ENCODER_RESOLUTION)."""
+    """Differential-drive dead reckoning from encoder ticks (the robot description's encoders and wheels)."""
 
-    def __init__(self, pose, angles: np.ndarray):
+    def __init__(self, pose, angles: np.ndarray, robot: RobotDescription):
+        self._res = robot.encoder_resolution
+        self._wheel_r, self._axle = robot.wheels.radius, robot.axle_length
         self._x, self._y, self._th = (float(v) for v in pose)
         self._tl, self._tr = self._ticks(angles)
 
-    @staticmethod
-    def _ticks(angles) -> tuple[int, int]:
-        return math.floor(angles[0] / k3.ENCODER_RESOLUTION), math.floor(angles[1] / k3.ENCODER_RESOLUTION)
+    def _ticks(self, angles) -> tuple[int, int]:
+        return math.floor(angles[0] / self._res), math.floor(angles[1] / self._res)
 
     @property
     def pose(self) -> np.ndarray:
@@ -90,10 +91,10 @@ class Odometry:
 
     def update(self, angles) -> np.ndarray:
         tl, tr = self._ticks(angles)
-        dl = (tl - self._tl) * k3.ENCODER_RESOLUTION * k3.WHEEL_RADIUS
-        dr = (tr - self._tr) * k3.ENCODER_RESOLUTION * k3.WHEEL_RADIUS
+        dl = (tl - self._tl) * self._res * self._wheel_r
+        dr = (tr - self._tr) * self._res * self._wheel_r
         self._tl, self._tr = tl, tr
-        ds, dth = (dl + dr) / 2, (dr - dl) / k3.AXLE_LENGTH
+        ds, dth = (dl + dr) / 2, (dr - dl) / self._axle
         mid = self._th + dth / 2  # midpoint rule: exact for constant curvature to 2nd order
         self._x += ds * math.cos(mid)
         self._y += ds * math.sin(mid)
@@ -211,20 +212,24 @@ class Simulation:
 
     ``physics`` sets how Bullet integrates a step (:class:`Physics`);
     ``ir_cone`` casts several rays per IR sensor (:class:`~sim_pybullet.sensors.IRCone`;
-    default: one ray, Webots' default).
+    default: one ray, Webots' default); ``robot`` is the robot's description
+    (default: the shipped Khepera III).
     """
 
-    def __init__(self, world: World, seed: int, step_s: float = k3.STEP_S, controller: Controller | None = None,
-                 *, physics: Physics = Physics(), ir_cone: IRCone | None = None):
+    def __init__(self, world: World, seed: int, step_s: float = STEP_S, controller: Controller | None = None,
+                 *, physics: Physics = Physics(), ir_cone: IRCone | None = None,
+                 robot: RobotDescription | None = None):
         self.world, self.step_s = world, float(step_s)
+        self.description = robot = robot or shipped_robot()
+        self.n_ir = robot.n_ir
         self.physics = physics
         self.rng = np.random.default_rng(seed)
-        self.ir_model = IRModel()
+        self.ir_model = IRModel(robot.ir_lookup)
         self.ir_cone = ir_cone if ir_cone is not None else IRCone()
-        self._fan = RayFan(self.ir_cone.offsets, backoff=RAY_BACKOFF)
+        self._fan = RayFan(robot, self.ir_cone.offsets, backoff=RAY_BACKOFF)
         # A separate stream for the controller, so changing the sensor model
         # does not change the path the robot drives.
-        self.controller = controller if controller is not None else Wanderer(seed + 7919)
+        self.controller = controller if controller is not None else Wanderer(seed + 7919, robot=robot)
         self.ir_scene = IRScene(world)
         self.client = p.connect(p.DIRECT)
         try:
@@ -235,9 +240,9 @@ class Simulation:
                                         enableConeFriction=int(physics.cone_friction), physicsClientId=self.client)
             self.red = build_world(self.client, world)
             x, y, yaw_deg = world.start.pose
-            self.robot = Robot(self.client, (x, y, math.radians(yaw_deg)))
+            self.robot = Robot(self.client, (x, y, math.radians(yaw_deg)), robot)
             self._settle()
-            self.odom = Odometry(self.robot.pose(), self.robot.wheel_angles())
+            self.odom = Odometry(self.robot.pose(), self.robot.wheel_angles(), robot)
         except BaseException:
             p.disconnect(self.client)
             self.ir_scene.close()
@@ -255,14 +260,14 @@ class Simulation:
         hits = self.ir_scene.cast(*self._fan.world(pose))
         length, back, factor = self._fan.length, self._fan.backoff, self.ir_scene.factor
         if self.ir_cone.single:
-            # The default: a plain loop over nine hits beats numpy at this size.
+            # The default: a plain loop over a few hits beats numpy at this size.
             d = [self.ir_model.max_range] * len(hits)
             for k, (body, _link, frac, _pos, _normal) in enumerate(hits):
                 if body >= 0:
                     d[k] = max(frac * length - back, 0.0) / factor[body]
             return np.array(d)
-        dist = np.array([max(h[2] * length - back, 0.0) if h[0] >= 0 else math.inf for h in hits]).reshape(9, -1)
-        f = np.array([factor[h[0]] if h[0] >= 0 else 1.0 for h in hits]).reshape(9, -1)
+        dist = np.array([max(h[2] * length - back, 0.0) if h[0] >= 0 else math.inf for h in hits]).reshape(self.n_ir, -1)
+        f = np.array([factor[h[0]] if h[0] >= 0 else 1.0 for h in hits]).reshape(self.n_ir, -1)
         return self.ir_cone.table_distance(dist, f, self.ir_model.max_range)
 
     def _read_ir(self, pose) -> np.ndarray:

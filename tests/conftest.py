@@ -48,3 +48,17 @@ def wait_until(pred, timeout: float = 30.0, what: str = "condition"):
             return value
         time.sleep(0.05)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def serve_robot(bus, session: str, robot: str = "k3", model: str = "khepera3"):
+    """Answer ``irmap/<session>/<robot>/description`` as the simulator does, for tests that publish scans
+    themselves (no simulator): the shipped description of ``model``."""
+    from irmap.framework import codec
+    from irmap.framework.mapping.robot import robot_file, shipped_robot
+    from irmap.framework.messages import RobotDescriptionMsg
+
+    msg = RobotDescriptionMsg(robot=robot, model=model, hash=shipped_robot(model).content_hash,
+                              yaml=robot_file(model).read_text())
+    key = msg.key(session)
+    payload, encoding = codec.encode(msg)
+    return bus.serve(key, lambda _k, _p: [(key, payload, encoding)])

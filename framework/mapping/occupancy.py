@@ -5,7 +5,8 @@ Pure numpy, no bus: the grid node, the benchmarks and the tests share it.
 
 Cell convention (framework.messages.IsmPatch): global cell (i, j) covers
 x in [j*res, (j+1)*res), y in [i*res, (i+1)*res). A dense array with origin
-(ox, oy) has element [r, c] = global cell (round(oy/res) + r, round(ox/res) + c).
+(ox, oy) has element [r, c] = global cell (round(oy/res) + r, round(ox/res) + c):
+:func:`origin_cell` is that offset, :func:`dense_cells` the cells of a mask.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from typing import Callable, Iterator, NamedTuple
 import numpy as np
 import yaml
 
+#: Grid cell size used by the paper (2.5 cm): every grid's default resolution.
+PAPER_RESOLUTION = 0.025
 #: Default log-odds clamp. Equation (10) scores *probabilities*, so a clamp is
 #: a floor on the per-cell error a perfectly observed cell can reach:
 #: 1/(1+e^10) = 4.5e-5, whereas OctoMap's -2.0 would leave 0.12 per free
@@ -32,6 +35,9 @@ DEFAULT_CLAMP = (-10.0, 10.0)
 #: Cells of a tile side: 32 x 32 cells of 2.5 cm = 0.8 m, about seven robot
 #: diameters, so one scan (30 cm of range) touches one to four tiles.
 DEFAULT_TILE = 32
+#: add_logodds() clips an array of at most this many elements whole (a tile): cheaper than
+#: gathering the touched ones, and the same result, as the others are within the clamp already.
+_CLIP_WHOLE = 4096
 #: Probability bound for logodds(): keeps p = 0 or 1 finite (|l| <= 27.6).
 _P_EPS = 1e-12
 
@@ -40,6 +46,28 @@ def logodds(p):
     """Equation (7): l = log(p / (1 - p)); p is clipped away from 0 and 1."""
     p = np.clip(np.asarray(p, dtype=np.float64), _P_EPS, 1.0 - _P_EPS)
     return np.log(p) - np.log1p(-p)
+
+
+def add_logodds(logodds: np.ndarray, index, l, clamp: tuple[float, float] = DEFAULT_CLAMP) -> None:
+    """Equation (8) with l(m_i) = 0, in place: ``logodds[index] = clamp(logodds[index] + l)``.
+
+    ``logodds`` is a float32 array (a tile, or a dense map) whose every element
+    is within ``clamp`` (true of a map only ever changed by this function),
+    ``index`` anything that indexes it (a tuple of row and column arrays, or
+    flat indices). An element indexed several times gets every one of its
+    terms (np.add.at, not fancy-index assignment, which would keep only the
+    last); the clamp is applied once after all of them, so the result does not
+    depend on the order of the terms. The grid (:meth:`TiledGrid.integrate`)
+    and ``irmap tune``'s dense fusion both fuse with it, so what is tuned is
+    what the grid computes.
+    """
+    np.add.at(logodds, index, l)
+    if logodds.size <= _CLIP_WHOLE:
+        np.clip(logodds, clamp[0], clamp[1], out=logodds)
+    else:
+        touched = logodds[index]
+        np.clip(touched, clamp[0], clamp[1], out=touched)
+        logodds[index] = touched
 
 
 def probability(l):
@@ -136,11 +164,10 @@ class TiledGrid:
     # -- equation (8) -----------------------------------------------------
 
     def integrate(self, cells, l) -> None:
-        """Equation (8) with l(m_i) = 0: l_new = clamp(l_old + l) for each cell.
+        """Equation (8) with l(m_i) = 0, tile by tile (:func:`add_logodds`): l_new = clamp(l_old + l) per cell.
 
-        A cell listed several times in one patch gets every one of its terms
-        (np.add.at, not fancy-index assignment, which would keep only the
-        last); the clamp is applied once after the whole patch, so the result
+        A cell listed several times in one patch gets every one of its terms,
+        and the clamp is applied once after the whole patch, so the result
         does not depend on the order of rows within a patch.
         """
         cells, l = self._check(cells, l)
@@ -149,16 +176,12 @@ class TiledGrid:
         if not np.all(np.isfinite(l)):
             raise ValueError("logodds must be finite")
         s = self.tile
-        lo, hi = self.clamp
         for key, idx, r, c in self._groups(cells):
             tile = self._logodds.get(key)
             if tile is None:
                 tile = self._logodds[key] = np.zeros((s, s), np.float32)
                 self._observed[key] = np.zeros((s, s), bool)
-            np.add.at(tile, (r, c), l[idx])
-            # untouched cells are already inside the bounds: clipping the
-            # whole tile is cheaper than gathering the touched ones again
-            np.clip(tile, lo, hi, out=tile)
+            add_logodds(tile, (r, c), l[idx], self.clamp)
             self._observed[key][r, c] = True
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -220,11 +243,19 @@ def fitness(prob, truth) -> float:
     return float(1.0 - np.abs(prob - truth).sum() / prob.size)
 
 
+def origin_cell(origin, resolution: float) -> tuple[int, int]:
+    """The global cell (i, j) of element [0, 0] of a dense array whose outer corner is ``origin`` (x, y).
+
+    The origin is a multiple of the resolution (:meth:`TiledGrid.dense` and the
+    ground truth write it so); rounding absorbs the float error of the division.
+    """
+    return int(round(origin[1] / resolution)), int(round(origin[0] / resolution))
+
+
 def dense_cells(mask: np.ndarray, origin, resolution: float) -> np.ndarray:
-    """Global (i, j) cells, int64[N, 2], of the True elements of a dense array."""
+    """Global (i, j) cells, int64[N, 2], of the True elements of a dense array, in row-major order."""
     r, c = np.nonzero(mask)
-    i0 = int(round(origin[1] / resolution))
-    j0 = int(round(origin[0] / resolution))
+    i0, j0 = origin_cell(origin, resolution)
     return np.stack([r + i0, c + j0], axis=1).astype(np.int64)
 
 

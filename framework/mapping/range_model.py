@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict
 
 from irmap.framework.errors import ManifestError
-from irmap.framework.paths import InFile
-from irmap.framework.mapping.khepera3 import IR_MAX_RANGE
+from irmap.framework.paths import ValidFile
+from irmap.framework.mapping.robot import DEFAULT_ROBOT, shipped_robot
 
 VERSION = 1
 #: Readings this many standard deviations below their mean still count as
@@ -78,6 +78,8 @@ class WorldRef(_Model):
 
 class RangeModel(_Model):
     version: Literal[1] = VERSION
+    #: the robot description's ``name`` it was calibrated on (a file without one: the Khepera III's)
+    robot: str = DEFAULT_ROBOT
     sensor: str
     seed: int
     samples: int  # readings per distance, and S of equation (1)
@@ -90,7 +92,7 @@ class RangeModel(_Model):
     exponential: ExponentialFit
     #: the polynomial's R^2 had it been fitted in v itself, for comparison with the paper's
     polynomial_in_v_r2: float
-    range_clip_m: tuple[float, float] = (0.0, IR_MAX_RANGE)
+    range_clip_m: tuple[float, float] = pydantic.Field(default_factory=lambda: (0.0, shipped_robot().ir_max_range))
 
     # -- evaluation ------------------------------------------------------------------
 
@@ -158,16 +160,13 @@ def save_range_model(model: RangeModel, path: str | Path) -> None:
     Path(path).write_text(model.model_dump_json(indent=1) + "\n")
 
 
-def _valid_range_model_file(path: Path) -> Path:
-    try:
-        model = load_range_model(path)
-    except ManifestError as exc:
-        raise ValueError(str(exc)) from None
+def _monotone_range_model(path: Path) -> RangeModel:
+    model = load_range_model(path)
     if not model.is_monotone():
-        raise ValueError(f"range model {path}: its polynomial increases somewhere on its domain")
-    return path
+        raise ManifestError(f"range model {path}: its polynomial increases somewhere on its domain",
+                            [f"{path}: its polynomial increases somewhere on its domain: calibrate again"])
+    return model
 
 
-#: A config field naming a range model file: it must exist and be valid, so that
-#: ``irmap check`` catches a broken one before anything starts.
-RangeModelFile = Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_valid_range_model_file)]
+#: A config field naming a range model file: it must exist and be valid (a monotone polynomial).
+RangeModelFile = ValidFile(_monotone_range_model, "range model")

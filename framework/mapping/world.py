@@ -22,13 +22,16 @@ from pydantic import BaseModel, ConfigDict, Field, PlainValidator
 from pydantic_core import PydanticCustomError
 
 from irmap.framework.errors import ManifestError
-from irmap.framework.paths import InFile
+from irmap.framework.paths import ValidFile
 from irmap.framework.yamlconf import SourceMap, load_model, validate
 from irmap.framework.mapping.geometry import cells_overlapping_polygon, disc_polygon_distance, is_simple, rect, signed_area
-from irmap.framework.mapping.khepera3 import BODY_RADIUS
+from irmap.framework.mapping.robot import shipped_robot
+
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
 
 # Limits: beyond them a world would not load within about a second and a few
-# tens of MB (ground truth at khepera3.PAPER_RESOLUTION, the simulator's two
+# tens of MB (ground truth at occupancy.PAPER_RESOLUTION, the simulator's two
 # scenes), so it is refused. Measured as docs/worlds.md ("Limits") describes.
 MAX_ARENA_SIDE = 20.0  # m
 MAX_OBSTACLES = 250
@@ -236,11 +239,11 @@ class World(_Model):
                                                             {"sx": sx, "sy": sy}), "loc": ("obstacles", i), "input": None})
         centre = np.array(self.start.pose[:2], float)
         for i, sh in enumerate(shapes):
-            if sh.disc_overlaps(centre, BODY_RADIUS):
+            if sh.disc_overlaps(centre, K3.body.radius):
                 errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps obstacles.{i}",
-                                                            {"r": BODY_RADIUS, "i": i}), "loc": ("start", "pose"), "input": None})
-        if not (BODY_RADIUS <= centre[0] <= sx - BODY_RADIUS and BODY_RADIUS <= centre[1] <= sy - BODY_RADIUS):
-            errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps a wall", {"r": BODY_RADIUS}),
+                                                            {"r": K3.body.radius, "i": i}), "loc": ("start", "pose"), "input": None})
+        if not (K3.body.radius <= centre[0] <= sx - K3.body.radius and K3.body.radius <= centre[1] <= sy - K3.body.radius):
+            errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps a wall", {"r": K3.body.radius}),
                            "loc": ("start", "pose"), "input": None})
         area = sum((b[2] - b[0]) * (b[3] - b[1]) for b in (sh.bounds() for sh in shapes))
         perimeter = sum(sh.perimeter() for sh in shapes)
@@ -271,17 +274,8 @@ def load_world(path: str | Path) -> World:
     return load_model(path, World)
 
 
-def _valid_world_file(path: Path) -> Path:
-    try:
-        load_world(path)
-    except ManifestError as exc:
-        raise ValueError("\n      ".join([f"world file {path} is invalid:"] + exc.problems)) from None
-    return path
-
-
-#: A config field naming a world file: it must exist and be a valid world, so
-#: that ``irmap check`` catches a broken world before anything starts.
-WorldFile = Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_valid_world_file)]
+#: A config field naming a world file: it must exist and be a valid world.
+WorldFile = ValidFile(load_world, "world file")
 
 
 @dataclass(frozen=True)
@@ -380,7 +374,7 @@ def random_world(seed: int, size: Vec2 = (1.6, 1.2), n: int = 8, name: str | Non
 
     start = [r4(rng.uniform(0.15, sx - 0.15)), r4(rng.uniform(0.15, sy - 0.15)), r4(rng.uniform(-180, 180))]
     obstacles: list[dict] = []
-    clearance = BODY_RADIUS + 0.08  # room to turn around at the start
+    clearance = K3.body.radius + 0.08  # room to turn around at the start
     for _ in range(50 * n):
         if len(obstacles) == n:
             break

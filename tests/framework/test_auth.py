@@ -237,9 +237,9 @@ def test_an_intruder_without_the_credentials_gets_nothing_and_injects_nothing(tm
     text = log.read_text()
     assert rc == 0, text
     metrics = json.loads((out / "metrics.json").read_text())
-    counted = metrics["counted"]["counter"]
+    counted = metrics["nodes"]["counter"]["counted"]
     assert sorted(counted) == ["member", "ticker"] and counted["member"] == 5 and counted["ticker"] > 0
-    assert metrics["rejected"]["counter"] == 0
+    assert metrics["nodes"]["counter"]["rejected"] == {}
     # the password is in no file of the output folder, and in no log line
     files = [f for f in out.rglob("*") if f.is_file()] + [log]
     assert len(files) > 3 and any(f.parent.name == ".run" for f in files)
@@ -281,8 +281,8 @@ def test_a_second_launcher_joins_with_the_first_ones_credentials(tmp_path):
         for p in (a, b):
             if p is not None and p.poll() is None:
                 p.kill()
-    assert json.loads((out_b / "metrics.json").read_text())["ticks"] == {"ticker": 60}
-    assert json.loads((out_a / "metrics.json").read_text())["counted"] == {"counter": {"ticker": 60}}
+    assert json.loads((out_b / "metrics.json").read_text())["nodes"]["ticker"]["ticks"] == 60
+    assert json.loads((out_a / "metrics.json").read_text())["nodes"]["counter"]["counted"] == {"ticker": 60}
     password = first.auth["password"].encode()
     assert [f for f in [*out_a.rglob("*"), *out_b.rglob("*"), log_a, log_b]
             if f.is_file() and password in f.read_bytes()] == []

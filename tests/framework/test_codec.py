@@ -78,7 +78,9 @@ def test_every_message_has_a_distinct_schema_and_key():
     "mutate, fragment",
     [
         (lambda b: b.update(ir={**b["ir"], "shape": [8]}), "bytes for shape"),
-        (lambda b: b.update(ir={"dtype": "<f4", "shape": [8], "data": b"\0" * 32}), "shape"),
+        (lambda b: b.update(ir={"dtype": "<f4", "shape": [2, 4], "data": b"\0" * 32}), "shape"),
+        (lambda b: b.update(ir={"dtype": "<f4", "shape": [0], "data": b""}), "a scan holds 1 to 64"),
+        (lambda b: b.update(ir={"dtype": "<f4", "shape": [65], "data": b"\0" * 260}), "a scan holds 1 to 64"),
         (lambda b: b.update(ir={**b["ir"], "dtype": "O"}), "not allowed"),
         (lambda b: b.update(ir={"dtype": "<f4", "shape": [9], "data": np.full(9, np.nan, "<f4").tobytes()}), "non-finite"),
         (lambda b: b.update(seq=-1), "seq"),
@@ -96,7 +98,7 @@ def test_invalid_fields_are_refused(mutate, fragment):
     assert fragment in str(err.value)
 
 
-@pytest.mark.parametrize("encoding", ["application/json", "application/msgpack;irmap.Scan/2",
+@pytest.mark.parametrize("encoding", ["application/json", "application/msgpack;irmap.Scan/1",
                                       "application/msgpack;irmap.Nope/1", "application/msgpack", ""])
 def test_bad_encodings_are_refused(encoding):
     payload, _ = codec.encode(scan())

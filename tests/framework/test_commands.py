@@ -1,4 +1,7 @@
-"""The CLI's listing commands, run as a user would: ``irmap kinds``, ``irmap examples``, ``irmap check --json``."""
+"""The CLI's listing commands, run as a user would: ``irmap kinds``, ``irmap examples``, ``irmap check --json``.
+
+The conventions every command keeps (exit codes, stderr, --quiet, completion) are in test_cli_conventions.py.
+"""
 
 from __future__ import annotations
 
@@ -31,7 +34,10 @@ def test_kinds_lists_ours_and_a_third_partys_with_their_config_fields(tmp_path):
 
 def test_a_shipped_manifest_is_found_by_name_and_checked_with_absolute_paths_from_any_folder(tmp_path):
     names = [e["name"] for e in json.loads(irmap("examples", "--json", cwd=tmp_path).stdout)]
-    assert names == ["compare", "demo", "swap"]
+    assert {"compare", "demo", "swap"} <= set(names) and names == sorted(names)
+    listed, quiet = irmap("examples", cwd=tmp_path), irmap("examples", "--quiet", cwd=tmp_path)
+    assert [line.split()[0] for line in quiet.stdout.splitlines()] == names  # the list, and no more
+    assert "run one with: irmap launch NAME" in listed.stderr and "run one with" not in quiet.stderr
     out = irmap("check", "demo", "--json", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     checked = json.loads(out.stdout)
@@ -39,5 +45,5 @@ def test_a_shipped_manifest_is_found_by_name_and_checked_with_absolute_paths_fro
     assert checked["ok"] and world.is_absolute() and world.is_file() and world.name == "demo.yaml"
     model = Path(checked["nodes"]["nn"]["config"]["model"])
     assert model.is_file() and model.parent.name == "models"
-    missing = irmap("check", "no_such_session", cwd=tmp_path)
-    assert missing.returncode == 2 and "no_such_session: cannot read file" in missing.stderr
+    missing = irmap("check", "no_such_session", "--json", cwd=tmp_path)
+    assert (missing.returncode, missing.stdout) == (2, "") and "no_such_session: cannot read file" in missing.stderr

@@ -172,8 +172,9 @@ def test_two_sessions_on_one_machine_do_not_mix(tmp_path):
     assert b.wait(timeout=90) == 0, log_b.read_text()
     ma = json.loads((out_a / "metrics.json").read_text())
     mb = json.loads((out_b / "metrics.json").read_text())
-    assert ma["ticks"] == {"ticker": 150} and ma.get("counted") == {"counter": {"ticker": 150}}, log_a.read_text()
-    assert mb["ticks"] == {"ticker": 90} and mb.get("counted") == {"counter": {"ticker": 90}}, log_b.read_text()
+    for m, n, log in ((ma, 150, log_a), (mb, 90, log_b)):
+        nodes = m["nodes"]
+        assert (nodes["ticker"]["ticks"], nodes["counter"]["counted"]) == (n, {"ticker": n}), log.read_text()
 
 
 def test_same_session_name_twice_is_refused(tmp_path):
@@ -215,7 +216,7 @@ def test_stopping_the_launcher_leaves_no_process_behind(tmp_path, sig):
         raise AssertionError(f"still running: {states}\n{log.read_text()}") from None
     if sig == signal.SIGINT:
         assert rc == 0, log.read_text()
-        assert json.loads((out / "metrics.json").read_text())["counted"]["counter"]["ticker"] > 0
+        assert json.loads((out / "metrics.json").read_text())["nodes"]["counter"]["counted"]["ticker"] > 0
         assert "SIGINT: stopping the session" in log.read_text()
     else:
         # the nodes wrote their parts as they stopped; the next irmap call reaps the stale entry and merges them
@@ -225,7 +226,7 @@ def test_stopping_the_launcher_leaves_no_process_behind(tmp_path, sig):
         assert live() == []
         merged = json.loads((out / "metrics.json").read_text())
         assert merged["launcher"] == {"pid": proc.pid, "killed": True}
-        assert merged["counted"]["counter"]["ticker"] > 0
+        assert merged["nodes"]["counter"]["counted"]["ticker"] > 0
 
 
 def test_bad_payloads_are_counted_and_dropped_while_the_node_goes_on(tmp_path):
@@ -258,7 +259,8 @@ def test_bad_payloads_are_counted_and_dropped_while_the_node_goes_on(tmp_path):
     text = log.read_text()
     assert "dropped a bad payload" in text and "Traceback" not in text
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["counted"]["counter"] == {"evil": 10} and metrics["rejected"]["counter"] == 50
+    counter = metrics["nodes"]["counter"]
+    assert counter["counted"] == {"evil": 10} and counter["rejected"] == {"decode": 50}
 
 
 def test_cli_nodes_and_echo_find_the_running_session(tmp_path):
@@ -316,5 +318,5 @@ def test_only_splits_a_session_across_two_launchers(tmp_path, monkeypatch):
     assert b.wait(timeout=90) == 0, log_b.read_text()
     assert a.wait(timeout=60) == 0, log_a.read_text()
     assert "ticker (remote) finished" in log_a.read_text()
-    assert json.loads((out_b / "metrics.json").read_text())["ticks"] == {"ticker": 150}
-    assert json.loads((out_a / "metrics.json").read_text())["counted"] == {"counter": {"ticker": 150}}
+    assert json.loads((out_b / "metrics.json").read_text())["nodes"]["ticker"]["ticks"] == 150
+    assert json.loads((out_a / "metrics.json").read_text())["nodes"]["counter"]["counted"] == {"ticker": 150}

@@ -9,7 +9,7 @@ import zipfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-PACKAGES = ("framework", "plugins", "sim_pybullet", "learners_onnx")
+PACKAGES = ("framework", "plugins", "sim_pybullet", "learners_onnx", "benchmarks")
 
 
 def imports_of(path: Path) -> list[tuple[int, str]]:
@@ -101,3 +101,62 @@ def test_the_wheel_alone_runs_the_demo_from_an_empty_folder(tmp_path):
     assert run.returncode == 0, run.stdout + run.stderr
     assert "scans published 188; classic: integrated 188, lost 0" in run.stdout
     assert {p.name for p in (empty / "out" / "maps").glob("*.npz")} == {"classic.npz", "nn.npz", "nn_plus.npz"}
+
+
+#: Which group each module belongs to: the core, the shared mapping core, the node kinds (each with its helper
+#: modules), the model library and offline tools, the CLI commands of the kinds, the benchmarks.
+GROUPS = {
+    "irmap.framework.mapping": "mapping",
+    "irmap.framework": "core",
+    "irmap.plugins.grid": "kind grid", "irmap.plugins.map_image": "kind grid",
+    "irmap.plugins.classic": "kind classic", "irmap.plugins.classic_ism": "kind classic",
+    "irmap.plugins.onnx_learner": "kind onnx_learner", "irmap.plugins.onnx_swap": "kind onnx_learner",
+    "irmap.plugins.rerun_logger": "kind rerun", "irmap.plugins.rerun_view": "kind rerun",
+    "irmap.plugins.rerun_cli": "kind rerun",
+    "irmap.sim_pybullet.node": "kind sim", "irmap.sim_pybullet.simulation": "kind sim",
+    "irmap.sim_pybullet.robot": "kind sim", "irmap.sim_pybullet.sensors": "kind sim",
+    "irmap.sim_pybullet.controller": "kind sim",
+    "irmap.sim_pybullet.cli": "tools", "irmap.sim_pybullet.calibrate": "tools",
+    "irmap.plugins.map_cli": "tools", "irmap.plugins.swap_cli": "tools",
+    "irmap.learners_onnx.contract": "models", "irmap.learners_onnx.features": "models",
+    "irmap.learners_onnx.ism": "models",
+    "irmap.learners_onnx": "tools",
+    "irmap.benchmarks": "benchmarks",
+}
+
+
+def group_of(module: str) -> str | None:
+    best = max((g for g in GROUPS if module == g or module.startswith(g + ".")), key=len, default=None)
+    return GROUPS[best] if best else None
+
+
+def module_of(path: Path) -> str:
+    rel = path.relative_to(REPO).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(["irmap", *parts])
+
+
+def group_edges() -> set[tuple[str, str]]:
+    edges = set()
+    for p in sources(*PACKAGES, "benchmarks"):
+        src = group_of(module_of(p))
+        for _line, mod in imports_of(p):
+            dst = group_of(mod)
+            if src and dst and src != dst:
+                edges.add((src, dst))
+    return edges
+
+
+def test_no_node_kind_imports_another_and_the_drawing_is_the_code():
+    """Node kinds side by side on the shared core: none imports another; docs/architecture.md draws exactly
+    these imports (regenerate the block from :func:`group_edges` when they change)."""
+    edges = group_edges()
+    assert sorted((a, b) for a, b in edges if a.startswith("kind ") and b.startswith("kind ")) == []
+    assert not any(a in ("core", "mapping") and b not in ("core", "mapping") for a, b in edges)
+    assert ("mapping", "core") in edges and ("core", "mapping") in edges  # the core reads robots and worlds
+    doc = (REPO / "docs/architecture.md").read_text()
+    block = doc.split("<!-- imports: generated -->")[1].split("```mermaid")[1].split("```")[0]
+    drawn = {tuple(x.strip().strip('"') for x in line.split("-->")) for line in block.splitlines() if "-->" in line}
+    assert drawn == edges

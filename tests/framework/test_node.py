@@ -6,6 +6,7 @@ import logging
 import threading
 
 import numpy as np
+from fakebus import FakeBus, deliver
 
 from irmap.framework import codec
 from irmap.framework.bus import Received
@@ -13,32 +14,8 @@ from irmap.framework.messages import Progress, Scan
 from irmap.framework.node import NodeContext
 
 
-class FakeBus:
-    """Only what NodeContext calls; the real Bus is tested over Zenoh in test_bus.py."""
-
-    def __init__(self):
-        self.subs: list[tuple[str, object]] = []
-        self.watches: list[tuple[str, object]] = []
-        self.published: list[tuple[str, bytes, str]] = []
-
-    def subscribe(self, key, cb):
-        self.subs.append((key, cb))
-
-    def watch(self, pattern, cb):
-        self.watches.append((pattern, cb))
-
-    def publish(self, key, payload, encoding, lossless=True):
-        self.published.append((key, payload, encoding))
-
-
 def ctx_with(bus, tmp_path) -> NodeContext:
     return NodeContext(session="s", name="n", kind="k", bus=bus, out_dir=tmp_path, log=logging.getLogger("test"))
-
-
-def deliver(bus, msg, key=None):
-    payload, encoding = codec.encode(msg)
-    for pattern, cb in bus.subs:
-        cb(Received(key or msg.key("s"), payload, encoding))
 
 
 def test_valid_messages_are_dispatched_in_order_in_the_calling_thread(tmp_path):

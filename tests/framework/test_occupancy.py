@@ -22,7 +22,7 @@ from irmap.framework.mapping.occupancy import (
     save_npz,
     save_ros_map,
 )
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 
 RES = PAPER_RESOLUTION
 

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import io
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +20,7 @@ from irmap.learners_onnx.features import get_feature_set  # noqa: E402
 # the legacy TorchScript exporter (no onnxscript here) warns that it is deprecated
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
+REPO = Path(__file__).resolve().parents[2]
 PAPER = get_feature_set("paper", 1)
 #: the paper set's parameters (equation 6): c + alpha . z
 PAPER_PARAMS = {"c": 0.05, "alpha": [2e-4, 1e-4, 5e-5, 2e-5]}
@@ -197,10 +201,69 @@ def test_the_error_is_an_irmap_error_with_no_chained_cause(tmp_path):
     assert info.value.__cause__ is None and info.value.__suppress_context__
 
 
+def test_every_metadata_problem_is_reported_at_once_each_naming_its_key(tmp_path):
+    path = save(gaussian_nb()[1], tmp_path / "many.onnx", meta(class_prior="1.5", feature_version="one", learner=" ",
+                                                                  heldout_mse=None, ism='{"gain": 7}'))
+    text = refused(path)
+    for reason in ("metadata irmap.heldout_mse missing", "irmap.class_prior is '1.5', not a float in (0, 1)",
+                   "irmap.feature_version is 'one', not an integer", "irmap.learner is ' ', not a non-empty name",
+                   "irmap.ism is '{\"gain\": 7}', not a JSON object of valid"):
+        assert reason in text, (reason, text)
+    assert len(text.splitlines()) == 1 + 5  # the headline, then one line per problem
+    # the feature set is still looked up when other props are broken: a wrong width is in the same refusal
+    text = refused(save(torch_model(5), tmp_path / "w.onnx", meta(class_prior="0")))
+    assert "irmap.class_prior is '0'" in text and "input has 5 columns but feature set paper v1 has 3" in text
+
+
+def test_the_robot_a_model_was_trained_for_is_read_and_one_without_it_is_refused_saying_how_to_add_it(tmp_path):
+    assert load_model(save(gaussian_nb()[1], tmp_path / "k3.onnx", meta())).robot == "khepera3"
+    served = load_model(save(gaussian_nb()[1], tmp_path / "epuck.onnx", meta(robot="epuck")))
+    assert served.robot == served.metadata.robot == "epuck" and served.meta["irmap.robot"] == "epuck"
+    assert "irmap.robot is 'two words', not a robot name" in refused(
+        save(gaussian_nb()[1], tmp_path / "bad.onnx", meta(robot="two words")))
+    old = save(gaussian_nb()[1], tmp_path / "old.onnx", meta(robot=None))
+    text = refused(old)
+    assert "metadata irmap.robot missing: the robot the model was trained for" in text
+    assert "missing (has:" not in text  # the other keys are all there: only the robot's line
+    # the command the message gives adds the key, and the model then loads
+    command = text.split('python -c "', 1)[1].split('"', 1)[0]
+    done = subprocess.run([sys.executable, "-c", command], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert load_model(old).robot == "khepera3"
+
+
+def test_train_writes_the_robot_its_dataset_was_recorded_with_by_default_the_khepera3(tmp_path):
+    from irmap.framework.mapping.robot import shipped_robot
+    from irmap.learners_onnx.dataset import make_dataset
+    from irmap.learners_onnx.train import train_model
+
+    world = REPO / "deploy" / "worlds" / "train_square.yaml"
+    k3 = make_dataset([world], duration_s=1.0, seed=0, every=4)
+    ep = make_dataset([world], duration_s=6.0, seed=0, every=4, robot=shipped_robot("epuck"))
+    assert "robot" not in k3.meta and ep.meta["robot"] == "epuck" and ep.ir.shape[1] == 8
+    got = {}
+    for name, ds in (("k3", k3), ("epuck", ep), ("described", ep)):
+        if name == "described":  # a robot given as a description with a name
+            ds.meta["robot"] = {"name": "epuck", "sha256": "0" * 64}
+        data, rep = train_model(ds, "dt", "paper", seed=0)
+        (tmp_path / "m.onnx").write_bytes(data)
+        got[name] = (load_model(tmp_path / "m.onnx").robot, rep["robot"])
+    assert list(got.values()) == [("khepera3", "khepera3"), ("epuck", "epuck"), ("epuck", "epuck")]
+
+
+def test_every_shipped_model_names_its_robot():
+    shipped = sorted((REPO / "learners_onnx" / "models").glob("*.onnx"))
+    assert len(shipped) == 8
+    assert {p.stem: load_model(p).robot for p in shipped} == {p.stem: "khepera3" for p in shipped}
+
+
 def test_metadata_refuses_what_load_model_would_refuse():
     with pytest.raises(ValueError, match="class_prior"):
         metadata(learner="x", feature_set="paper", feature_version=1, feature_params={}, class_prior=0.0,
                  heldout_mse=0.1, dataset_sha256="a", trained_on="b")
+    with pytest.raises(ValueError, match="irmap.robot"):
+        metadata(learner="x", feature_set="paper", feature_version=1, feature_params={}, class_prior=0.1,
+                 heldout_mse=0.1, dataset_sha256="a", trained_on="b", robot="")
 
 
 # -- size and speed: what a swapped-in model must also meet (plugins/onnx_learner.py checks them) ----------------
@@ -211,7 +274,7 @@ class _Counting:
 
     def __init__(self, served):
         self.served, self.calls, self.rows = served, 0, []
-        self.feature_set, self.feature_params = served.feature_set, served.feature_params
+        self.feature_set, self.feature_params, self.robot = served.feature_set, served.feature_params, served.robot
 
     def predict(self, x):
         self.calls += 1

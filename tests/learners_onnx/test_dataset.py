@@ -11,7 +11,7 @@ import pytest
 
 from irmap.learners_onnx.dataset import Dataset, DatasetError, make_dataset, register, run_standalone
 from irmap.learners_onnx.features import cells_in_range
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.world import ground_truth, load_world, random_world
 
 REPO = Path(__file__).resolve().parents[2]

@@ -7,10 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from irmap.learners_onnx.features import FEATURE_SETS, MAX_RANGE, cells_in_range, get_feature_set
-from irmap.framework.mapping import khepera3 as k3
+from irmap.learners_onnx.features import FEATURE_SETS, cells_in_range, get_feature_set
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import shipped_robot
 
-RES = k3.PAPER_RESOLUTION
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
+
+RES = PAPER_RESOLUTION
 POSE = np.array([0.6, 0.5, 0.0])  # heading +x: the robot frame is the world frame shifted
 PAPER_PARAMS = {"c": 0.05, "alpha": [1e-4, 2e-4, -3e-4, 4e-5]}
 
@@ -27,13 +31,13 @@ def _brute_in_range(pose, body=True):
     for i in range(int((y - 0.5) / RES), int((y + 0.5) / RES) + 1):
         for j in range(int((x - 0.5) / RES), int((x + 0.5) / RES) + 1):
             cx, cy = (j + 0.5) * RES, (i + 0.5) * RES
-            if body and math.hypot(cx - x, cy - y) <= k3.BODY_RADIUS:
+            if body and math.hypot(cx - x, cy - y) <= K3.body.radius:
                 continue
-            for (sx, sy), h in zip(k3.IR_XY, k3.IR_HEADING):
+            for (sx, sy), h in zip(K3.ir_xy, K3.ir_heading):
                 wx = x + math.cos(yaw) * sx - math.sin(yaw) * sy
                 wy = y + math.sin(yaw) * sx + math.cos(yaw) * sy
                 dx, dy = cx - wx, cy - wy
-                if math.hypot(dx, dy) <= MAX_RANGE and dx * math.cos(yaw + h) + dy * math.sin(yaw + h) >= 0:
+                if math.hypot(dx, dy) <= K3.ir_max_range and dx * math.cos(yaw + h) + dy * math.sin(yaw + h) >= 0:
                     out.append((i, j))
                     break
     return sorted(out)
@@ -57,7 +61,7 @@ def test_cells_in_range_excludes_the_body_and_keeps_the_beams():
     # Cells a sensor faces but that lie inside the body disc are left out, and only those.
     removed = set(_brute_in_range(POSE, body=False)) - cells
     assert removed
-    assert all(np.hypot(*(_centre(c) - POSE[:2])) <= k3.BODY_RADIUS for c in removed)
+    assert all(np.hypot(*(_centre(c) - POSE[:2])) <= K3.body.radius for c in removed)
 
 
 def test_cells_in_range_sorted_unique():
@@ -72,7 +76,7 @@ def test_paper_features_by_hand():
     cell = (20, 30)  # centre (0.7625, 0.5125): straight ahead, 1 cm left of the axis
     (zt, d, theta), = fs.compute(ir, POSE, np.array([cell], np.int32), RES, PAPER_PARAMS)
     c = _centre(cell)
-    sensors = POSE[:2] + k3.IR_XY  # yaw 0: the robot frame only shifted
+    sensors = POSE[:2] + K3.ir_xy  # yaw 0: the robot frame only shifted
     dist = np.hypot(*(c - sensors).T)
     near = np.argsort(dist)[:4]
     assert list(near) == [3, 4, 2, 5]  # front-left, front-right, left 45, right 45
@@ -92,7 +96,7 @@ def test_paper_fit_recovers_a_linear_label():
     parts = [cells_in_range(p, RES) for p in pose]
     si = np.concatenate([np.full(len(c), k) for k, c in enumerate(parts)])
     cells = np.concatenate(parts)
-    z, _, _ = fs._nearest(ir[si], pose[si], cells, RES)
+    z, _, _ = fs._nearest(ir[si], pose[si], cells, RES, K3)
     y = 0.2 + z @ np.array([1e-4, -2e-4, 3e-5, 5e-5])
     params = fs.fit(ir, pose, si, cells, y, RES)
     assert params["c"] == pytest.approx(0.2, abs=1e-9)
@@ -124,8 +128,8 @@ def test_beam_features_by_hand():
     row = fs.compute(ir, POSE, np.array([cell], np.int32), RES, {})[0].reshape(3, 5)
     # Off-axis angles of the cell: ds3 15.1 deg, ds4 29.5, ds2 58.9, ds5 69.9, the rest more.
     for got, k, r in zip(row, (3, 4, 2), (0.0495, 0.4455, 0.4455)):
-        off = _centre(cell) - (POSE[:2] + k3.IR_XY[k])
-        h = k3.IR_HEADING[k]
+        off = _centre(cell) - (POSE[:2] + K3.ir_xy[k])
+        h = K3.ir_heading[k]
         along = off[0] * math.cos(h) + off[1] * math.sin(h)
         across = abs(-off[0] * math.sin(h) + off[1] * math.cos(h))
         assert got == pytest.approx([math.log1p(ir[k]), r, along, across, along - r], abs=1e-6)

@@ -10,11 +10,13 @@ import numpy as np
 import onnx
 import pytest
 
+from irmap.framework.progress import add_quiet
 from irmap.learners_onnx.contract import ISM_KEY, load_model
 from irmap.learners_onnx.dataset import make_dataset
 from irmap.learners_onnx.ism import IsmParams, scan_logodds
 from irmap.learners_onnx.train import train_model
 from irmap.learners_onnx.tune import TuneError, _Fusion, candidates, register, tune
+from irmap.framework.mapping import occupancy
 from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, TiledGrid, fitness, probability
 
 REPO = Path(__file__).resolve().parents[2]
@@ -32,15 +34,20 @@ def data(tmp_path_factory):
 
 
 def _run(*argv: str) -> int:
+    """``irmap tune ARGV`` as the CLI builds it (every command gets --quiet once all are registered); raises."""
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
+    add_quiet(parser)
     args = parser.parse_args(["tune", *argv])
     return args.func(args)
 
 
-def test_dense_fusion_is_the_grids_fusion(data):
-    """_Fusion's gather-add-clip per scan gives the TiledGrid map cell for cell, hence the same fitness."""
+@pytest.mark.parametrize("clip_whole", [0, 1 << 30], ids=["clip-touched-cells", "clip-whole-array"])
+def test_dense_fusion_is_the_grids_fusion(data, monkeypatch, clip_whole):
+    """_Fusion's equation (8) per scan (the grid's add_logodds, on a dense array) gives the TiledGrid map cell for
+    cell, hence the same fitness, whichever way add_logodds clamps (a large array: the touched cells)."""
     d, ds = data
+    monkeypatch.setattr(occupancy, "_CLIP_WHOLE", clip_whole)
     rng = np.random.default_rng(0)
     l = rng.normal(0, 1.5, len(ds.cells)).astype(np.float32)  # large terms: the clamp is hit
     keep = rng.random(len(ds.cells)) > 0.3
@@ -56,6 +63,27 @@ def test_dense_fusion_is_the_grids_fusion(data):
     p = probability(grid.values(cells))
     assert fa == pytest.approx(fitness(p, truth), abs=1e-6)
     assert fo == pytest.approx(fitness(p[truth], truth[truth]), abs=1e-6)
+
+
+def test_add_logodds_gives_the_same_map_whichever_cells_it_clamps(monkeypatch):
+    """Equation (8) on a dense array with repeated cells: each term counts, the clamp comes after them all, and
+    clamping the touched cells or the whole array is the same map, bit for bit."""
+    rng = np.random.default_rng(1)
+    scans = [(rng.integers(0, 5000, 700), rng.normal(0, 2.0, 700).astype(np.float32)) for _ in range(200)]
+    maps = []
+    for clip_whole in (0, 1 << 30):
+        monkeypatch.setattr(occupancy, "_CLIP_WHOLE", clip_whole)
+        acc = np.zeros(5000, np.float32)
+        for idx, l in scans:
+            occupancy.add_logodds(acc, idx, l)
+        maps.append(acc)
+    assert maps[0].tobytes() == maps[1].tobytes()
+    want = np.zeros(5000, np.float64)
+    for idx, l in scans:  # by hand, cell by cell
+        np.add.at(want, idx, l.astype(np.float64))
+        want = np.clip(want, *DEFAULT_CLAMP)
+    np.testing.assert_allclose(maps[0], want, atol=1e-4)
+    assert maps[0].min() == DEFAULT_CLAMP[0] and maps[0].max() == DEFAULT_CLAMP[1]
 
 
 def test_tune_keeps_the_best_candidate_and_writes_it_into_the_file(data, capsys):

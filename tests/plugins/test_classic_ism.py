@@ -12,25 +12,28 @@ import pytest
 
 from irmap.framework.messages import IsmPatch
 from irmap.plugins.classic import Config, build_ism
-from irmap.plugins.classic_ism import (CLEAR_RANGE, INFORMATIVE_RANGE, L_FREE, L_OCC, MAX_RANGE_SIGMA, ClassicISM,
-                                 range_from_value)
+from irmap.plugins.classic_ism import CLEAR_RANGE, INFORMATIVE_RANGE, L_FREE, L_OCC, MAX_RANGE_SIGMA, ClassicISM
 from irmap.framework.mapping.range_model import load_range_model
-from irmap.framework.mapping.khepera3 import IR_HEADING, IR_LOOKUP, IR_MAX_RANGE, IR_XY, PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import shipped_robot
+
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
 
 RES = PAPER_RESOLUTION
 FAR = 8.0  # between the table's last two values (10 and 7): nothing in range
 
 
 def value_at(d):
-    return float(np.interp(d, IR_LOOKUP[:, 0], IR_LOOKUP[:, 1]))
+    return float(np.interp(d, K3.ir_lookup[:, 0], K3.ir_lookup[:, 1]))
 
 
 def sensor_ray(pose, k):
     x, y, yaw = pose
     c, s = np.cos(yaw), np.sin(yaw)
-    sx, sy = IR_XY[k]
+    sx, sy = K3.ir_xy[k]
     start = np.array([x + c * sx - s * sy, y + s * sx + c * sy])
-    return start, np.array([np.cos(yaw + IR_HEADING[k]), np.sin(yaw + IR_HEADING[k])])
+    return start, np.array([np.cos(yaw + K3.ir_heading[k]), np.sin(yaw + K3.ir_heading[k])])
 
 
 def cell_of(p):
@@ -47,10 +50,10 @@ def as_dict(cells, l):
 
 
 def test_table_inversion_and_limits():
-    np.testing.assert_allclose(range_from_value(IR_LOOKUP[:, 1]), IR_LOOKUP[:, 0])
-    assert range_from_value(5000.0) == 0.0 and range_from_value(0.0) == IR_LOOKUP[-1, 0]
-    assert range_from_value(value_at(0.05)) == pytest.approx(0.05)
-    assert 0 < CLEAR_RANGE < INFORMATIVE_RANGE < IR_MAX_RANGE
+    np.testing.assert_allclose(K3.range_from_value(K3.ir_lookup[:, 1]), K3.ir_lookup[:, 0])
+    assert K3.range_from_value(5000.0) == 0.0 and K3.range_from_value(0.0) == K3.ir_lookup[-1, 0]
+    assert K3.range_from_value(value_at(0.05)) == pytest.approx(0.05)
+    assert 0 < CLEAR_RANGE < INFORMATIVE_RANGE < K3.ir_max_range
 
 
 POSE = np.array([-1.234, 0.567, 0.3])
@@ -142,7 +145,7 @@ def test_range_model_ranges_are_mu_of_v_clamped_and_clipped(calibrated):
     lo, hi = model.polynomial.domain
     v = np.linspace(lo, hi, 9)
     expect = np.polynomial.polynomial.polyval(np.log(v + model.polynomial.offset), model.polynomial.coef)
-    np.testing.assert_allclose(calibrated.ranges(v), np.clip(expect, 0.0, IR_MAX_RANGE))
+    np.testing.assert_allclose(calibrated.ranges(v), np.clip(expect, 0.0, K3.ir_max_range))
     # outside its domain the polynomial holds its end values
     np.testing.assert_array_equal(calibrated.ranges([lo - 50, hi + 500]), calibrated.ranges([lo, hi]))
     # where the reading says where, the model agrees with the table to within a cell
@@ -202,7 +205,7 @@ def test_classic_config_range_model_and_model_hash(tmp_path):
 def test_broken_range_model_is_a_config_error(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"version": 2}')
-    with pytest.raises(pydantic.ValidationError, match="not a valid range model"):
+    with pytest.raises(pydantic.ValidationError, match="range model .* is invalid"):
         Config(range_model=bad)
     with pytest.raises(pydantic.ValidationError):
         Config(range_model=tmp_path / "missing.json")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -117,3 +118,56 @@ def test_a_stream_whose_every_patch_is_refused_is_lost_not_stalled_and_the_launc
     assert (s["scans_integrated"], s["scans_lost"]) == (0, 188)
     assert list(s["rejected"]) == ["outside_extent"] and s["rejected"]["outside_extent"] >= 2 * 188  # live + replayed
     assert "WARNING scans lost: classic 188 (exit code 3" in proc.stdout
+
+
+JOIN_MANIFEST = """\
+session: join
+nodes:
+  rerun:  # first: stopped last, after the grid's last status
+    kind: rerun
+  sim:
+    kind: sim
+    ends_session: true
+    config: {{world: {repo}/deploy/worlds/demo.yaml, duration_s: 3, seed: 1, realtime: true,
+              consumers: [classic, rogue, grid], wait_for: [rerun]}}
+  grid:
+    kind: grid
+    config: {{learners: [classic]}}
+  classic:
+    kind: classic
+  rogue:
+    kind: classic
+"""
+
+
+def test_a_learner_stream_not_in_the_grids_learners_is_refused_once_counted_and_never_shown_serving(tmp_path):
+    """``rogue`` publishes a patch for every scan on k3/ism/rogue, which the grid does not map: one log line says so
+    and what to do, every patch is counted (the grid's metrics, the summary line), the mapped stream loses nothing,
+    and the Rerun logger (mapping every stream heard) records the refusal and never shows rogue serving."""
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(JOIN_MANIFEST.format(repo=REPO))
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(out)],
+                          capture_output=True, text=True, cwd=REPO, timeout=200,
+                          env=dict(os.environ, IRMAP_STATE_DIR=str(tmp_path / "registry")))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    published = m["scans_published"]
+    assert published == 188  # 3 s of 16 ms steps
+    assert list(m["streams"]) == ["classic"]
+    assert (m["streams"]["classic"]["scans_integrated"], m["streams"]["classic"]["scans_lost"]) == (published, 0)
+    assert m["grids"]["grid"]["refused_streams"] == {"rogue": published}  # every patch, none decoded
+    assert m["nodes"]["grid"]["rejected"] == {"unknown_learner": published}
+    refusal = ("refused stream k3/ism/rogue: rogue is not in grid.learners [classic]; add it to the manifest "
+               "(nodes.grid.config.learners) to map it")
+    assert proc.stdout.count(refusal) == 1, proc.stdout  # once, not once per patch
+    assert f"rogue: refused by grid, not in its learners ({published} patches dropped)" in proc.stdout
+
+    assert m["rerun"]["refused_streams"] == {"rogue": ["grid"]}
+    printed = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "print", "-vvv", "--entity",
+                              "/events", str(out / "session.rrd")], capture_output=True, text=True, timeout=120)
+    assert printed.returncode == 0, printed.stderr
+    events = re.findall(r"\[([^\[\]]+?)\]\s*│", printed.stdout)
+    assert "grid refused stream k3/ism/rogue: not in grid.learners, its patches are not mapped" in events, events
+    assert any(re.fullmatch(r"classic: serving model classic-[0-9a-f]{16} from scan 0", e) for e in events), events
+    assert not [e for e in events if e.startswith("rogue:")], events

@@ -21,13 +21,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun_cli
+from fakebus import FakeBus, deliver as _deliver
 
-from irmap.framework import codec
-from irmap.framework.bus import Received, free_port
+from irmap.framework.bus import free_port
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Scan
 from irmap.framework.node import NodeContext
 from irmap.plugins.rerun_logger import Config, RerunLoggerNode
-from irmap.framework.mapping import khepera3
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import STEP_S
 
 REPO = Path(__file__).resolve().parents[2]
 RERUN_CLI = Path(sys.executable).parent / "rerun"
@@ -45,23 +46,6 @@ BLUEPRINT_ENTITIES = (
 )
 
 
-class FakeBus:
-    """Only what NodeContext calls for this node."""
-
-    def __init__(self) -> None:
-        self.subs: list[tuple[str, object]] = []
-
-    def subscribe(self, key, cb) -> None:
-        self.subs.append((key, cb))
-
-
-def _deliver(bus: FakeBus, msg, session: str = "s") -> None:
-    payload, encoding = codec.encode(msg)
-    key = msg.key(session)
-    for _, cb in bus.subs:  # each subscription refuses what is not its type
-        cb(Received(key, payload, encoding))
-
-
 def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run([str(RERUN_CLI), *args], capture_output=True, text=True, timeout=timeout)
 
@@ -72,15 +56,20 @@ def _rows(path: Path) -> Counter[str]:
     rows: Counter[str] = Counter()
     for n, entity in re.findall(r"with (\d+) rows \([^)]*\) - (/.+?) - data columns", done.stdout):
         rows[entity] += int(n)
-    assert re.search(r'Blueprint,\s*"irmap"', done.stdout), "no blueprint in the recording"
+    assert re.search(r'Blueprint,\s*"[^"]+"', done.stdout), "no blueprint in the recording"
     return rows
+
+
+def _store_ids(path: Path, kind: str = "Recording") -> set[tuple[str, str]]:
+    """(application id, id) of each store of ``kind`` (``Recording`` or ``Blueprint``) in ``path``."""
+    done = _cli("rrd", "print", str(path))
+    assert done.returncode == 0, done.stderr
+    return set(re.findall(rf'StoreId\(\s*{kind},\s*"([^"]+)",\s*"([^"]+)"', done.stdout))
 
 
 def _recording_ids(path: Path) -> set[str]:
     """The ids of the recordings (not the blueprints) in ``path``."""
-    done = _cli("rrd", "print", str(path))
-    assert done.returncode == 0, done.stderr
-    return set(re.findall(r'StoreId\(\s*Recording,\s*"irmap",\s*"([^"]+)"', done.stdout))
+    return {rec for _, rec in _store_ids(path)}
 
 
 def _scan_seqs(path: Path) -> list[int]:
@@ -109,18 +98,18 @@ def _events(path: Path) -> list[str]:
 
 def _scan(seq: int) -> Scan:
     pose = np.array([0.3 + 0.001 * seq, 0.3, 0.01 * seq])
-    return Scan(robot="k3", seq=seq, t=(seq + 1) * khepera3.STEP_S, ir=np.full(9, 100.0, np.float32),
+    return Scan(robot="k3", seq=seq, t=(seq + 1) * STEP_S, ir=np.full(9, 100.0, np.float32),
                 pose_true=pose, pose_odom=pose)
 
 
 def _patch(seq: int, learner: str, model_hash: str) -> IsmPatch:
-    return IsmPatch(robot="k3", seq=seq, learner=learner, model_hash=model_hash, resolution=khepera3.PAPER_RESOLUTION,
+    return IsmPatch(robot="k3", seq=seq, learner=learner, model_hash=model_hash, resolution=PAPER_RESOLUTION,
                     cells=np.array([[12, 12], [12, 13]], np.int32), logodds=np.array([-0.5, 0.8], np.float32))
 
 
 def _snapshot(seq: int, learner: str) -> MapSnapshot:
     shape = (20, 30)
-    return MapSnapshot(robot="k3", learner=learner, seq=seq, resolution=khepera3.PAPER_RESOLUTION,
+    return MapSnapshot(robot="k3", learner=learner, seq=seq, resolution=PAPER_RESOLUTION,
                        origin=np.array([0.0, 0.0]), logodds=np.full(shape, -1.0, np.float32),
                        observed=np.ones(shape, np.uint8))
 
@@ -174,6 +163,42 @@ def test_swaps_are_events_maps_are_rate_bounded_and_the_viewer_is_served(tmp_pat
     assert len(events) == 3
 
 
+def test_a_stream_is_shown_serving_once_a_grid_maps_it_and_refused_once_a_grid_refuses_it(tmp_path: Path) -> None:
+    """Model events wait until a grid speaks of the stream: ``classic`` is mapped (the grid's status counts it),
+    ``rogue`` is refused (its status says so: one event, its patches no longer drawn, never shown serving), and
+    ``lone``, of which no grid speaks, is shown serving when the logger closes."""
+    from irmap.framework.messages import NodeStatus
+
+    bus = FakeBus()
+    ctx = NodeContext(session="s", name="rerun", kind="rerun", bus=bus, out_dir=tmp_path,
+                      log=logging.getLogger("test.rerun"))
+    node = RerunLoggerNode(ctx, Config())
+    node.setup()
+    status = NodeStatus(node="grid", kind="grid", pid=1, uptime_s=1.0, received=20, rejected=10, published=5,
+                        extra={"classic.integrated": 10.0, "rogue.refused": 10.0})
+    try:
+        for seq in range(20):
+            if seq in (10, 12):  # the grid's status, twice (it comes once a second): one refusal event
+                _deliver(bus, status)
+            _deliver(bus, _scan(seq))
+            _deliver(bus, _patch(seq, "classic", "aaaa"))
+            _deliver(bus, _patch(seq, "rogue", "rrrr" if seq < 15 else "ssss"))  # swapped while refused
+            _deliver(bus, _patch(seq, "lone", "llll"))
+            while ctx.poll():
+                pass
+    finally:
+        node.close()
+    path = tmp_path / "session.rrd"
+    events = _events(path)
+    assert sorted(events) == sorted([
+        "classic: serving model aaaa from scan 0",
+        "grid refused stream k3/ism/rogue: not in grid.learners, its patches are not mapped",
+        "lone: serving model llll from scan 0"]), events
+    rows = _rows(path)
+    assert (rows["/world/ism/classic"], rows["/world/ism/rogue"], rows["/world/ism/lone"]) == (20, 10, 20)
+    assert node.metrics()["rerun"]["refused_streams"] == {"rogue": ["grid"]}
+
+
 def test_a_real_session_records_every_entity_of_the_blueprint_and_serves_it(tmp_path: Path) -> None:
     out = tmp_path / "out"
     done = subprocess.run(
@@ -196,7 +221,44 @@ def test_a_real_session_records_every_entity_of_the_blueprint_and_serves_it(tmp_
         assert scans - metrics["dropped"] <= rows[entity] <= scans, (entity, rows[entity], metrics["dropped"])
     events = _events(path)
     assert any(re.fullmatch(r"nn: serving model [0-9a-f]{16} from scan 0", e) for e in events), events
-    assert f"run done: last scan {scans - 1} at t={scans * khepera3.STEP_S:.2f} s" in events
+    assert f"run done: last scan {scans - 1} at t={scans * STEP_S:.2f} s" in events
+
+
+def test_two_runs_of_a_session_are_two_recordings_of_one_application(tmp_path: Path) -> None:
+    """Each launch records under its own recording id (its ``IRMAP_RUN_ID``) and the session's name as application
+    id: the files of two runs, opened (here merged) together, stay two recordings. (One run's segments keep one id:
+    the restart tests.)"""
+    manifest = tmp_path / "twice.yaml"
+    manifest.write_text(json.dumps({"session": "twice", "nodes": {
+        "sim": {"kind": "sim", "ends_session": True,
+                "config": {"world": str(WORLD), "duration_s": 0.5, "wait_for": ["rerun"]}},
+        "rerun": {"kind": "rerun"}}}))
+    procs = {}
+    try:
+        for run in ("a", "b"):  # at once, each with a registry of its own: the same session twice
+            procs[run] = subprocess.Popen(
+                [sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(tmp_path / run)],
+                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                env=dict(os.environ, IRMAP_STATE_DIR=str(tmp_path / f"registry-{run}")))
+        outputs = {run: proc.communicate(timeout=180)[0] for run, proc in procs.items()}
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    ids = {}
+    for run, proc in procs.items():
+        assert proc.returncode == 0, outputs[run]
+        path = tmp_path / run / "session.rrd"
+        ids[run] = json.loads((tmp_path / run / "metrics.json").read_text())["rerun"]["recording_id"]
+        assert _store_ids(path) == {("twice", ids[run])}
+        assert {app for app, _ in _store_ids(path, "Blueprint")} == {"twice"}
+    assert ids["a"] != ids["b"] and all(re.fullmatch(r"[0-9a-f]{32}", i) for i in ids.values())
+    both = tmp_path / "both.rrd"
+    merged = _cli("rrd", "merge", str(tmp_path / "a" / "session.rrd"), str(tmp_path / "b" / "session.rrd"),
+                  "-o", str(both))
+    assert merged.returncode == 0, merged.stderr
+    assert _store_ids(both) == {("twice", ids["a"]), ("twice", ids["b"])}
 
 
 @pytest.mark.parametrize("port", [65536, -1])
@@ -298,8 +360,9 @@ def _log_scans_then_wait(out: str, batches: list[range]) -> None:
 def test_a_restarted_logger_repairs_the_dead_ones_file_and_counts_the_scans_it_lacks(
         tmp_path: Path, monkeypatch, mid_write: bool) -> None:
     run_id = "0123456789abcdef0123456789abcdef"
+    here = [str(Path(__file__).parent), str(Path(__file__).parents[1])]  # this module, and tests/ for fakebus
     child = subprocess.Popen(
-        [sys.executable, "-c", f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+        [sys.executable, "-c", f"import sys; sys.path[:0] = {here!r}; "
          f"from test_rerun_logger import _log_scans_then_wait; _log_scans_then_wait({str(tmp_path)!r}, "
          "[range(0, 20), range(20, 30)])"],
         cwd=REPO, env=dict(os.environ, IRMAP_RUN_ID=run_id, IRMAP_RESTART="0"), stdout=subprocess.PIPE, text=True)
@@ -465,4 +528,4 @@ def test_a_logger_killed_mid_session_leaves_one_verified_recording_and_no_viewer
     assert 0 < a <= b < scans - 1 and n == b - a + 1 == metrics["gap_scans"]
     # before the crash from scan 0, after it to the last: every scan but the gap, each once
     assert sorted(_scan_seqs(path)) == [*range(a), *range(b + 1, scans)]
-    assert f"run done: last scan {scans - 1} at t={scans * khepera3.STEP_S:.2f} s" in events
+    assert f"run done: last scan {scans - 1} at t={scans * STEP_S:.2f} s" in events

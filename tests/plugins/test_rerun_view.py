@@ -28,12 +28,16 @@ from rerun.error_utils import strict_mode
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, NodeStatus, Scan
 from irmap.framework.mapping.occupancy import probability
 from irmap.plugins.rerun_view import QUALITY_FIELDS, SIM_TIME, UNOBSERVED_RGB, RerunView, ir_range, map_rgb
-from irmap.framework.mapping import khepera3
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import STEP_S, shipped_robot
+
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
 LEARNERS = ("classic", "mlp")
 N_SCANS = 300
-RES = khepera3.PAPER_RESOLUTION
+RES = PAPER_RESOLUTION
 
 
 def _cli(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
@@ -51,7 +55,7 @@ def _scan(seq: int, rng: np.random.Generator) -> Scan:
     return Scan(
         robot="k3",
         seq=seq,
-        t=seq * khepera3.STEP_S,
+        t=seq * STEP_S,
         ir=rng.uniform(7, 3983, 9).astype(np.float32),
         pose_true=pose,
         pose_odom=pose + 0.01,
@@ -197,10 +201,10 @@ def test_data_rerun_rejects_is_counted_not_warned(monkeypatch: pytest.MonkeyPatc
 
 
 def test_ir_range_inverts_the_mean_lookup_table() -> None:
-    table = khepera3.IR_LOOKUP
+    table = K3.ir_lookup
     got = ir_range(table[:, 1])
-    assert got == pytest.approx(np.minimum(table[:, 0], khepera3.IR_MAX_RANGE))
-    assert ir_range(np.array([5000.0, 0.0])) == pytest.approx([0.0, khepera3.IR_MAX_RANGE])
+    assert got == pytest.approx(np.minimum(table[:, 0], K3.ir_max_range))
+    assert ir_range(np.array([5000.0, 0.0])) == pytest.approx([0.0, K3.ir_max_range])
 
 
 def test_map_image_has_y_up_and_marks_unobserved() -> None:
@@ -241,15 +245,15 @@ def test_patches_maps_and_events_get_their_scans_time_even_when_that_scan_was_no
     for seq in (0, 5, 10):  # the logger logged one scan in 5
         view.log_scan(_scan(seq, rng))
     view.log_patch(_patch(10, "classic", rng))
-    assert stream.at("world/ism/classic") == {"scan": 10, SIM_TIME: pytest.approx(10 * khepera3.STEP_S)}
+    assert stream.at("world/ism/classic") == {"scan": 10, SIM_TIME: pytest.approx(10 * STEP_S)}
     view.log_quality(_quality(12, "classic"))  # beyond the last scan seen: extrapolated
-    assert stream.at("quality/classic/coverage") == {"scan": 12, SIM_TIME: pytest.approx(12 * khepera3.STEP_S)}
+    assert stream.at("quality/classic/coverage") == {"scan": 12, SIM_TIME: pytest.approx(12 * STEP_S)}
     view.log_map(_snapshot(7, "nn", rng))  # between two: from the last two scans' pace
-    assert stream.at("maps/nn") == {"scan": 7, SIM_TIME: pytest.approx(7 * khepera3.STEP_S)}
+    assert stream.at("maps/nn") == {"scan": 7, SIM_TIME: pytest.approx(7 * STEP_S)}
     view.log_text("nn: model a -> b at scan 7", seq=7)
-    assert stream.at("events") == {"scan": 7, SIM_TIME: pytest.approx(7 * khepera3.STEP_S)}
+    assert stream.at("events") == {"scan": 7, SIM_TIME: pytest.approx(7 * STEP_S)}
     view.log_text("run done")  # no scan of its own: the latest
-    assert stream.at("events") == {"scan": 10, SIM_TIME: pytest.approx(10 * khepera3.STEP_S)}
+    assert stream.at("events") == {"scan": 10, SIM_TIME: pytest.approx(10 * STEP_S)}
     view.log_text("run running: last scan -1", seq=-1)  # before any scan: no time at all
     assert stream.at("events") == {}
     assert view.errors == 0

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import wait_until
+from conftest import serve_robot, wait_until
 
 from irmap.framework import codec
 from irmap.framework.bus import Bus
@@ -117,6 +117,7 @@ class LiveSession:
             except Exception:
                 time.sleep(0.1)
         self.bus = Bus.client(entry.endpoints, auth=getattr(entry, "credentials", None))
+        serve_robot(self.bus, self.name)  # as the simulator would: the learner asks at its first scan
         self.wait_alive("nn", "grid")
         self.bus.subscribe(Progress.key_pattern(self.name, robot="k3", node="grid"), self._on_progress)
         self.bus.subscribe(NodeStatus.key_pattern(self.name), self._on_status)
@@ -270,7 +271,7 @@ def test_a_file_over_the_size_limit_is_refused_before_a_byte_of_it_is_read(tmp_p
     r = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "swap", "nn", str(B), "--max-bytes", "8000"],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 2 and r.stderr.startswith(
-        f"error: {B}: 8628 bytes, over the limit of 8000 bytes; nothing was read or sent\n"), r.stderr
+        f"error: {B}: {B.stat().st_size} bytes, over the limit of 8000 bytes; nothing was read or sent\n"), r.stderr
 
 
 def test_refused_models_and_an_expired_token_change_nothing_and_say_why(tmp_path):
@@ -300,7 +301,7 @@ def test_refused_models_and_an_expired_token_change_nothing_and_say_why(tmp_path
                C: f"nn refused dt.onnx ({C.stat().st_size} bytes): over max_model_bytes 20000, nothing was stored",
                slow: f"nn refused slow.onnx ({slow.stat().st_size} bytes, hash {hash_of(slow)}): too slow to serve"}
     for p, r in refused.items():
-        assert r.returncode == 2 and r.stdout == "", r.stdout + r.stderr
+        assert r.returncode == 4 and r.stdout == "", r.stdout + r.stderr
         assert f"did not swap to {p}" in r.stderr and reasons[p] in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert f"it goes on serving {hash_of(A)} (nn.onnx)" in r.stderr, r.stderr
     assert "raise nodes.nn.config.max_model_bytes in the manifest" in refused[C].stderr
@@ -312,7 +313,7 @@ def test_refused_models_and_an_expired_token_change_nothing_and_say_why(tmp_path
     assert "nothing was committed" in nobody.stderr
     assert prepared.returncode == 0 and "nothing changes until it is committed, within 1 s" in prepared.stdout
     token = token_in(prepared.stdout)
-    assert late.returncode == 2 and late.stdout == "", late.stdout + late.stderr
+    assert late.returncode == 4 and late.stdout == "", late.stdout + late.stderr
     assert (f"nn: the swap prepared as token {token} (nn_plus.onnx, hash {hash_of(B)}) expired: it was not "
             f"committed within prepare_ttl_s 1 s; nothing changed, it serves {hash_of(A)}") in late.stderr, late.stderr
     # the patches kept coming, every one with the old model's hash

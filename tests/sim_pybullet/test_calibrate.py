@@ -12,10 +12,13 @@ import pytest
 
 from irmap.framework.cli import main
 from irmap.sim_pybullet import calibrate
-from irmap.framework.mapping.khepera3 import IR_MAX_RANGE
+from irmap.framework.mapping.robot import shipped_robot
 from irmap.framework.mapping.range_model import load_range_model
 from irmap.sim_pybullet.sensors import IRModel
 from irmap.framework.mapping.world import load_world
+
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
 REPO = Path(__file__).resolve().parents[2]
 WORLD = REPO / "deploy" / "worlds" / "calibration.yaml"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -52,7 +55,7 @@ def test_command_writes_figures_and_model(command):
     assert 0 < model.exponential.r2 < model.polynomial.r2
     assert model.polynomial.domain == (0.0, 4000.0)
     r = model.range(v)
-    assert r.min() >= 0.0 and r.max() <= IR_MAX_RANGE
+    assert r.min() >= 0.0 and r.max() <= K3.ir_max_range
 
 
 def test_table_skips_empty_windows_and_tells_near_from_far(command):
@@ -71,7 +74,7 @@ def test_measured_readings_follow_the_ir_model(d):
     assert r.ray_distance[0] == pytest.approx(d, abs=1e-9)  # the plate is where it was put
     assert r.red == 1.0
     x = r.values[0].astype(np.float64)
-    m = IRModel()
+    m = IRModel(K3.ir_lookup)
     mean, rel = float(m.mean(d)), float(m.rel_noise(d))
     # 5 standard errors of the mean; the relative std within 5 % (its own s.e. is about rel / sqrt(2 n))
     assert abs(x.mean() - mean) <= 5 * mean * rel / math.sqrt(n)

@@ -5,11 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from irmap.framework.mapping.khepera3 import IR_LOOKUP
+from irmap.framework.mapping.robot import shipped_robot
 from irmap.sim_pybullet.sensors import IRCone, IRModel
 
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
+
 N = 10_000
-M = IRModel()
+M = IRModel(K3.ir_lookup)
 
 
 @pytest.mark.parametrize("d", [0.0, 0.0135, 0.02, 0.045, 0.0855, 0.12, 0.30])
@@ -25,12 +28,12 @@ def test_sample_mean_and_relative_std(d):
 
 
 def test_interpolation_between_rows_and_end_rows_hold():
-    d0, v0, n0 = IR_LOOKUP[10]
-    d1, v1, n1 = IR_LOOKUP[11]
+    d0, v0, n0 = K3.ir_lookup[10]
+    d1, v1, n1 = K3.ir_lookup[11]
     assert M.mean((d0 + d1) / 2) == pytest.approx((v0 + v1) / 2)
     assert M.rel_noise((d0 + d1) / 2) == pytest.approx((n0 + n1) / 2)
-    assert M.mean(-0.01) == IR_LOOKUP[0, 1] and M.mean(1.0) == IR_LOOKUP[-1, 1]
-    assert M.rel_noise(5.0) == IR_LOOKUP[-1, 2]
+    assert M.mean(-0.01) == K3.ir_lookup[0, 1] and M.mean(1.0) == K3.ir_lookup[-1, 1]
+    assert M.rel_noise(5.0) == K3.ir_lookup[-1, 2]
 
 
 def test_red_scales_distance():
@@ -44,13 +47,13 @@ def test_red_scales_distance():
 def test_miss_reads_last_row_and_dtype():
     v = M.sample(np.full(N, np.inf), np.zeros(N), np.random.default_rng(0))
     assert v.dtype == np.float32
-    assert v.mean() == pytest.approx(IR_LOOKUP[-1, 1], rel=0.05)
+    assert v.mean() == pytest.approx(K3.ir_lookup[-1, 1], rel=0.05)
 
 
 def test_invert_mean_is_the_inverse():
-    d = np.linspace(0.0, IR_LOOKUP[-1, 0], 57)
+    d = np.linspace(0.0, K3.ir_lookup[-1, 0], 57)
     np.testing.assert_allclose(M.invert_mean(M.mean(d)), d, atol=1e-9)
-    assert M.invert_mean(5000.0) == 0.0 and M.invert_mean(0.0) == IR_LOOKUP[-1, 0]
+    assert M.invert_mean(5000.0) == 0.0 and M.invert_mean(0.0) == K3.ir_lookup[-1, 0]
 
 
 def test_read_is_sample_at_the_apparent_distance():

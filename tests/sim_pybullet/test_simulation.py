@@ -9,13 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from irmap.framework.mapping import khepera3 as k3
+from irmap.framework.mapping.robot import STEP_S, shipped_robot
 from irmap.sim_pybullet.sensors import IRCone, IRModel
 from irmap.sim_pybullet.simulation import PHYSICS_BEFORE, Physics, Simulation
 from irmap.framework.mapping.world import World, load_world
 
+#: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
+K3 = shipped_robot()
+
 WORLDS = Path(__file__).resolve().parents[2] / "deploy" / "worlds"
-STEPS_60S = round(60 / k3.STEP_S)
+STEPS_60S = round(60 / STEP_S)
 
 
 def _empty(size=(0.8, 0.8), start=(0.4, 0.4, 0)) -> World:
@@ -33,10 +36,10 @@ def test_sensor_rays_match_the_table_at_a_known_pose():
         np.testing.assert_allclose(sim.robot.pose(), pose, atol=1e-9)
         start, end = sim.robot.rays(sim.robot.pose())
     c, s = math.cos(pose[2]), math.sin(pose[2])
-    for k, (x, y, _z, heading) in enumerate(k3.IR_POSES):
-        expected = (pose[0] + c * x - s * y, pose[1] + s * x + c * y, k3.IR_HEIGHT)
+    for k, (x, y, _z, heading) in enumerate(K3.ir_poses):
+        expected = (pose[0] + c * x - s * y, pose[1] + s * x + c * y, K3.ir_height)
         np.testing.assert_allclose(start[k], expected, atol=1e-12)
-        direction = (end[k] - start[k]) / k3.IR_RAY_LENGTH
+        direction = (end[k] - start[k]) / K3.ir_ray_length
         h = pose[2] + math.radians(heading)
         np.testing.assert_allclose(direction, (math.cos(h), math.sin(h), 0.0), atol=1e-12)
 
@@ -45,12 +48,12 @@ def test_sensor_rays_match_the_table_at_a_known_pose():
 def test_robot_driven_at_a_wall_stays_outside(yaw, wheels):
     # Full speed for 10 s at the x = 0 wall (head on, backwards) or into the (0, 0) corner.
     with Simulation(_empty(start=(0.3, 0.4, yaw)), seed=0, controller=_hold(wheels, wheels)) as sim:
-        poses = np.array([sim.step().pose_true for _ in range(round(10 / k3.STEP_S))])
+        poses = np.array([sim.step().pose_true for _ in range(round(10 / STEP_S))])
         tilt = sim.robot.tilt()
     # The body is centred 3.5 mm ahead of the robot frame (khepera3.md).
-    cx = poses[:, 0] + k3.BODY_CENTER[0] * np.cos(poses[:, 2])
-    cy = poses[:, 1] + k3.BODY_CENTER[0] * np.sin(poses[:, 2])
-    gap = np.minimum(cx, cy) - k3.BODY_RADIUS
+    cx = poses[:, 0] + K3.body.center[0] * np.cos(poses[:, 2])
+    cy = poses[:, 1] + K3.body.center[0] * np.sin(poses[:, 2])
+    gap = np.minimum(cx, cy) - K3.body.radius
     # Measured: at most 1.8 mm into the wall for a step or two when the back hits it.
     assert gap.min() >= -0.003
     assert gap[-1] < 0.002  # it did reach the wall and stays there
@@ -68,12 +71,12 @@ def test_wheels_roll_as_their_kinematics_say():
             a0, p0 = sim.robot.wheel_angles(), sim.robot.pose()
             yaw = 0.0
             prev = p0[2]
-            for _ in range(round(2.0 / k3.STEP_S)):
+            for _ in range(round(2.0 / STEP_S)):
                 p = sim.step().pose_true
                 yaw += math.remainder(p[2] - prev, 2 * math.pi)
                 prev = p[2]
-            dl, dr = (sim.robot.wheel_angles() - a0) * k3.WHEEL_RADIUS
-        want = (dr - dl) / k3.AXLE_LENGTH
+            dl, dr = (sim.robot.wheel_angles() - a0) * K3.wheels.radius
+        want = (dr - dl) / K3.axle_length
         if left == right:
             np.testing.assert_allclose(np.hypot(*(p - p0)[:2]), (dl + dr) / 2, rtol=0.002)
             assert abs(p[1] - p0[1]) < 0.002
@@ -86,11 +89,11 @@ def test_a_sensor_pressed_on_a_wall_reads_contact():
     # Pushed head on at the x = 0 wall, ds3 and ds4 are 2 to 3 mm from it (they sit
     # 1.9 mm behind the body's front, 13 degrees off its axis), ds8 sees nothing.
     with Simulation(_empty(start=(0.3, 0.4, 180)), seed=0, controller=_hold(19.1, 19.1)) as sim:
-        for _ in range(round(3 / k3.STEP_S)):
+        for _ in range(round(3 / STEP_S)):
             sim.step()
         d = sim.table_distances(sim.robot.pose())
     assert np.all((d[[3, 4]] > 0.0015) & (d[[3, 4]] < 0.004)), d
-    assert d[8] == k3.IR_RAY_LENGTH
+    assert d[8] == K3.ir_ray_length
 
 
 def _exact_ray_distances(world: World, start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -134,12 +137,12 @@ def test_ir_rays_measure_the_world_exactly():
         checked = 0
         while checked < 150:
             pose = (rng.uniform(0.08, sx - 0.08), rng.uniform(0.08, sy - 0.08), rng.uniform(-math.pi, math.pi))
-            if any(sh.disc_overlaps(np.array(pose[:2]), k3.BODY_RADIUS + 0.01) for sh in shapes):
+            if any(sh.disc_overlaps(np.array(pose[:2]), K3.body.radius + 0.01) for sh in shapes):
                 continue
             checked += 1
             start, end = sim.robot.rays(pose)
             dist, red = _exact_ray_distances(world, start, end)
-            want = np.where(np.isfinite(dist), dist / (0.2 + 0.8 * red), k3.IR_RAY_LENGTH)
+            want = np.where(np.isfinite(dist), dist / (0.2 + 0.8 * red), K3.ir_ray_length)
             np.testing.assert_allclose(sim.table_distances(pose), want, atol=1e-4, err_msg=str(pose))
 
 
@@ -149,19 +152,19 @@ def test_white_plate_reads_the_table_mean():
     with Simulation(world, seed=2, controller=_hold()) as sim:
         ir = np.array([sim.step().ir for _ in range(n)], float)
         pose = sim.robot.pose()
-    model = IRModel()
+    model = IRModel(K3.ir_lookup)
     for k in (3, 4):  # ds3/ds4: the plate face is 0.10 m ahead of them (calibration.yaml)
-        d = 0.10 / math.cos(k3.IR_HEADING[k] + pose[2])
+        d = 0.10 / math.cos(K3.ir_heading[k] + pose[2])
         mean, rel = float(model.mean(d)), float(model.rel_noise(d))
         # 5 standard errors of the mean (rel * mean / sqrt(n), about 0.5 %).
         assert abs(ir[:, k].mean() - mean) < 5 * rel * mean / math.sqrt(n), (k, ir[:, k].mean(), mean)
         assert ir[:, k].std() / mean == pytest.approx(rel, rel=0.1)
     # ds8 looks straight back at the x = 0 wall, 0.245 m away, far in the table's tail.
-    d8 = pose[0] + k3.IR_POSES[8, 0]
+    d8 = pose[0] + K3.ir_poses[8, 0]
     mean8 = float(model.mean(d8))
     assert abs(ir[:, 8].mean() - mean8) < 5 * float(model.rel_noise(d8)) * mean8 / math.sqrt(n)
     # ds1 and ds6 look sideways: the plate and walls are out of range, the last row.
-    assert ir[:, [1, 6]].mean() == pytest.approx(k3.IR_LOOKUP[-1, 1], rel=0.1)
+    assert ir[:, [1, 6]].mean() == pytest.approx(K3.ir_lookup[-1, 1], rel=0.1)
 
 
 def test_same_seed_same_run_bit_for_bit():
@@ -239,8 +242,8 @@ def _pole_world() -> World:
     radius stands 5 cm from ds3, 4 degrees to the left of its axis: ds3's one ray passes
     it 3.5 mm off, the rays of a 10 degree fan 2.5 and 5 degrees left of the axis hit it."""
     x, y = 0.3, 0.6
-    sx, sy = x + k3.IR_POSES[3, 0], y + k3.IR_POSES[3, 1]
-    h = k3.IR_HEADING[3] + math.radians(4)
+    sx, sy = x + K3.ir_poses[3, 0], y + K3.ir_poses[3, 1]
+    h = K3.ir_heading[3] + math.radians(4)
     pole = [sx + 0.05 * math.cos(h), sy + 0.05 * math.sin(h)]
     return World.model_validate({"name": "pole", "arena": {"size": [1.2, 1.2]},
                                  "obstacles": [{"type": "cylinder", "center": pole, "radius": 0.003}],
@@ -255,13 +258,13 @@ def test_ir_cone_sees_a_thin_pole_the_single_ray_misses():
         d1, d5 = single.table_distances(single.robot.pose()), cone.table_distances(cone.robot.pose())
         r1 = np.array([single.step().ir for _ in range(n)], float)[:, 3]
         r5 = np.array([cone.step().ir for _ in range(n)], float)[:, 3]
-    assert d1[3] == k3.IR_RAY_LENGTH  # the single ray misses the pole
+    assert d1[3] == K3.ir_ray_length  # the single ray misses the pole
     # Two of the five rays meet it about 5 cm away, the three others nothing (Webots'
     # weighted mean distance, IRCone): D = 0.445 (0.176 + 0.212 + 0.225) + 0.05 (0.212 + 0.176).
     w = IRCone(rays=5, aperture_deg=10).weights
-    assert d5[3] == pytest.approx(k3.IR_RAY_LENGTH * w[:3].sum() + 0.05 * w[3:].sum(), abs=2e-3)
-    model = IRModel()
-    assert r1.mean() == pytest.approx(float(model.mean(k3.IR_RAY_LENGTH)), abs=5 * r1.std() / math.sqrt(n))
+    assert d5[3] == pytest.approx(K3.ir_ray_length * w[:3].sum() + 0.05 * w[3:].sum(), abs=2e-3)
+    model = IRModel(K3.ir_lookup)
+    assert r1.mean() == pytest.approx(float(model.mean(K3.ir_ray_length)), abs=5 * r1.std() / math.sqrt(n))
     assert r5.mean() - r1.mean() > 5 * math.hypot(r1.std(), r5.std()) / math.sqrt(n)
 
 

@@ -49,19 +49,26 @@ from pathlib import Path
 
 import numpy as np
 
-from irmap.framework.bench import Benchmark, pin_one_cpu, progress_bar
-from irmap.framework.errors import LaunchError, ManifestError
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION, STEP_S
+from irmap.framework.bench import Benchmark, BenchError, Results, pin_one_cpu, progress_bar
+from irmap.framework.errors import LaunchError
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import STEP_S
+from irmap.framework.paths import shipped
 
-REPO = Path(__file__).resolve().parents[1]
-RANGE_MODEL = REPO / "deploy" / "range_model.json"
+#: the classic model's range model, as the shipped sessions serve it
+RANGE_MODEL = shipped("range_model.json")
 DEFAULT_WORLD = "test_unstructured"
-ROBOT = "k3"
 #: the grid's one stream (the ``learner`` of every patch sent)
 STREAM = "bench"
-#: give up when the grid reports no progress for this long (the simulator's stall_timeout_s)
-STALL_S = 60.0
 MODES = ("integrate", "decode + integrate", "bus")
+
+
+def sim_default(field: str):
+    """A default of the ``sim`` kind's config (its flow control: ``window``, ``stall_timeout_s``; docs/protocol.md,
+    section 7), which this benchmark's publisher follows as the simulator does."""
+    from irmap.sim_pybullet.node import Config  # its config only: it imports no PyBullet
+
+    return Config.model_fields[field].default
 
 
 def make_patches(ir: np.ndarray, pose: np.ndarray, learner: Path, resolution: float) -> dict[str, list]:
@@ -83,27 +90,43 @@ def make_patches(ir: np.ndarray, pose: np.ndarray, learner: Path, resolution: fl
     return {"classic": classic, learner.stem: learned}
 
 
-def encode_block(patches: list, first_seq: int, resolution: float) -> list[bytes]:
+def encode_block(patches: list, first_seq: int, resolution: float, robot: str) -> list[bytes]:
     from irmap.framework import codec
     from irmap.framework.messages import IsmPatch
 
-    return [codec.encode(IsmPatch(robot=ROBOT, seq=first_seq + k, learner=STREAM, model_hash="bench",
+    return [codec.encode(IsmPatch(robot=robot, seq=first_seq + k, learner=STREAM, model_hash="bench",
                                   resolution=resolution, cells=c, logodds=l))[0] for k, (c, l) in enumerate(patches)]
 
 
-class GridNode:
-    """A ``grid`` node of its own session, started by ``irmap launch``; this process is a client of its router."""
+def grid_config(world: Path | None, resolution: float):
+    """The config of the benchmark's grid node: the ``grid`` kind's own (one stream, the world), its defaults."""
+    from irmap.plugins.grid import Config
+
+    return Config(learners=[STREAM], world=None if world is None else Path(world).resolve(), resolution=resolution)
+
+
+def grid_manifest(session: str, endpoint: str, config) -> dict:
+    """The session the bus mode launches: one node of the ``grid`` kind with ``config``, on a router at ``endpoint``."""
+    return {"session": session, "bus": {"listen": [endpoint]},
+            "nodes": {"grid": {"kind": "grid", "config": config.model_dump(mode="json", exclude_defaults=True)}}}
+
+
+class LaunchedGrid:
+    """A session of one real ``grid`` node, started by ``irmap launch`` on a manifest written here; this process
+    is a client of its router, and publishes to the grid as a learner would."""
 
     def __init__(self, world: Path, resolution: float, window: int, workdir: Path, cpus: set[int] | None):
+        import yaml
+
         from irmap.framework.bus import free_port
 
         self.session = f"bench-grid-{os.getpid()}"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.window, self.out = window, workdir / "out"
+        self.config = grid_config(world, resolution)
+        self.stall_s = float(sim_default("stall_timeout_s"))
         manifest = workdir / "grid.yaml"
-        manifest.write_text(
-            f"session: {self.session}\nbus: {{listen: [{self.endpoint}]}}\nnodes:\n  grid:\n    kind: grid\n"
-            f"    config: {{learners: [{STREAM}], world: {str(Path(world).resolve())!r}, resolution: {resolution!r}}}\n")
+        manifest.write_text(yaml.safe_dump(grid_manifest(self.session, self.endpoint, self.config), sort_keys=False))
         self.log = workdir / "launch.log"
         # the launcher (the router) gets every CPU this process was given, not the one it is pinned to
         mine = os.sched_getaffinity(0) if cpus else None
@@ -136,7 +159,7 @@ class GridNode:
     def connect(self, timeout: float) -> None:
         from irmap.framework import codec
         from irmap.framework.bus import Bus
-        from irmap.framework.messages import NodeStatus, Progress, liveliness_key
+        from irmap.framework.messages import IsmPatch, NodeStatus, Progress, liveliness_key
 
         def on_progress(sample) -> None:
             seq = codec.decode_as(Progress, sample.payload).seq
@@ -158,7 +181,7 @@ class GridNode:
                 raise self._fail(f"the launcher had not registered session {self.session!r} after {timeout:g} s")
             time.sleep(0.1)
         self.bus = Bus.client([self.endpoint], auth=entry.credentials)
-        self.bus.subscribe(Progress.key_pattern(self.session, robot=ROBOT, node="grid"), on_progress)
+        self.bus.subscribe(Progress.key_pattern(self.session, robot=self.config.robot, node="grid"), on_progress)
         self.bus.subscribe(NodeStatus.key_pattern(self.session, node="grid"), on_status)
         while self.pid is None or not self.bus.alive(liveliness_key(self.session, "grid"), timeout=0.5):
             if self.proc.poll() is not None:
@@ -166,7 +189,7 @@ class GridNode:
             if time.monotonic() > deadline:
                 raise self._fail(f"the grid node was not alive after {timeout:g} s")
             time.sleep(0.1)
-        self.key = f"irmap/{self.session}/{ROBOT}/ism/{STREAM}"
+        self.key = IsmPatch.key_pattern(self.session, robot=self.config.robot, learner=STREAM)
 
     def pin(self, cpu: int) -> None:
         """Pin every thread of the grid node's process to ``cpu`` (threads started later inherit it)."""
@@ -203,8 +226,9 @@ class GridNode:
         with self._cond:
             while self.acked < seq:
                 before = self.acked
-                if not self._cond.wait(timeout=STALL_S) and self.acked == before:
-                    raise self._fail(f"no progress from the grid for {STALL_S:g} s (acked {before}, waiting for {seq})")
+                if not self._cond.wait(timeout=self.stall_s) and self.acked == before:
+                    raise self._fail(f"no progress from the grid for {self.stall_s:g} s (acked {before}, "
+                                     f"waiting for {seq})")
 
     def stop(self) -> dict:
         """Stop the session (SIGINT to the launcher, which stops the grid) and return the stream's metrics."""
@@ -227,7 +251,7 @@ class GridNode:
 
 def measure(patches: dict[str, list], n: int, turn: int, window: int, world: Path | None,
             resolution: float = PAPER_RESOLUTION, grid_cpu: int | None = None,
-            cpus: set[int] | None = None) -> tuple[dict, dict]:
+            cpus: set[int] | None = None, *, quiet: bool = False) -> tuple[dict, dict]:
     """Seconds and cells per (kind, mode), the modes in turns; and the grid node's stream metrics (bus only)."""
     from irmap.framework import codec
     from irmap.framework.messages import IsmPatch
@@ -239,21 +263,22 @@ def measure(patches: dict[str, list], n: int, turn: int, window: int, world: Pat
     acc = {(k, m): [0.0, 0, 0, np.zeros(3)] for k in kinds for m in modes}
     n_turns = 1 + -(-n // turn)  # the first is a warm-up
     with tempfile.TemporaryDirectory(prefix="irmap-bench-grid-") as tmp:
-        node = GridNode(world, resolution, window, Path(tmp), cpus) if "bus" in modes else None
+        node = LaunchedGrid(world, resolution, window, Path(tmp), cpus) if "bus" in modes else None
+        robot = (node.config if node is not None else grid_config(world, resolution)).robot
         try:
             if node is not None:
                 node.connect(timeout=60.0)
                 if grid_cpu is not None:
                     node.pin(grid_cpu)
             seq, used = 0, dict.fromkeys(kinds, 0)
-            with progress_bar(n_turns * len(kinds), "grid", "turn") as bar:
+            with progress_bar(n_turns * len(kinds), "grid", "turn", quiet=quiet) as bar:
                 for t in range(n_turns):
                     for kind in kinds[t % len(kinds):] + kinds[:t % len(kinds)]:
                         size = turn if t == 0 else min(turn, n - (t - 1) * turn)
                         src = patches[kind]
                         block = [src[(used[kind] + k) % len(src)] for k in range(size)]
                         used[kind] += size
-                        payloads = encode_block(block, seq, resolution)
+                        payloads = encode_block(block, seq, resolution, robot)
                         cells = sum(len(c) for c, _ in block)
                         for mode in modes[t % len(modes):] + modes[:t % len(modes)]:  # none always first
                             g = grids[kind, mode]
@@ -282,76 +307,90 @@ def measure(patches: dict[str, list], n: int, turn: int, window: int, world: Pat
     return acc, metrics
 
 
-def table(acc: dict, patches: dict[str, list]) -> list[str]:
-    kinds = list(patches)
-    modes = [m for m in MODES if (kinds[0], m) in acc]
+def summary(acc: dict, patches: dict[str, list]) -> list[dict]:
+    """Per kind of patch, the figures of its row: rates per mode, and for the bus its ratio and CPU shares."""
+    rows = []
+    for kind in patches:
+        modes = {m: {"patches_per_s": a[1] / a[0], "mcells_per_s": a[2] / a[0] / 1e6}
+                 for m in MODES if (a := acc.get((kind, m)))}
+        row = {"kind": kind, "cells_per_patch": float(np.median([len(c) for c, _ in patches[kind]])), "modes": modes}
+        if "bus" in modes:
+            s, _, _, cpu = acc[kind, "bus"]
+            busy = cpu / s
+            row["bus_over_integrate"] = modes["bus"]["patches_per_s"] / modes["integrate"]["patches_per_s"]
+            row["cpu_busy"] = {"grid": float(busy[0]), "router": float(busy[1]), "this": float(busy[2])}
+        rows.append(row)
+    return rows
+
+
+def table(rows: list[dict]) -> list[str]:
+    """The printed table, one line per kind of patch."""
+    modes = [m for m in MODES if m in rows[0]["modes"]]
     bus = "bus" in modes
     head1 = f"{'':<9} {'cells':>6}" + "".join(f"  {m:>22}" for m in modes)
     head1 += f"  {'bus /':>9}  {'CPU busy':>19}" if bus else ""
     head2 = f"{'patches':<9} {'/patch':>6}" + "".join(f"  {'patches/s':>10} {'Mcells/s':>11}" for _ in modes)
     head2 += f"  {'integrate':>9}  {'grid':>5} {'router':>6} {'this':>6}" if bus else ""
     lines = [head1, head2]
-    for kind in kinds:
-        rate = {m: (acc[kind, m][1] / acc[kind, m][0], acc[kind, m][2] / acc[kind, m][0]) for m in modes}
-        cells = np.median([len(c) for c, _ in patches[kind]])
-        line = f"{kind:<9} {cells:>6.0f}" + "".join(f"  {p:>10.0f} {c / 1e6:>11.3f}" for p, c in rate.values())
+    for r in rows:
+        line = f"{r['kind']:<9} {r['cells_per_patch']:>6.0f}" + "".join(
+            f"  {r['modes'][m]['patches_per_s']:>10.0f} {r['modes'][m]['mcells_per_s']:>11.3f}" for m in modes)
         if bus:
-            s, _, _, cpu = acc[kind, "bus"]
-            busy = cpu / s
-            line += f"  {rate['bus'][0] / rate['integrate'][0]:>9.2f}  {busy[0]:>5.0%} {busy[1]:>6.0%} {busy[2]:>6.0%}"
+            busy = r["cpu_busy"]
+            line += (f"  {r['bus_over_integrate']:>9.2f}  {busy['grid']:>5.0%} {busy['router']:>6.0%} "
+                     f"{busy['this']:>6.0%}")
         lines.append(line)
     return lines
 
 
-def cmd_bench_grid(args: argparse.Namespace) -> int:
-    from irmap.learners_onnx.bench import record_scans, resolve_models
-    from irmap.sim_pybullet.bench import resolve_world
+def cmd_bench_grid(args: argparse.Namespace) -> Results:
+    from irmap.benchmarks.learners import record_scans, resolve_models
+    from irmap.benchmarks.sim import resolve_world
     from irmap.framework.mapping.world import load_world
 
     if args.patches < 1 or args.turn < 1 or args.window < 1 or not args.duration > 0:
-        raise ManifestError("bench grid: --patches, --turn, --window and --duration must be > 0")
+        raise BenchError("bench grid: --patches, --turn, --window and --duration must be > 0")
     (_, learner), = resolve_models([args.learner])
     world = resolve_world(args.world).resolve()
     allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     cpu = pin_one_cpu() if args.pin else None
     grid_cpu = max(allowed) if cpu is not None and allowed and len(allowed) > 1 else cpu
-    ir, pose = record_scans(load_world(world), args.duration, args.seed)
+    ir, pose = record_scans(load_world(world), args.duration, args.seed, quiet=args.quiet)
     patches = make_patches(ir, pose, learner, PAPER_RESOLUTION)
-    where = "not pinned" if cpu is None else (
-        f"this process pinned to CPU {cpu}" + ("" if args.no_bus else f", the grid node to CPU {grid_cpu}, "
-                                               "the router (launcher) free"))
-    print(f"irmap bench grid: patches of {len(ir)} scans of {world.stem} ({args.duration:g} simulated s, seed "
-          f"{args.seed}): classic ({'deploy/range_model.json' if RANGE_MODEL.is_file() else 'lookup table'}) "
-          f"and {learner.stem} (every cell in range); {args.patches} of each kind, in turns of {args.turn}"
-          + ("" if args.no_bus else f", window {args.window}") + f"; {where}; {os.cpu_count()} CPUs on this machine",
-          flush=True)
     acc, metrics = measure(patches, args.patches, args.turn, args.window, None if args.no_bus else world,
-                           PAPER_RESOLUTION, grid_cpu, allowed if cpu is not None else None)
-    print()
-    for line in table(acc, patches):
-        print(line)
-    print("integrate: TiledGrid.integrate in this process; decode + integrate: codec.decode_as first"
-          + ("" if args.no_bus else "; bus: a grid node fed over Zenoh, timed by its Progress; bus / integrate: "
-             "ratio of patches/s; CPU busy: CPU time of the grid node's process, the launcher's (the router) and "
-             "this one (the publisher) over the bus turns' time"))
-    if metrics:
-        print(f"grid node: integrated {metrics.get('scans_integrated')} of the {metrics['sent']} patches sent "
-              f"(warm-up included), {metrics.get('scans_duplicated')} duplicated, "
-              f"{metrics.get('patches_rejected')} rejected")
-        if metrics.get("scans_integrated") != metrics["sent"]:
-            return 1
-    return 0
-
-
-def sim_window() -> int:
-    """The simulator's default flow-control window (``sim`` config ``window``; docs/protocol.md, section 7)."""
-    from irmap.sim_pybullet.node import Config  # its config only: it imports no PyBullet
-
-    return int(Config.model_fields["window"].default)
+                           PAPER_RESOLUTION, grid_cpu, allowed if cpu is not None else None, quiet=args.quiet)
+    bus = not args.no_bus
+    f = {"world": world.stem, "duration_s": args.duration, "seed": args.seed, "scans": len(ir),
+         "classic_range_model": str(RANGE_MODEL) if RANGE_MODEL.is_file() else None, "learner": learner.stem,
+         "patches": args.patches, "turn": args.turn, "window": args.window if bus else None,
+         "pinned_cpu": cpu, "grid_cpu": grid_cpu if bus and cpu is not None else None, "cpus": os.cpu_count(),
+         "kinds": summary(acc, patches),
+         "grid_node": {"sent": metrics["sent"], **{k: metrics.get(k) for k in
+                                                  ("scans_integrated", "scans_duplicated", "patches_rejected")}}
+         if metrics else None}
+    where = "not pinned" if cpu is None else (
+        f"this process pinned to CPU {cpu}" + (f", the grid node to CPU {grid_cpu}, the router (launcher) free"
+                                               if bus else ""))
+    lines = [f"irmap bench grid: patches of {f['scans']} scans of {f['world']} ({f['duration_s']:g} simulated s, "
+             f"seed {f['seed']}): classic ({'deploy/range_model.json' if f['classic_range_model'] else 'lookup table'}) "
+             f"and {f['learner']} (every cell in range); {f['patches']} of each kind, in turns of {f['turn']}"
+             + (f", window {f['window']}" if bus else "") + f"; {where}; {f['cpus']} CPUs on this machine",
+             "", *table(f["kinds"]),
+             "integrate: TiledGrid.integrate in this process; decode + integrate: codec.decode_as first"
+             + ("; bus: a grid node fed over Zenoh, timed by its Progress; bus / integrate: ratio of patches/s; CPU "
+                "busy: CPU time of the grid node's process, the launcher's (the router) and this one (the "
+                "publisher) over the bus turns' time" if bus else "")]
+    failure = None
+    if (g := f["grid_node"]) is not None:
+        lines.append(f"grid node: integrated {g['scans_integrated']} of the {g['sent']} patches sent (warm-up "
+                     f"included), {g['scans_duplicated']} duplicated, {g['patches_rejected']} rejected")
+        if g["scans_integrated"] != g["sent"]:
+            failure = f"the grid node integrated {g['scans_integrated']} of the {g['sent']} patches sent"
+    return Results(f, lines, failure)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    window = sim_window()
+    window = int(sim_default("window"))
     p.add_argument("--patches", type=int, default=20000, help="patches of each kind measured per mode (default 20000)")
     p.add_argument("--turn", type=int, default=500, help="patches per turn (default 500)")
     p.add_argument("--window", type=int, default=window,

@@ -23,11 +23,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from irmap.framework.bench import Benchmark, pin_one_cpu
-from irmap.framework.errors import ManifestError
-from irmap.framework.mapping.khepera3 import STEP_S
+from irmap.framework.bench import Benchmark, BenchError, Results, pin_one_cpu, progress_bar
+from irmap.framework.paths import shipped
+from irmap.framework.mapping.robot import STEP_S
 
-WORLDS_DIR = Path("deploy") / "worlds"
 DEFAULT_WORLDS = ("demo", "train_square", "test_unstructured")
 #: Variants run one after the other, each for this many simulated seconds at a time.
 TURN_S = 1.0
@@ -57,12 +56,11 @@ def resolve_world(name: str) -> Path:
     path = Path(name)
     if path.suffix in (".yaml", ".yml") and path.is_file():
         return path
-    for root in (Path.cwd(), Path(__file__).resolve().parents[1]):
-        candidate = root / WORLDS_DIR / f"{name}.yaml"
-        if candidate.is_file():
-            return candidate
-    raise ManifestError(f"bench sim: no world {name!r}",
-                        [f"give a world file or one of the names in {WORLDS_DIR}/ (e.g. {', '.join(DEFAULT_WORLDS)})"])
+    candidate = shipped(f"worlds/{name}.yaml")
+    if candidate.is_file():
+        return candidate
+    known = ", ".join(sorted(p.stem for p in candidate.parent.glob("*.yaml")))
+    raise BenchError(f"bench: no world {name!r}", [f"give a world file (.yaml) or a shipped world's name: {known}"])
 
 
 def _make(world, seed: int, v: Variant):
@@ -154,40 +152,56 @@ def breakdown(world, duration_s: float, seed: int = 0) -> tuple[dict[str, float]
     return {k: v / n for k, v in acc.items()}, total / n
 
 
-def cmd_bench_sim(args: argparse.Namespace) -> int:
+def cmd_bench_sim(args: argparse.Namespace) -> Results:
     from irmap.framework.mapping.world import load_world
 
-    if args.duration <= 0:
-        raise ManifestError("bench sim: --duration must be > 0")
+    if not args.duration > 0:
+        raise BenchError("bench sim: --duration must be > 0")
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
-        raise ManifestError(f"bench sim: unknown variant(s) {', '.join(unknown)}",
-                            [f"known: {', '.join(VARIANTS)}"])
+        raise BenchError(f"bench sim: unknown variant(s) {', '.join(unknown)}", [f"known: {', '.join(VARIANTS)}"])
     names = list(dict.fromkeys(["default", *args.variants]))  # the default first: ratios are to it
     variants = [VARIANTS[n] for n in names]
     worlds = [(name, load_world(resolve_world(name))) for name in args.worlds]
     cpu = pin_one_cpu() if args.pin else None
-    print(f"irmap bench sim: {args.duration:g} simulated s per run, seed {args.seed}, "
-          f"{'pinned to CPU ' + str(cpu) if cpu is not None else 'not pinned'}, "
-          f"{os.cpu_count()} CPUs on this machine; RTF = simulated s / wall s")
-    for v in variants:
-        print(f"  {v.name:<10} {v.what}")
-    width = max(len(n) for n, _ in worlds)
-    print(f"\n{'world':<{width}}  " + "  ".join(f"{n:>13}" for n in names))
-    for name, world in worlds:
-        rtf = measure(world, variants, args.duration, args.seed)
-        base = rtf["default"]
-        cells = [f"{rtf[n]:6.1f} ({rtf[n] / base:4.2f})" for n in names]
-        print(f"{name:<{width}}  " + "  ".join(f"{c:>13}" for c in cells), flush=True)
-    print("cells: RTF (ratio to default)")
-    if args.breakdown:
-        name, world = worlds[0]
-        parts, total = breakdown(world, args.duration, args.seed)
-        print(f"\nwhere a default step's time goes ({name}, {total * 1e6:.0f} us a step, "
-              f"RTF {STEP_S / total:.0f} with the timers):")
-        for key, sec in parts.items():
-            print(f"  {key:<30} {sec * 1e6:7.1f} us  {sec / total:6.1%}")
-    return 0
+    figures: dict = {
+        "duration_s": args.duration, "seed": args.seed, "pinned_cpu": cpu, "cpus": os.cpu_count(),
+        "variants": [{"name": v.name, "what": v.what} for v in variants], "worlds": [], "breakdown": None}
+    with progress_bar(len(worlds) + bool(args.breakdown), "bench sim", "world", quiet=args.quiet) as bar:
+        for name, world in worlds:
+            rtf = measure(world, variants, args.duration, args.seed)
+            figures["worlds"].append({"world": name, "rtf": rtf, "ratio": {n: rtf[n] / rtf["default"] for n in names}})
+            bar.update(1)
+        if args.breakdown:
+            name, world = worlds[0]
+            parts, total = breakdown(world, args.duration, args.seed)
+            figures["breakdown"] = {"world": name, "step_us": total * 1e6, "rtf": STEP_S / total,
+                                    "parts": [{"part": k, "us": sec * 1e6, "share": sec / total}
+                                              for k, sec in parts.items()]}
+            bar.update(1)
+    return Results(figures, table(figures))
+
+
+def table(f: dict) -> list[str]:
+    """The printed text of ``irmap bench sim``, from its figures."""
+    names = [v["name"] for v in f["variants"]]
+    cpu = f["pinned_cpu"]
+    lines = [f"irmap bench sim: {f['duration_s']:g} simulated s per run, seed {f['seed']}, "
+             f"{'pinned to CPU ' + str(cpu) if cpu is not None else 'not pinned'}, "
+             f"{f['cpus']} CPUs on this machine; RTF = simulated s / wall s"]
+    lines += [f"  {v['name']:<10} {v['what']}" for v in f["variants"]]
+    width = max(len(w["world"]) for w in f["worlds"])
+    lines.append(f"\n{'world':<{width}}  " + "  ".join(f"{n:>13}" for n in names))
+    for w in f["worlds"]:
+        cells = [f"{w['rtf'][n]:6.1f} ({w['ratio'][n]:4.2f})" for n in names]
+        lines.append(f"{w['world']:<{width}}  " + "  ".join(f"{c:>13}" for c in cells))
+    lines.append("cells: RTF (ratio to default)")
+    if f["breakdown"]:
+        b = f["breakdown"]
+        lines.append(f"\nwhere a default step's time goes ({b['world']}, {b['step_us']:.0f} us a step, "
+                     f"RTF {b['rtf']:.0f} with the timers):")
+        lines += [f"  {p['part']:<30} {p['us']:7.1f} us  {p['share']:6.1%}" for p in b["parts"]]
+    return lines
 
 
 def add_arguments(s: argparse.ArgumentParser) -> None:

@@ -39,11 +39,10 @@ from pathlib import Path
 
 import numpy as np
 
-from irmap.framework.bench import Benchmark, pin_one_cpu, progress_bar
-from irmap.framework.errors import ManifestError
-from irmap.framework.mapping.khepera3 import PAPER_RESOLUTION, STEP_S
-
-MODELS_DIR = Path(__file__).resolve().parent / "models"
+from irmap.framework.bench import Benchmark, BenchError, Results, pin_one_cpu, progress_bar
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import STEP_S
+from irmap.learners_onnx.evaluate import DEFAULT_MODELS, MODELS_DIR
 DEFAULT_WORLD = "test_unstructured"
 DEFAULT_DURATION_S = 60.0
 DEFAULT_SEED = 1
@@ -53,13 +52,13 @@ WARMUP_SCANS = 20
 AIM_MS = {"nb": 1.0, "dt": 1.0, "nn": 1.0, "nn_plus": 1.0, "ada": 5.0}
 
 
-def record_scans(world, duration_s: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def record_scans(world, duration_s: float, seed: int, *, quiet: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """IR readings float32[S, 9] and true poses float64[S, 3] of every scan of one simulated run."""
     from irmap.sim_pybullet.simulation import Simulation
 
     n = max(1, int(round(duration_s / STEP_S)))
     ir, pose = np.zeros((n, 9), np.float32), np.zeros((n, 3), np.float64)
-    with Simulation(world, seed) as sim, progress_bar(n, "simulating", "scan") as bar:
+    with Simulation(world, seed) as sim, progress_bar(n, "simulating", "scan", quiet=quiet) as bar:
         for k in range(n):
             s = sim.step()
             ir[k], pose[k] = s.ir, s.pose_true
@@ -80,15 +79,13 @@ def resolve_models(names: list[str]) -> list[tuple[str, Path]]:
             missing.append(name)
     if missing:
         shipped = ", ".join(p.stem for p in sorted(MODELS_DIR.glob("*.onnx")))
-        raise ManifestError(f"bench learners: no model {', '.join(map(repr, missing))}",
-                            [f"give an .onnx file or a shipped model's name ({shipped})"])
+        raise BenchError(f"bench: no model {', '.join(map(repr, missing))}",
+                         [f"give an .onnx file or a shipped model's name ({shipped})"])
     return out
 
 
 def shipped_models() -> list[str]:
     """The shipped models' names: ``irmap evaluate``'s order first, then any other file, by name."""
-    from irmap.learners_onnx.evaluate import DEFAULT_MODELS
-
     have = {p.stem for p in MODELS_DIR.glob("*.onnx")}
     return [m for m in DEFAULT_MODELS if m in have] + sorted(have - set(DEFAULT_MODELS))
 
@@ -113,8 +110,8 @@ def _one_step(model, cells_in_range, ir, pose, resolution: float) -> tuple[float
     return t1 - t0, t2 - t1, len(cells)
 
 
-def measure(models: dict, ir: np.ndarray, pose: np.ndarray,
-            resolution: float = PAPER_RESOLUTION) -> tuple[dict[str, Timings], np.ndarray]:
+def measure(models: dict, ir: np.ndarray, pose: np.ndarray, resolution: float = PAPER_RESOLUTION, *,
+            quiet: bool = False) -> tuple[dict[str, Timings], np.ndarray]:
     """Each model's timings on every scan, in turns; and the cells per scan."""
     from irmap.learners_onnx.features import cells_in_range
 
@@ -124,7 +121,7 @@ def measure(models: dict, ir: np.ndarray, pose: np.ndarray,
             _one_step(models[name], cells_in_range, ir[k], pose[k], resolution)
     out = {name: Timings() for name in names}
     cells = np.zeros(len(ir), np.int64)
-    with progress_bar(len(ir) * len(names), "learners", "step") as bar:
+    with progress_bar(len(ir) * len(names), "learners", "step", quiet=quiet) as bar:
         for k in range(len(ir)):
             r = k % len(names)
             for name in names[r:] + names[:r]:
@@ -135,66 +132,81 @@ def measure(models: dict, ir: np.ndarray, pose: np.ndarray,
     return out, cells
 
 
-def _ms(a) -> tuple[float, float]:
+def _ms(a) -> dict[str, float]:
     a = np.asarray(a, dtype=np.float64) * 1e3
-    return float(np.median(a)), float(np.percentile(a, 99))
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
 
 
-def table(timings: dict[str, Timings], models: dict, cells: np.ndarray) -> list[str]:
-    """The printed table, one line per model; ratios to the first model."""
+def summary(timings: dict[str, Timings], models: dict, cells: np.ndarray) -> list[dict]:
+    """Per model, the figures of its row (ms; the step's ratio is to the first model's median step)."""
     from irmap.learners_onnx.evaluate import PAPER
 
-    names = list(timings)
-    ref = names[0]
-    ref_step = _ms(timings[ref].step())[0]
+    rows = []
+    for name, t in timings.items():
+        m, step = models[name], _ms(t.step())
+        paper = PAPER.get(name)
+        rows.append({"name": name, "feature_set": m.feature_set.name, "feature_version": m.feature_set.version,
+                     "cells_per_scan": float(np.median(cells)), "features_ms": _ms(t.features),
+                     "inference_ms": _ms(t.inference), "step_ms": step, "aim_ms": AIM_MS.get(name),
+                     "paper_step_s": None if paper is None else paper[4],
+                     "paper_over_step": None if paper is None else paper[4] * 1e3 / step["median"]})
+    for r in rows:
+        r["step_ratio"] = r["step_ms"]["median"] / rows[0]["step_ms"]["median"]
+    return rows
+
+
+def table(rows: list[dict]) -> list[str]:
+    """The printed table, one line per model; ratios to the first model."""
+    ref = rows[0]["name"]
     lines = [f"{'':<8} {'feature':<10} {'cells':>6}  {'features ms':>15}  {'inference ms':>15}  {'step ms':>15}  "
              f"{'step /':>7}  {'aim':>5}  {'paper':>6}  {'paper /':>8}",
              f"{'learner':<8} {'set':<10} {'/scan':>6}  {'median':>7} {'p99':>7}  {'median':>7} {'p99':>7}  "
              f"{'median':>7} {'p99':>7}  {ref:>7}  {'ms':>5}  {'s':>6}  {'step':>8}"]
-    for name in names:
-        t, m = timings[name], models[name]
-        f, i, s = _ms(t.features), _ms(t.inference), _ms(t.step())
-        aim = AIM_MS.get(name)
-        paper = PAPER.get(name)
+    for r in rows:
+        f, i, s = r["features_ms"], r["inference_ms"], r["step_ms"]
+        aim, paper, times = r["aim_ms"], r["paper_step_s"], r["paper_over_step"]
         lines.append(
-            f"{name:<8} {m.feature_set.name + ' v' + str(m.feature_set.version):<10} {np.median(cells):>6.0f}  "
-            f"{f[0]:>7.3f} {f[1]:>7.3f}  {i[0]:>7.3f} {i[1]:>7.3f}  {s[0]:>7.3f} {s[1]:>7.3f}  "
-            f"{s[0] / ref_step:>7.2f}  {'-' if aim is None else f'<{aim:g}':>5}  "
-            f"{'-' if paper is None else f'{paper[4]:.2f}':>6}  "
-            f"{'-' if paper is None else f'{paper[4] * 1e3 / s[0]:.0f}x':>8}")
+            f"{r['name']:<8} {r['feature_set'] + ' v' + str(r['feature_version']):<10} {r['cells_per_scan']:>6.0f}  "
+            f"{f['median']:>7.3f} {f['p99']:>7.3f}  {i['median']:>7.3f} {i['p99']:>7.3f}  "
+            f"{s['median']:>7.3f} {s['p99']:>7.3f}  {r['step_ratio']:>7.2f}  "
+            f"{'-' if aim is None else f'<{aim:g}':>5}  {'-' if paper is None else f'{paper:.2f}':>6}  "
+            f"{'-' if times is None else f'{times:.0f}x':>8}")
     return lines
 
 
-def cmd_bench_learners(args: argparse.Namespace) -> int:
+def cmd_bench_learners(args: argparse.Namespace) -> Results:
     import onnxruntime as ort
 
-    from irmap.learners_onnx.contract import load_model
-    from irmap.sim_pybullet.bench import resolve_world
+    from irmap.benchmarks.sim import resolve_world
     from irmap.framework.mapping.world import load_world
+    from irmap.learners_onnx.contract import load_model
 
     if not args.duration > 0:
-        raise ManifestError("bench learners: --duration must be > 0")
+        raise BenchError("bench learners: --duration must be > 0")
     chosen = resolve_models(args.models or shipped_models())
     if not chosen:
-        raise ManifestError(f"bench learners: no model to measure in {MODELS_DIR}", ["give --models FILE.onnx"])
+        raise BenchError(f"bench learners: no model to measure in {MODELS_DIR}", ["give --models FILE.onnx"])
     world_path = resolve_world(args.world)
     cpu = pin_one_cpu() if args.pin else None
     models = {name: load_model(path, resolution=PAPER_RESOLUTION) for name, path in chosen}
     opts = next(iter(models.values()))._session.get_session_options()
-    ir, pose = record_scans(load_world(world_path), args.duration, args.seed)
-    print(f"irmap bench learners: {len(ir)} scans of {world_path.stem} ({args.duration:g} simulated s, seed "
-          f"{args.seed}), every model on every scan in turns; "
-          f"{'pinned to CPU ' + str(cpu) if cpu is not None else 'not pinned'}, {os.cpu_count()} CPUs on this "
-          f"machine; onnxruntime {ort.__version__} as load_model sets it up (intra-op threads "
-          f"{opts.intra_op_num_threads}, inter-op {opts.inter_op_num_threads})", flush=True)
-    timings, cells = measure(models, ir, pose, PAPER_RESOLUTION)
-    print()
-    for line in table(timings, models, cells):
-        print(line)
-    print(f"features: cells_in_range + FeatureSet.compute; inference: one ServedModel.predict; step: both "
-          f"(onnx_learner's step_ms). step / {next(iter(models))}: ratio of median steps; aim: issue #4, median "
-          f"step; paper: Table 2's time step (s); paper / step: how many times ours")
-    return 0
+    ir, pose = record_scans(load_world(world_path), args.duration, args.seed, quiet=args.quiet)
+    timings, cells = measure(models, ir, pose, PAPER_RESOLUTION, quiet=args.quiet)
+    f = {"world": world_path.stem, "duration_s": args.duration, "seed": args.seed, "scans": len(ir),
+         "pinned_cpu": cpu, "cpus": os.cpu_count(),
+         "onnxruntime": {"version": ort.__version__, "intra_op_threads": opts.intra_op_num_threads,
+                         "inter_op_threads": opts.inter_op_num_threads},
+         "models": summary(timings, models, cells)}
+    f["reference"] = f["models"][0]["name"]
+    lines = [f"irmap bench learners: {f['scans']} scans of {f['world']} ({f['duration_s']:g} simulated s, seed "
+             f"{f['seed']}), every model on every scan in turns; "
+             f"{'pinned to CPU ' + str(cpu) if cpu is not None else 'not pinned'}, {f['cpus']} CPUs on this "
+             f"machine; onnxruntime {ort.__version__} as load_model sets it up (intra-op threads "
+             f"{opts.intra_op_num_threads}, inter-op {opts.inter_op_num_threads})", "", *table(f["models"]),
+             f"features: cells_in_range + FeatureSet.compute; inference: one ServedModel.predict; step: both "
+             f"(onnx_learner's step_ms). step / {f['reference']}: ratio of median steps; aim: issue #4, median "
+             f"step; paper: Table 2's time step (s); paper / step: how many times ours"]
+    return Results(f, lines)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
