@@ -32,6 +32,7 @@ from pathlib import Path
 import zenoh
 
 from irmap.framework.errors import BusError, IrmapError
+from irmap.framework.tls import TlsFiles
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +110,7 @@ class Credentials:
 
 
 def _config(mode: str, listen: list[str], connect: list[str], config_file: Path | None,
-            auth: Credentials | None = None, dictionary: Path | None = None) -> zenoh.Config:
+            auth: Credentials | None = None, dictionary: Path | None = None, tls: TlsFiles | None = None) -> zenoh.Config:
     try:
         conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
@@ -137,6 +138,8 @@ def _config(mode: str, listen: list[str], connect: list[str], config_file: Path 
     except Exception:  # its message could quote the password: say only where
         raise BusError("cannot set transport/auth/usrpwd in the Zenoh configuration",
                        ["is bus.zenoh_config a Zenoh 1.x configuration?"]) from None
+    if tls is not None:  # every tls/ link: this host's certificate, and only the session CA's peers
+        tls.insert_into(conf)
     return conf
 
 
@@ -165,11 +168,12 @@ class Bus:
 
     @classmethod
     def router(cls, listen: list[str], connect: list[str] = (), config_file: Path | None = None,
-               auth: Credentials | None = None) -> Bus:
-        """A router; with ``auth`` it accepts only sessions that present it, and presents it to ``connect``."""
+               auth: Credentials | None = None, tls: TlsFiles | None = None) -> Bus:
+        """A router; with ``auth`` it accepts only sessions that present it, and presents it to ``connect``;
+        with ``tls`` its ``tls/`` links verify both ends against the session CA (framework/tls.py)."""
         label = f"router on {', '.join(listen)}"
         if auth is None:
-            return cls(_config("router", list(listen), list(connect), config_file), label)
+            return cls(_config("router", list(listen), list(connect), config_file, tls=tls), label)
         # Zenoh takes the accepted users from a file only. It reads it once, while
         # the session opens: the file lives in a private temporary folder (0700,
         # the file 0600) for that long, and never in the output folder.
@@ -178,20 +182,25 @@ class Bus:
             fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
             with os.fdopen(fd, "w") as f:
                 f.write(f"{auth.user}:{auth.password}\n")
-            return cls(_config("router", list(listen), list(connect), config_file, auth, dictionary), label,
+            return cls(_config("router", list(listen), list(connect), config_file, auth, dictionary, tls), label,
                        ["bus.connect: do those routers belong to this session, with its credentials?"]
                        if connect else [])
 
     @classmethod
     def client(cls, connect: list[str], config_file: Path | None = None, auth: Credentials | None = None,
-               *, auth_from_env: bool = False) -> Bus:
+               *, auth_from_env: bool = False, tls: TlsFiles | None = None) -> Bus:
         """A client of ``connect``, presenting ``auth`` (or, with ``auth_from_env``, what the launcher
-        put in this process's environment: see :meth:`Credentials.take_from_env`)."""
+        put in this process's environment: see :meth:`Credentials.take_from_env`) and, on ``tls/``
+        links, ``tls``'s certificate."""
         if auth_from_env:
             auth = Credentials.take_from_env()
-        return cls(_config("client", [], list(connect), config_file, auth), f"client of {', '.join(connect)}",
-                   ["is the session still running? Its router accepts only clients with the session's "
-                    "credentials (docs/protocol.md, Authentication)" + ("" if auth else ": none were given")])
+        hints = ["is the session still running? Its router accepts only clients with the session's "
+                 "credentials (docs/protocol.md, Authentication)" + ("" if auth else ": none were given")]
+        if any(ep.startswith("tls/") for ep in connect):
+            hints.append("its tls/ links accept only a certificate of the session CA (bus.tls, irmap certs init)"
+                         + ("" if tls else ": none was given"))
+        return cls(_config("client", [], list(connect), config_file, auth, tls=tls),
+                   f"client of {', '.join(connect)}", hints)
 
     def _call(self, what: str, key: str, fn, *args, **kwargs):
         """Zenoh errors (a malformed key expression, a closed session) as BusError."""

@@ -197,7 +197,7 @@ def session_client(name: str | None) -> tuple[Bus, SessionEntry]:
 
     entry = find(name)
     try:
-        return Bus.client(entry.endpoints, auth=entry.credentials), entry
+        return Bus.client(entry.endpoints, auth=entry.credentials, tls=entry.tls_files), entry
     except BusError as exc:
         if not pid_alive(entry.pid):
             raise LaunchError(f"session {entry.session!r} has ended",
@@ -299,6 +299,31 @@ def cmd_completion(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_certs_init(args: argparse.Namespace) -> int:
+    from irmap.framework.tls import init_certs
+
+    names: dict[str, list[str]] = {}
+    hosts = []
+    for item in args.host:
+        host, _, addrs = item.partition("=")
+        hosts.append(host)
+        names[host] = [a for a in addrs.split(",") if a]
+    made = init_certs(args.dir, hosts, names=names, days=args.days)
+    if not args.quiet:
+        print(f"{args.dir}: session CA ca.pem (its key ca.key stays here, 0600) and, per host, <host>.pem and "
+              f"<host>.key (0600): {', '.join(made)}")
+        for host, f in made.items():
+            print(f"  {host}: bus: {{tls: {{ca: {f.ca}, cert: {f.cert}, key: {f.key}}}}}")
+    return 0
+
+
+CERTS_EPILOG = """example: three hosts, the base one reached at 10.0.0.1 and base.lab
+  irmap certs init certs --host base=10.0.0.1,base.lab --host edge=10.0.0.2 --host robot=10.0.0.3
+then give each host ca.pem, its own .pem and .key (never ca.key) and name them in
+its manifest: bus: {listen: [tls/0.0.0.0:7447], tls: {ca: ..., cert: ..., key: ...}}
+"""
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -376,6 +401,23 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog=COMPLETION_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("shell", choices=SHELLS, help="the shell to write the script for")
     p.set_defaults(func=cmd_completion)
+
+    p = sub.add_parser("certs", help="make the TLS certificates of a session's hosts",
+                       description="TLS with mutual authentication for a session over several hosts: a session "
+                                   "certificate authority and a key and certificate per host. A peer without a "
+                                   "certificate the session CA signed is refused.")
+    certs = p.add_subparsers(dest="certs_command", metavar="ACTION", required=True)
+    c = certs.add_parser("init", help="a session CA and a key and certificate per host, in DIR",
+                         description="Make DIR (0700) with ca.pem, ca.key and per host NAME.pem and NAME.key "
+                                     "(keys 0600). A host's certificate names the host, localhost and the "
+                                     "loopback addresses, and the addresses given after '='. Refuses a DIR "
+                                     "that holds a CA already.",
+                         epilog=CERTS_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("dir", type=Path, help="folder to write (made if missing)")
+    c.add_argument("--host", action="append", required=True, metavar="NAME[=ADDR,...]",
+                   help="a host of the session and the DNS names or IP addresses it is reached at (repeatable)")
+    c.add_argument("--days", type=int, default=365, help="how long the certificates are valid (default 365)")
+    c.set_defaults(func=cmd_certs_init)
 
     for ep in entry_points(group=COMMANDS_GROUP):
         try:

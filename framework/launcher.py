@@ -368,8 +368,10 @@ class Launcher:
         self.auth, joins = credentials_for(m.session, m.bus.connect)
         # Register first: a launch refused as "already running" touches nothing,
         # not even the output folder that the running session may be using.
+        tls = m.bus.tls_files()
         entry_path = register(SessionEntry(m.session, self.endpoints, os.getpid(), str(self.out_dir), m.file,
-                                           auth=self.auth.to_dict(), joined=joins))
+                                           auth=self.auth.to_dict(), joined=joins,
+                                           tls={k: str(v) for k, v in vars(tls).items()} if tls else None))
         old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
         def on_signal(signum: int, _frame: object) -> None:
@@ -389,7 +391,7 @@ class Launcher:
             for f in [*run_dir.glob("*.hb.json"), *(self.out_dir / "logs").glob("*.log")]:
                 f.unlink(missing_ok=True)  # a node's log holds its run: its restarts append, a new run starts anew
             zcfg = Path(m.bus.zenoh_config) if m.bus.zenoh_config else None
-            self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth)
+            self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=m.bus.tls_files())
         except BaseException:
             entry_path.unlink(missing_ok=True)
             for s, h in old_handlers.items():
@@ -405,6 +407,7 @@ class Launcher:
                     continue
                 run = RunSpec(session=m.session, name=name, kind=spec.kind, config=m.configs[name].model_dump(mode="json"),
                               connect=connect, zenoh_config=str(zcfg) if zcfg else None,
+                              tls={k: str(v) for k, v in vars(m.bus.tls_files()).items()} if m.bus.tls else None,
                               out_dir=str(self.out_dir), log_level=self.log_level)
                 path = run_dir / f"{name}.json"
                 path.write_text(run.model_dump_json(indent=2))

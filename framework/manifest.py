@@ -34,6 +34,34 @@ from irmap.framework.yamlconf import apply_override, load_yaml, problems_from, v
 
 
 
+#: Endpoint hosts that are this machine only: a plaintext link to one of them never leaves it.
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]", "::1")
+
+
+def _private_key(path: Path) -> Path:
+    from irmap.framework.tls import check_private
+
+    try:
+        check_private(path)
+    except ManifestError as exc:
+        raise ValueError(f"{exc.headline}: {'; '.join(exc.problems)}") from None
+    return path
+
+
+class TlsSpec(BaseModel):
+    """This host's TLS files, made by ``irmap certs init`` (framework/tls.py): every ``tls/`` link of the
+    session verifies both ends against ``ca``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    #: the session CA's certificate (``ca.pem``)
+    ca: Annotated[pydantic.FilePath, InFile]
+    #: this host's certificate (``<host>.pem``)
+    cert: Annotated[pydantic.FilePath, InFile]
+    #: this host's private key (``<host>.key``): readable by its owner only, or it is refused
+    key: Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_private_key)]
+
+
 class BusSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -43,6 +71,11 @@ class BusSpec(BaseModel):
     connect: list[str] = Field(default_factory=list)
     #: a Zenoh configuration file (json5) to start from
     zenoh_config: Annotated[pydantic.FilePath, InFile] | None = None
+    #: TLS with mutual authentication for the ``tls/`` endpoints (docs/protocol.md, "TLS")
+    tls: TlsSpec | None = None
+    #: allow a plaintext endpoint (tcp, udp, ws) off loopback: anyone on that network then reads the
+    #: session's traffic and may impersonate its hosts' addresses; say so explicitly, or use tls/
+    allow_plaintext: bool = False
 
     @pydantic.field_validator("listen", "connect")
     @classmethod
@@ -51,6 +84,27 @@ class BusSpec(BaseModel):
             if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+", ep):
                 raise ValueError(f"{ep!r} is not a Zenoh endpoint (e.g. tcp/127.0.0.1:7447)")
         return eps
+
+    @pydantic.model_validator(mode="after")
+    def _secure(self) -> BusSpec:
+        plain = [ep for ep in [*self.listen, *self.connect]
+                 if ep.split("/", 1)[0] in ("tcp", "udp", "ws")
+                 and ep.split("/", 1)[1].rsplit(":", 1)[0].split("#")[0] not in LOOPBACK_HOSTS]
+        if plain and not self.allow_plaintext:
+            raise ValueError(f"plaintext endpoint(s) off loopback: {', '.join(plain)}: use tls/ with bus.tls "
+                             f"(irmap certs init), or set bus.allow_plaintext: true to accept that anyone on "
+                             f"that network reads and can forge the session's traffic")
+        secure = [ep for ep in [*self.listen, *self.connect] if ep.split("/", 1)[0] in ("tls", "quic")]
+        if secure and self.tls is None:
+            raise ValueError(f"{', '.join(secure)}: a tls/ endpoint needs bus.tls (the session CA, this host's "
+                             f"certificate and key: irmap certs init DIR --host NAME)")
+        return self
+
+    def tls_files(self):
+        """This host's :class:`~irmap.framework.tls.TlsFiles`, or None without bus.tls."""
+        from irmap.framework.tls import TlsFiles
+
+        return None if self.tls is None else TlsFiles(self.tls.ca, self.tls.cert, self.tls.key)
 
 
 class RestartSpec(BaseModel):

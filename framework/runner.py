@@ -134,7 +134,11 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
     config = node_cls.Config.model_validate(spec.config)
     out_dir = Path(spec.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    bus = Bus.client(spec.connect, Path(spec.zenoh_config) if spec.zenoh_config else None, auth_from_env=True)
+    from irmap.framework.tls import TlsFiles
+
+    tls = TlsFiles(**{k: Path(v) for k, v in spec.tls.items()}) if spec.tls else None
+    bus = Bus.client(spec.connect, Path(spec.zenoh_config) if spec.zenoh_config else None, auth_from_env=True,
+                     tls=tls)
     ctx = NodeContext(session=spec.session, name=spec.name, kind=spec.kind, bus=bus, out_dir=out_dir, log=log,
                       stop_event=stop_event)
 

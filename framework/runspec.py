@@ -19,5 +19,7 @@ class RunSpec(pydantic.BaseModel):
     config: dict
     connect: list[str]
     zenoh_config: str | None = None
+    #: the host's TLS files (paths only: framework/tls.py), for a session whose router listens on tls/
+    tls: dict[str, str] | None = None
     out_dir: str
     log_level: str = "INFO"

@@ -82,6 +82,14 @@ class SessionEntry:
     auth: dict[str, str] | None = field(default=None, repr=False)
     #: this launcher runs part of a session whose router another launcher opened (``bus.connect``)
     joined: bool = False
+    #: the paths of the host's TLS files (``ca``, ``cert``, ``key``) when the router listens on tls/
+    tls: dict[str, str] | None = None
+
+    @property
+    def tls_files(self):
+        from irmap.framework.tls import TlsFiles
+
+        return TlsFiles(**{k: Path(v) for k, v in self.tls.items()}) if self.tls else None
 
     @property
     def credentials(self) -> Credentials | None:

@@ -1,0 +1,128 @@
+"""TLS with mutual authentication: ``irmap certs init``, real Zenoh links that refuse a peer without a
+certificate of the session CA, manifests that refuse plaintext off loopback and readable keys, and a
+whole session over TLS."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from irmap.framework.bus import Bus, free_port
+from irmap.framework.errors import ManifestError
+from irmap.framework.manifest import load_manifest
+from irmap.framework.tls import init_certs
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("tls")
+    return init_certs(base / "session", ["base", "robot"]), init_certs(base / "other", ["robot"])
+
+
+def _client_conf(port: int, tls) -> zenoh.Config:
+    """A client that gives up after 2 s (the Bus's clients retry for 10)."""
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+    c.insert_json5("connect/timeout_ms", "2000")
+    if tls is not None:
+        tls.insert_into(c)
+    return c
+
+
+def test_certs_init_keeps_every_key_its_owners_and_overwrites_nothing(tmp_path):
+    out = tmp_path / "c"
+    r = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "certs", "init", str(out), "--host",
+                        "base=10.0.0.1,base.lab", "--host", "robot"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert stat.S_IMODE(out.stat().st_mode) == 0o700
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in out.iterdir()}
+    assert {n: m for n, m in modes.items() if n.endswith(".key")} == {"ca.key": 0o600, "base.key": 0o600,
+                                                                      "robot.key": 0o600}
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((out / "base.pem").read_bytes())
+    alt = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {"base", "localhost", "base.lab"} <= set(alt.get_values_for_type(x509.DNSName))
+    assert {str(a) for a in alt.get_values_for_type(x509.IPAddress)} >= {"10.0.0.1", "127.0.0.1"}
+    before = (out / "ca.key").read_bytes()
+    again = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "certs", "init", str(out), "--host", "x"],
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "holds a session CA already" in again.stderr and again.stdout == ""
+    assert (out / "ca.key").read_bytes() == before
+
+
+def test_a_tls_router_admits_the_session_ca_s_hosts_only(certs):
+    session, other = certs
+    port = free_port("127.0.0.1")
+    got = []
+    with Bus.router([f"tls/localhost:{port}"], tls=session["base"]) as router:
+        router.subscribe("t/**", lambda s: got.append(s.payload))
+        with Bus.client([f"tls/localhost:{port}"], tls=session["robot"]) as ok:
+            deadline = time.monotonic() + 10
+            while not got and time.monotonic() < deadline:
+                ok.publish("t/ok", b"from robot", "text/plain")
+                time.sleep(0.2)
+        assert got and got[0] == b"from robot"
+        n = len(got)
+        # no certificate, or one another CA signed: refused at the handshake, nothing delivered
+        for label, tls in (("no certificate", None), ("another CA's", other["robot"])):
+            conf = _client_conf(port, tls)
+            if tls is None:
+                conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(session["robot"].ca)))
+            with pytest.raises(Exception, match="Unable to connect"):
+                zenoh.open(conf)
+        time.sleep(0.3)
+        assert len(got) == n
+
+
+def _manifest(tmp_path: Path, bus: dict) -> Path:
+    path = tmp_path / "m.yaml"
+    path.write_text(json.dumps({"session": "tls", "bus": bus, "nodes": {"sim": {
+        "kind": "sim", "ends_session": True,
+        "config": {"world": str(REPO / "deploy/worlds/demo.yaml"), "duration_s": 2, "consumers": ["classic", "grid"]}},
+        "classic": {"kind": "classic"},
+        "grid": {"kind": "grid", "config": {"learners": ["classic"]}}}}))
+    return path
+
+
+def test_a_manifest_refuses_plaintext_off_loopback_tls_without_files_and_a_readable_key(tmp_path, certs):
+    session, _ = certs
+    with pytest.raises(ManifestError, match=r"plaintext endpoint\(s\) off loopback: tcp/0.0.0.0:7447"):
+        load_manifest(_manifest(tmp_path, {"listen": ["tcp/0.0.0.0:7447"]}))
+    load_manifest(_manifest(tmp_path, {"listen": ["tcp/0.0.0.0:7447"], "allow_plaintext": True}))
+    with pytest.raises(ManifestError, match="a tls/ endpoint needs bus.tls"):
+        load_manifest(_manifest(tmp_path, {"listen": ["tls/localhost:0"]}))
+    f = session["base"]
+    tls = {"ca": str(f.ca), "cert": str(f.cert), "key": str(f.key)}
+    load_manifest(_manifest(tmp_path, {"listen": ["tls/0.0.0.0:0"], "tls": tls}))
+    leaky = tmp_path / "leaky.key"
+    leaky.write_bytes(f.key.read_bytes())
+    os.chmod(leaky, 0o644)
+    with pytest.raises(ManifestError) as err:
+        load_manifest(_manifest(tmp_path, {"listen": ["tls/localhost:0"], "tls": {**tls, "key": str(leaky)}}))
+    assert "others may read this private key (mode 0644)" in str(err.value) and f"chmod 600 {leaky}" in str(err.value)
+    assert "m.yaml:1 bus.tls.key" in str(err.value)
+
+
+def test_a_session_over_tls_loses_nothing(tmp_path, certs):
+    session, _ = certs
+    f = session["base"]
+    path = _manifest(tmp_path, {"listen": ["tls/localhost:0"],
+                                "tls": {"ca": str(f.ca), "cert": str(f.cert), "key": str(f.key)}})
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(path), "--out", str(out)],
+                       capture_output=True, text=True, timeout=180, env=dict(os.environ, CI="1"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "on tls/localhost:" in r.stdout and "scans published 125; classic: integrated 125, lost 0" in r.stdout
