@@ -114,16 +114,16 @@ def cmd_launch(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.session:
         overrides.append(f"session={args.session}")
-    m = load_manifest(manifest_path(args.manifest), overrides, args.only or [])
+    m = load_manifest(manifest_path(args.manifest), overrides, args.only or [], host=args.host)
     # resolved: the registry then holds an absolute path that other launches can compare with theirs
     out = check_out_dir(args.out or Path("out") / m.session)
     if not args.quiet:
-        return launch(m, out, args.only or [], args.log_level)
+        return launch(m, out, args.only or [], args.log_level, host=args.host)
     # quiet: the session's log lines go nowhere (each node's log is still in DIR/logs), its summary is the result
     from irmap.framework.metrics import summary_line
 
     with progress.stdout_elsewhere(quiet=True):
-        rc = launch(m, out, args.only or [], args.log_level)
+        rc = launch(m, out, args.only or [], args.log_level, host=args.host)
     try:
         print(summary_line(json.loads((out / "metrics.json").read_text())))
     except (OSError, ValueError):
@@ -310,8 +310,8 @@ def cmd_certs_init(args: argparse.Namespace) -> int:
         names[host] = [a for a in addrs.split(",") if a]
     made = init_certs(args.dir, hosts, names=names, days=args.days)
     if not args.quiet:
-        print(f"{args.dir}: session CA ca.pem (its key ca.key stays here, 0600) and, per host, <host>.pem and "
-              f"<host>.key (0600): {', '.join(made)}")
+        print(f"{args.dir}: session CA ca.pem (its key ca.key stays here, 0600), the bus credentials "
+              f"session.credentials (0600) and, per host, <host>.pem and <host>.key (0600): {', '.join(made)}")
         for host, f in made.items():
             print(f"  {host}: bus: {{tls: {{ca: {f.ca}, cert: {f.cert}, key: {f.key}}}}}")
     return 0
@@ -357,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_manifest_args(p)
     p.add_argument("--out", type=Path, help="output folder (default out/<session>)")
     p.add_argument("--only", nargs="+", metavar="NODE", help="start only these nodes (the rest run elsewhere)")
+    p.add_argument("--host", metavar="NAME",
+                   help="a distributed session's host (the manifest's hosts): start its nodes, and its router if it "
+                        "is the base host; run it on each machine, in any order")
     p.add_argument("--session", help="override the session name (to run the same manifest twice at once)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="the nodes' log level (default INFO)")

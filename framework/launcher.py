@@ -22,6 +22,7 @@ At the end the nodes' metrics are merged into ``<out>/metrics.json``.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -37,8 +38,8 @@ from pathlib import Path
 from typing import Any
 
 from irmap.framework import codec
-from irmap.framework.bus import Bus, resolve_listen
-from irmap.framework.errors import DecodeError, ExitCode, LaunchError
+from irmap.framework.bus import Bus, Credentials, resolve_listen
+from irmap.framework.errors import BusError, DecodeError, ExitCode, LaunchError
 from irmap.framework.manifest import Manifest, NodeSpec
 from irmap.framework.messages import Progress, liveliness_key, node_of
 from irmap.framework.metrics import merge_metrics, summary_line
@@ -51,6 +52,8 @@ log = logging.getLogger("launch")
 #: how long nodes may take to announce themselves alive (imports of PyBullet,
 #: ONNX Runtime and Rerun take a few seconds on a loaded 2-core machine)
 ALIVE_TIMEOUT_S = 60.0
+#: How long a host of a distributed session waits for the base host's router to let it in (s).
+JOIN_S = 120.0
 POLL_S = 0.05
 #: how often the hang watchdog reads the nodes' heartbeats (s)
 HANG_CHECK_S = 0.5
@@ -93,9 +96,14 @@ class Child:
 
 
 class Launcher:
-    def __init__(self, manifest: Manifest, out_dir: Path, only: list[str] = (), log_level: str = "INFO"):
+    def __init__(self, manifest: Manifest, out_dir: Path, only: list[str] = (), log_level: str = "INFO",
+                 host: str | None = None):
         self.m = manifest
         self.out_dir = out_dir
+        #: the host of a distributed session this launcher runs (its nodes only), or None
+        self.host = host
+        if host is not None:
+            only = [n for n, s in manifest.nodes.items() if s.host == host]
         self.only = list(only)
         self.log_level = log_level
         self.children: list[Child] = []
@@ -358,17 +366,45 @@ class Launcher:
             time.sleep(POLL_S)
 
     # -- the whole session -----------------------------------------------------
+    def _topology(self):
+        """(listen endpoints, whether this launcher opens the router, the TLS files) of this launcher."""
+        m = self.m
+        if self.host is None:
+            return resolve_listen(m.bus.listen), True, m.bus.tls_files()
+        from irmap.framework.tls import TlsFiles
+
+        spec = m.hosts[self.host]
+        tls = TlsFiles(spec.tls.ca, spec.tls.cert, spec.tls.key) if spec.tls else None
+        if spec.role == "base":
+            return resolve_listen(spec.listen), True, tls
+        return list(spec.connect or m.hosts[m.base_host()].listen), False, tls
+
+    def _join(self, zcfg: Path | None, tls) -> Bus:
+        """A client of the base host's router, which may start after this host: asked again until JOIN_S."""
+        deadline = time.monotonic() + JOIN_S
+        while True:
+            try:
+                return Bus.client(self.endpoints, zcfg, auth=self.auth, tls=tls)
+            except BusError as exc:
+                if time.monotonic() > deadline or self._signal is not None:
+                    raise LaunchError(f"host {self.host}: the base host's router did not let it in within "
+                                      f"{JOIN_S:g} s ({', '.join(self.endpoints)})", exc.problems) from None
+                say("launch", f"host {self.host}: waiting for the base host's router on {', '.join(self.endpoints)}")
+
     def run(self) -> int:
         m = self.m
-        self.endpoints = resolve_listen(m.bus.listen)
+        self.endpoints, opens_router, tls = self._topology()
         from irmap.framework.sessions import credentials_for
 
-        # Fresh bus credentials, or (bus.connect) those of the session this launcher joins:
-        # its router accepts only them; the registry entry (0600) and the nodes' environment carry them.
-        self.auth, joins = credentials_for(m.session, m.bus.connect)
+        if m.bus.credentials is not None:
+            # a distributed session: every host presents the credentials of the file the manifest names
+            self.auth, joins = Credentials.from_dict(json.loads(m.bus.credentials.read_text())), not opens_router
+        else:
+            # Fresh bus credentials, or (bus.connect) those of the session this launcher joins:
+            # its router accepts only them; the registry entry (0600) and the nodes' environment carry them.
+            self.auth, joins = credentials_for(m.session, m.bus.connect)
         # Register first: a launch refused as "already running" touches nothing,
         # not even the output folder that the running session may be using.
-        tls = m.bus.tls_files()
         entry_path = register(SessionEntry(m.session, self.endpoints, os.getpid(), str(self.out_dir), m.file,
                                            auth=self.auth.to_dict(), joined=joins,
                                            tls={k: str(v) for k, v in vars(tls).items()} if tls else None))
@@ -391,7 +427,10 @@ class Launcher:
             for f in [*run_dir.glob("*.hb.json"), *(self.out_dir / "logs").glob("*.log")]:
                 f.unlink(missing_ok=True)  # a node's log holds its run: its restarts append, a new run starts anew
             zcfg = Path(m.bus.zenoh_config) if m.bus.zenoh_config else None
-            self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=m.bus.tls_files())
+            if opens_router:
+                self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls)
+            else:  # another host of the session: a client of the base host's router, as its nodes are
+                self.bus = self._join(zcfg, tls)
         except BaseException:
             entry_path.unlink(missing_ok=True)
             for s, h in old_handlers.items():
@@ -407,7 +446,7 @@ class Launcher:
                     continue
                 run = RunSpec(session=m.session, name=name, kind=spec.kind, config=m.configs[name].model_dump(mode="json"),
                               connect=connect, zenoh_config=str(zcfg) if zcfg else None,
-                              tls={k: str(v) for k, v in vars(m.bus.tls_files()).items()} if m.bus.tls else None,
+                              tls={k: str(v) for k, v in vars(tls).items()} if tls else None,
                               out_dir=str(self.out_dir), log_level=self.log_level)
                 path = run_dir / f"{name}.json"
                 path.write_text(run.model_dump_json(indent=2))
@@ -474,5 +513,6 @@ class Launcher:
         return merge_metrics(self.out_dir, self.m.session, nodes, warn=lambda line: say("launch", line))
 
 
-def launch(manifest: Manifest, out_dir: Path, only: list[str] = (), log_level: str = "INFO") -> int:
-    return Launcher(manifest, out_dir, only, log_level).run()
+def launch(manifest: Manifest, out_dir: Path, only: list[str] = (), log_level: str = "INFO",
+           host: str | None = None) -> int:
+    return Launcher(manifest, out_dir, only, log_level, host).run()

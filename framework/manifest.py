@@ -62,6 +62,47 @@ class TlsSpec(BaseModel):
     key: Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_private_key)]
 
 
+def _check_endpoints(endpoints: list[str], tls: TlsSpec | None, allow_plaintext: bool, tls_field: str) -> None:
+    """No plaintext endpoint off loopback unless allowed; a tls/ endpoint only with TLS files."""
+    plain = [ep for ep in endpoints if ep.split("/", 1)[0] in ("tcp", "udp", "ws")
+             and ep.split("/", 1)[1].rsplit(":", 1)[0].split("#")[0] not in LOOPBACK_HOSTS]
+    if plain and not allow_plaintext:
+        raise ValueError(f"plaintext endpoint(s) off loopback: {', '.join(plain)}: use tls/ with {tls_field} "
+                         f"(irmap certs init), or set bus.allow_plaintext: true to accept that anyone on "
+                         f"that network reads and can forge the session's traffic")
+    secure = [ep for ep in endpoints if ep.split("/", 1)[0] in ("tls", "quic")]
+    if secure and tls is None:
+        raise ValueError(f"{', '.join(secure)}: a tls/ endpoint needs {tls_field} (the session CA, this host's "
+                         f"certificate and key: irmap certs init DIR --host NAME)")
+
+
+def _endpoint_list(eps: list[str]) -> list[str]:
+    for ep in eps:
+        if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+", ep):
+            raise ValueError(f"{ep!r} is not a Zenoh endpoint (e.g. tcp/127.0.0.1:7447)")
+    return eps
+
+
+Endpoints = Annotated[list[str], pydantic.AfterValidator(_endpoint_list)]
+
+
+class HostSpec(BaseModel):
+    """One machine of a distributed session (docs/distributed.md): ``irmap launch MANIFEST --host NAME``
+    starts its nodes there."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    #: base: the router that carries the session (and, by convention, the grid and the logger);
+    #: robot: the simulator or the robot's driver; edge: the learners
+    role: Literal["base", "robot", "edge"]
+    #: base only: where its router listens (``:0`` picks a free port)
+    listen: Endpoints = Field(default_factory=list)
+    #: the base router's endpoints as this host reaches them (default: the base host's ``listen``)
+    connect: Endpoints = Field(default_factory=list)
+    #: this host's TLS files (irmap certs init), for its tls/ endpoints
+    tls: TlsSpec | None = None
+
+
 class BusSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -76,28 +117,18 @@ class BusSpec(BaseModel):
     #: allow a plaintext endpoint (tcp, udp, ws) off loopback: anyone on that network then reads the
     #: session's traffic and may impersonate its hosts' addresses; say so explicitly, or use tls/
     allow_plaintext: bool = False
+    #: the session's bus credentials, a file made by ``irmap certs init`` (0600): every host presents them,
+    #: so a restarted host is let back in; without it each launch makes fresh ones (one machine only)
+    credentials: Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_private_key)] | None = None
 
     @pydantic.field_validator("listen", "connect")
     @classmethod
     def _endpoints(cls, eps: list[str]) -> list[str]:
-        for ep in eps:
-            if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+", ep):
-                raise ValueError(f"{ep!r} is not a Zenoh endpoint (e.g. tcp/127.0.0.1:7447)")
-        return eps
+        return _endpoint_list(eps)
 
     @pydantic.model_validator(mode="after")
     def _secure(self) -> BusSpec:
-        plain = [ep for ep in [*self.listen, *self.connect]
-                 if ep.split("/", 1)[0] in ("tcp", "udp", "ws")
-                 and ep.split("/", 1)[1].rsplit(":", 1)[0].split("#")[0] not in LOOPBACK_HOSTS]
-        if plain and not self.allow_plaintext:
-            raise ValueError(f"plaintext endpoint(s) off loopback: {', '.join(plain)}: use tls/ with bus.tls "
-                             f"(irmap certs init), or set bus.allow_plaintext: true to accept that anyone on "
-                             f"that network reads and can forge the session's traffic")
-        secure = [ep for ep in [*self.listen, *self.connect] if ep.split("/", 1)[0] in ("tls", "quic")]
-        if secure and self.tls is None:
-            raise ValueError(f"{', '.join(secure)}: a tls/ endpoint needs bus.tls (the session CA, this host's "
-                             f"certificate and key: irmap certs init DIR --host NAME)")
+        _check_endpoints([*self.listen, *self.connect], self.tls, self.allow_plaintext, "bus.tls")
         return self
 
     def tls_files(self):
@@ -130,6 +161,8 @@ class NodeSpec(BaseModel):
     #: a node with input waiting and no handler returning for this long (or whose process stopped
     #: answering, SIGSTOP) is hung: killed and restarted by its policy (not during setup or a swap)
     hang_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 5.0
+    #: the host it runs on, in a distributed session (``hosts``)
+    host: Name | None = None
     config: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -138,7 +171,41 @@ class Manifest(BaseModel):
 
     session: Name
     bus: BusSpec = Field(default_factory=BusSpec)
+    #: the machines of a distributed session; absent: one machine
+    hosts: dict[Name, HostSpec] = Field(default_factory=dict)
     nodes: Annotated[dict[Name, NodeSpec], Field(min_length=1)]
+
+    @pydantic.model_validator(mode="after")
+    def _topology(self) -> Manifest:
+        if not self.hosts:
+            unplaced = [n for n, s in self.nodes.items() if s.host is not None]
+            if unplaced:
+                raise ValueError(f"nodes {', '.join(unplaced)} name a host, but the manifest lists no hosts")
+            return self
+        bases = [h for h, s in self.hosts.items() if s.role == "base"]
+        if len(bases) != 1:
+            raise ValueError(f"a distributed session has exactly one host of role base (its router), not "
+                             f"{len(bases)}: {', '.join(bases) or 'none'}")
+        base = self.hosts[bases[0]]
+        if not base.listen:
+            raise ValueError(f"hosts.{bases[0]}.listen: the base host's router must listen somewhere the others reach")
+        for name, h in self.hosts.items():
+            if h.role != "base" and h.listen:
+                raise ValueError(f"hosts.{name}.listen: only the base host listens (the others are its clients)")
+            eps = h.listen if h.role == "base" else (h.connect or base.listen)
+            _check_endpoints(eps, h.tls, self.bus.allow_plaintext, f"hosts.{name}.tls")
+        bad = {n: s.host for n, s in self.nodes.items() if s.host not in self.hosts}
+        if bad:
+            raise ValueError("every node runs on a host of the manifest: " + ", ".join(
+                f"nodes.{n}.host is {h!r}" if h else f"nodes.{n} names no host" for n, h in bad.items())
+                + f" (hosts: {', '.join(self.hosts)})")
+        if self.bus.credentials is None:
+            raise ValueError("a distributed session needs bus.credentials (irmap certs init writes "
+                             "session.credentials): every host must present the same ones")
+        return self
+
+    def base_host(self) -> str | None:
+        return next((h for h, s in self.hosts.items() if s.role == "base"), None)
     # filled by load_manifest, not part of the YAML
     _configs: dict[str, BaseModel] = pydantic.PrivateAttr(default_factory=dict)
     _file: str = pydantic.PrivateAttr(default="")
@@ -182,8 +249,9 @@ def _override_paths_from_cwd(data: dict, loc: tuple) -> None:
         cur[loc[-1]] = str(Path(value).resolve())
 
 
-def load_manifest(path: str | Path, overrides: list[str] = (), only: list[str] = ()) -> Manifest:
-    """Load, override and validate a manifest and every node config in it."""
+def load_manifest(path: str | Path, overrides: list[str] = (), only: list[str] = (), host: str | None = None
+                  ) -> Manifest:
+    """Load, override and validate a manifest and every node config in it (``host``: check it is one)."""
     data, smap = load_yaml(path)
     if not isinstance(data, dict):
         raise ManifestError(f"{path}: invalid", [f"{smap.where(())} (top level): the manifest must be a mapping"])
@@ -197,6 +265,11 @@ def load_manifest(path: str | Path, overrides: list[str] = (), only: list[str] =
     # relative paths in the manifest resolve from its folder, wherever the command runs
     context = {"base_dir": Path(path).resolve().parent}
     manifest = validate(Manifest, data, smap, what=f"{path}: invalid manifest", context=context)
+    if host is not None:
+        if host not in manifest.hosts:
+            raise ManifestError(f"--host {host}: no such host in {path}",
+                                [f"hosts: {', '.join(manifest.hosts) or '(none: a one-machine session)'}"])
+        only = [n for n, s in manifest.nodes.items() if s.host == host]
     unknown_only = [n for n in only if n not in manifest.nodes]
     if unknown_only:
         raise ManifestError(f"--only: no node named {', '.join(unknown_only)}", [f"nodes: {', '.join(manifest.nodes)}"])

@@ -34,6 +34,8 @@ VALID_DAYS = 365
 LOCAL_NAMES = ("localhost",)
 LOCAL_IPS = ("127.0.0.1", "::1")
 HOST_NAME = r"^[a-z0-9][a-z0-9-]{0,62}$"
+#: The session's bus credentials, beside the certificates (``bus.credentials``).
+CREDENTIALS_FILE = "session.credentials"
 
 
 @dataclass(frozen=True)
@@ -133,6 +135,10 @@ def init_certs(out: Path, hosts: list[str], *, names: dict[str, list[str]] | Non
           .sign(ca_key, hashes.SHA256()))
     _write_private(out / "ca.key", key_bytes(ca_key))
     (out / "ca.pem").write_bytes(ca.public_bytes(pem))
+    # the bus credentials every host presents (bus.credentials), so that a restarted host is let back in
+    from irmap.framework.bus import Credentials
+
+    _write_private(out / CREDENTIALS_FILE, (json.dumps(Credentials.fresh().to_dict()) + "\n").encode())
     made: dict[str, TlsFiles] = {}
     for host in hosts:
         key = ec.generate_private_key(ec.SECP256R1())

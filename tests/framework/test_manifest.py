@@ -63,7 +63,7 @@ def test_shipped_demo_manifest_is_valid():
 BROKEN = [
     # (text, overrides, line, field path, message fragment)
     (GOOD.replace("duration_s: 5", "duration_s: -1"), [], 8, "nodes.sim.config.duration_s", "must be > 0"),
-    (GOOD + "colour: red\n", [], 13, "colour", "unknown key (allowed: bus, nodes, session)"),
+    (GOOD + "colour: red\n", [], 13, "colour", "unknown key (allowed: bus, hosts, nodes, session)"),
     (GOOD.replace("kind: grid", "kind: gird"), [], 10, "nodes.grid.kind", "unknown node kind 'gird'"),
     (GOOD.replace("duration_s: 5", "duration_s: 5\n      speed: 3"), [], 9, "nodes.sim.config.speed", "unknown key (allowed:"),
     (GOOD.replace("session: t1\n", ""), [], 1, "session", "required key is missing"),
