@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= out/demo
 
-.PHONY: demo test install install-test clean check models browser
+.PHONY: demo demo-distributed test install install-test clean check models browser
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -36,6 +36,13 @@ demo: install
 	@echo "$(if $(WATCH),watch it live: open the address the rerun node prints ('watch live in a browser'),to watch it live in a browser: make demo WATCH=1)"
 	$(BIN)/irmap launch deploy/demo.yaml --out $(OUT) $(WATCH_SET)
 	@echo "watch the recording: $(BIN)/rerun $(OUT)/session.rrd (add --web-viewer for a browser)"
+
+# The demo over three hosts (network namespaces of this machine: root needed), every link TLS
+# with mutual authentication (docs/distributed.md); the base host's summary line, as make demo's.
+DIST_OUT ?= out/demo-distributed
+demo-distributed: install
+	@$(NO_ANALYTICS)
+	$(BIN)/python -m irmap.deploy.netns $(if $(filter out/demo,$(OUT)),$(DIST_OUT),$(OUT))
 
 check: install
 	$(BIN)/irmap check deploy/demo.yaml
