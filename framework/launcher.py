@@ -41,7 +41,7 @@ from irmap.framework import codec
 from irmap.framework.bus import Bus, Credentials, resolve_listen
 from irmap.framework.errors import BusError, DecodeError, ExitCode, LaunchError
 from irmap.framework.manifest import Manifest, NodeSpec
-from irmap.framework.messages import Progress, liveliness_key, node_of
+from irmap.framework.messages import HostHello, Progress, liveliness_key, node_of, schema_versions
 from irmap.framework.metrics import merge_metrics, summary_line
 from irmap.framework.runspec import RunSpec
 from irmap.framework.sessions import SessionEntry, register
@@ -391,6 +391,33 @@ class Launcher:
                                       f"{JOIN_S:g} s ({', '.join(self.endpoints)})", exc.problems) from None
                 say("launch", f"host {self.host}: waiting for the base host's router on {', '.join(self.endpoints)}")
 
+    def _hello(self, base: bool) -> None:
+        """The base host answers what it speaks; another host asks and refuses a different protocol."""
+        m = self.m
+        mine = HostHello(host=self.host, irmap_version=irmap_version(), schemas=schema_versions())
+        if base:
+            payload, encoding = codec.encode(mine)
+            key = mine.key(m.session)
+            self.bus.serve(key, lambda _k, _p: [(key, payload, encoding)])
+            return
+        base_host = m.base_host()
+        key = HostHello.key_pattern(m.session, host=base_host)
+        deadline = time.monotonic() + JOIN_S
+        while True:
+            for r in self.bus.query(key, timeout=2.0):
+                try:
+                    theirs = codec.decode_as(HostHello, r.payload)
+                except DecodeError as exc:
+                    raise LaunchError(f"host {self.host}: the base host {base_host} answered what it speaks in a form "
+                                      f"this irmap {mine.irmap_version} cannot read", [str(exc)]) from None
+                refuse_protocol(mine, theirs)
+                return
+            if time.monotonic() > deadline or self._signal is not None:
+                raise LaunchError(f"host {self.host}: the base host {base_host} did not say what it speaks within "
+                                  f"{JOIN_S:g} s", ["is its launcher running (irmap launch MANIFEST --host "
+                                                    f"{base_host})?"])
+            time.sleep(0.5)
+
     def run(self) -> int:
         m = self.m
         self.endpoints, opens_router, tls = self._topology()
@@ -438,6 +465,8 @@ class Launcher:
             raise
         rc = 0
         try:
+            if self.host is not None:
+                self._hello(opens_router)
             self.bus.watch(liveliness_key(m.session), self._on_liveliness)
             self.bus.subscribe(Progress.key_pattern(m.session), self._on_progress)
             connect = [ep.replace("0.0.0.0", "127.0.0.1") for ep in self.endpoints] + list(m.bus.connect)
@@ -511,6 +540,33 @@ class Launcher:
         nodes = {c.name: {"exit_codes": c.exit_codes, "restarts": c.n_restarts, "restart_reasons": c.restart_reasons}
                  for c in self.children}
         return merge_metrics(self.out_dir, self.m.session, nodes, warn=lambda line: say("launch", line))
+
+
+def irmap_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("irmap")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def refuse_protocol(mine: HostHello, theirs: HostHello) -> None:
+    """LaunchError naming the schemas whose versions differ and which host to upgrade, or nothing."""
+    names = sorted(set(mine.schemas) | set(theirs.schemas))
+    diff = [f"{n}: {mine.host} {mine.schemas.get(n, 'none')}, {theirs.host} {theirs.schemas.get(n, 'none')}"
+            for n in names if mine.schemas.get(n) != theirs.schemas.get(n)]
+    if not diff:
+        return
+
+    def key(v: str) -> tuple:
+        return tuple(int(p) if p.isdigit() else -1 for p in v.replace("+", ".").split("."))
+
+    older = mine if key(mine.irmap_version) < key(theirs.irmap_version) else theirs
+    newer = theirs if older is mine else mine
+    raise LaunchError(f"host {mine.host} (irmap {mine.irmap_version}) and the base host {theirs.host} (irmap "
+                      f"{theirs.irmap_version}) speak different protocols: upgrade host {older.host} to irmap "
+                      f"{newer.irmap_version}", diff)
 
 
 def launch(manifest: Manifest, out_dir: Path, only: list[str] = (), log_level: str = "INFO",

@@ -369,12 +369,34 @@ class SwapReply(Message):
     path: Annotated[str, Field(min_length=1, max_length=4096)]
 
 
+class HostHello(Message):
+    """What a host's launcher speaks: the reply to a query on ``irmap/<session>/@host/<host>`` (never published).
+
+    A host that joins a distributed session asks the base host's launcher and refuses to start
+    when a message schema's version differs (docs/protocol.md, section 9)."""
+
+    schema_name: ClassVar[str] = "irmap.HostHello"
+    version: ClassVar[int] = 1
+    key_template: ClassVar[str] = "@host/{host}"
+
+    host: Name
+    #: the irmap distribution's version (``irmap --version``)
+    irmap_version: Annotated[str, Field(min_length=1, max_length=64)]
+    #: every message schema this host speaks, with its version (``irmap.Scan``: 2, ...)
+    schemas: dict[Annotated[str, Field(max_length=64)], Annotated[int, Field(ge=1)]]
+
+
 #: schema name -> message class: the registry the codec decodes with.
 MESSAGES: dict[str, type[Message]] = {
     m.schema_name: m
     for m in (Scan, RobotDescriptionMsg, IsmPatch, MapSnapshot, MapQuality, Progress, ReplayRequest, RunState, NodeStatus, SwapRequest,
-              SwapPrepared, SwapCommit, SwapReply)
+              SwapPrepared, SwapCommit, SwapReply, HostHello)
 }
+
+
+def schema_versions() -> dict[str, int]:
+    """Every schema of :data:`MESSAGES` with its version: what a host compares when it joins."""
+    return {name: cls.version for name, cls in sorted(MESSAGES.items())}
 
 #: ``irmap/<session>/@node/<name>``: a node's liveliness token.
 def liveliness_key(session: str, node: str = "*") -> str:

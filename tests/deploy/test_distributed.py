@@ -112,3 +112,19 @@ def test_check_refuses_a_topology_that_cannot_run(tmp_path):
         with pytest.raises(ManifestError) as err:
             load(doc)
         assert want in str(err.value), (want, str(err.value))
+
+
+def test_a_host_that_speaks_another_protocol_is_refused_and_told_which_side_to_upgrade():
+    from irmap.framework.errors import LaunchError
+    from irmap.framework.launcher import refuse_protocol
+    from irmap.framework.messages import HostHello, schema_versions
+
+    mine = HostHello(host="robot", irmap_version="0.1.0", schemas=schema_versions())
+    refuse_protocol(mine, HostHello(host="base", irmap_version="0.1.0", schemas=schema_versions()))  # same: joins
+    newer = {**schema_versions(), "irmap.Scan": 3}
+    with pytest.raises(LaunchError) as err:
+        refuse_protocol(mine, HostHello(host="base", irmap_version="0.2.0", schemas=newer))
+    assert "upgrade host robot to irmap 0.2.0" in str(err.value) and "irmap.Scan: robot 2, base 3" in str(err.value)
+    with pytest.raises(LaunchError, match="upgrade host base to irmap 0.3.0"):
+        refuse_protocol(HostHello(host="edge", irmap_version="0.3.0", schemas=newer), mine.model_copy(
+            update={"host": "base"}))
