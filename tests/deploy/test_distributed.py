@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -128,3 +129,45 @@ def test_a_host_that_speaks_another_protocol_is_refused_and_told_which_side_to_u
     with pytest.raises(LaunchError, match="upgrade host base to irmap 0.3.0"):
         refuse_protocol(HostHello(host="edge", irmap_version="0.3.0", schemas=newer), mine.model_copy(
             update={"host": "base"}))
+
+
+def test_a_partition_of_the_edge_host_loses_nothing(hosts, tmp_path):
+    """The edge host's link goes down for 5 s mid-run, then up: every scan is still integrated once."""
+    import threading
+
+    world = str(REPO / "deploy/worlds/demo.yaml")
+    one = {"session": "part", "nodes": {
+        "sim": {"kind": "sim", "ends_session": True,
+                "config": {"world": world, "duration_s": 10, "seed": 1, "realtime": True,
+                           "consumers": ["classic", "grid"]}},
+        "classic": {"kind": "classic"},
+        "grid": {"kind": "grid", "config": {"learners": ["classic"], "world": world}}}}
+    certificates(tmp_path / "certs")
+    path = tmp_path / "part.yaml"
+    path.write_text(yaml.safe_dump(distribute(one, tmp_path / "certs", REPO / "deploy")))
+    cut: dict[str, bool] = {}
+
+    def partition() -> None:
+        base_log, robot_log = tmp_path / "base.log", tmp_path / "robot.log"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and "all 1 nodes alive" not in (
+                base_log.read_text() if base_log.exists() else ""):
+            time.sleep(0.1)
+        time.sleep(2.0)  # the drive is under way
+        link = f"{hosts.tag}e0"
+        cut["down"] = subprocess.run(["ip", "-n", hosts.ns["base"], "link", "set", link, "down"]).returncode == 0
+        cut["ran_at_down"] = "run over" not in robot_log.read_text()
+        time.sleep(5.0)
+        cut["ran_at_up"] = "run over" not in robot_log.read_text()
+        cut["up"] = subprocess.run(["ip", "-n", hosts.ns["base"], "link", "set", link, "up"]).returncode == 0
+
+    t = threading.Thread(target=partition, daemon=True)
+    t.start()
+    rcs = launch_hosts(hosts, path, tmp_path, timeout=240)
+    t.join(timeout=30)
+    assert cut == {"down": True, "ran_at_down": True, "ran_at_up": True, "up": True}, cut
+    assert rcs == {"robot": 0, "edge": 0, "base": 0}, {h: (tmp_path / f"{h}.log").read_text() for h in rcs}
+    s = json.loads((tmp_path / "base" / "metrics.json").read_text())["streams"]["classic"]
+    # each scan integrated exactly once; a copy that arrived twice across the cut (live and replayed) is
+    # counted and dropped, never integrated twice
+    assert (s["scans_integrated"], s["scans_lost"]) == (625, 0), s
