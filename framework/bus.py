@@ -110,7 +110,8 @@ class Credentials:
 
 
 def _config(mode: str, listen: list[str], connect: list[str], config_file: Path | None,
-            auth: Credentials | None = None, dictionary: Path | None = None, tls: TlsFiles | None = None) -> zenoh.Config:
+            auth: Credentials | None = None, dictionary: Path | None = None, tls: TlsFiles | None = None,
+            acl: dict | None = None) -> zenoh.Config:
     try:
         conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
@@ -140,6 +141,11 @@ def _config(mode: str, listen: list[str], connect: list[str], config_file: Path 
                        ["is bus.zenoh_config a Zenoh 1.x configuration?"]) from None
     if tls is not None:  # every tls/ link: this host's certificate, and only the session CA's peers
         tls.insert_into(conf)
+    if acl is not None:  # framework/acl.py: deny by default, each host its role's keys
+        try:
+            conf.insert_json5("access_control", json.dumps(acl))
+        except Exception as exc:
+            raise BusError("cannot set access_control in the Zenoh configuration", [str(exc)]) from None
     return conf
 
 
@@ -168,12 +174,12 @@ class Bus:
 
     @classmethod
     def router(cls, listen: list[str], connect: list[str] = (), config_file: Path | None = None,
-               auth: Credentials | None = None, tls: TlsFiles | None = None) -> Bus:
+               auth: Credentials | None = None, tls: TlsFiles | None = None, acl: dict | None = None) -> Bus:
         """A router; with ``auth`` it accepts only sessions that present it, and presents it to ``connect``;
         with ``tls`` its ``tls/`` links verify both ends against the session CA (framework/tls.py)."""
         label = f"router on {', '.join(listen)}"
         if auth is None:
-            return cls(_config("router", list(listen), list(connect), config_file, tls=tls), label)
+            return cls(_config("router", list(listen), list(connect), config_file, tls=tls, acl=acl), label)
         # Zenoh takes the accepted users from a file only. It reads it once, while
         # the session opens: the file lives in a private temporary folder (0700,
         # the file 0600) for that long, and never in the output folder.
@@ -182,7 +188,7 @@ class Bus:
             fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
             with os.fdopen(fd, "w") as f:
                 f.write(f"{auth.user}:{auth.password}\n")
-            return cls(_config("router", list(listen), list(connect), config_file, auth, dictionary, tls), label,
+            return cls(_config("router", list(listen), list(connect), config_file, auth, dictionary, tls, acl), label,
                        ["bus.connect: do those routers belong to this session, with its credentials?"]
                        if connect else [])
 

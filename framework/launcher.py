@@ -391,6 +391,19 @@ class Launcher:
                                       f"{JOIN_S:g} s ({', '.join(self.endpoints)})", exc.problems) from None
                 say("launch", f"host {self.host}: waiting for the base host's router on {', '.join(self.endpoints)}")
 
+    def _acl(self) -> dict | None:
+        """The base host's access control (framework/acl.py): when every host is known by its certificate."""
+        m = self.m
+        if self.host is None:
+            return None
+        if any(h.tls is None for h in m.hosts.values()):
+            say("launch", "WARNING no access control: a host without bus TLS files cannot be told apart")
+            return None
+        from irmap.framework.acl import access_control
+
+        return access_control(m.session, {h: s.role for h, s in m.hosts.items()},
+                              {h: [n for n, s in m.nodes.items() if s.host == h] for h in m.hosts})
+
     def _hello(self, base: bool) -> None:
         """The base host answers what it speaks; another host asks and refuses a different protocol."""
         m = self.m
@@ -455,7 +468,7 @@ class Launcher:
                 f.unlink(missing_ok=True)  # a node's log holds its run: its restarts append, a new run starts anew
             zcfg = Path(m.bus.zenoh_config) if m.bus.zenoh_config else None
             if opens_router:
-                self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls)
+                self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls, acl=self._acl())
             else:  # another host of the session: a client of the base host's router, as its nodes are
                 self.bus = self._join(zcfg, tls)
         except BaseException:

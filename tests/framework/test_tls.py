@@ -126,3 +126,37 @@ def test_a_session_over_tls_loses_nothing(tmp_path, certs):
                        capture_output=True, text=True, timeout=180, env=dict(os.environ, CI="1"))
     assert r.returncode == 0, r.stdout + r.stderr
     assert "on tls/localhost:" in r.stdout and "scans published 125; classic: integrated 125, lost 0" in r.stdout
+
+
+def test_access_control_lets_a_host_send_only_its_roles_keys(tmp_path):
+    """Deny by default: a valid certificate of the robot host cannot forge a learner's patches or a base node's
+    status, nor subscribe to the maps; the edge host may publish its own learner's patches only."""
+    from irmap.framework.acl import access_control
+
+    made = init_certs(tmp_path / "c", ["base", "robot", "edge"])
+    acl = access_control("s", {"base": "base", "robot": "robot", "edge": "edge"},
+                         {"base": ["grid"], "robot": ["sim"], "edge": ["nn"]})
+    port = free_port("127.0.0.1")
+    ep = [f"tls/localhost:{port}"]
+    got: list[str] = []
+    robot_saw: list[str] = []
+    with Bus.router(ep, tls=made["base"], acl=acl) as router, Bus.client(ep, tls=made["base"]) as base, \
+            Bus.client(ep, tls=made["robot"]) as robot, Bus.client(ep, tls=made["edge"]) as edge:
+        base.subscribe("irmap/s/**", lambda smp: got.append(smp.key))
+        base.subscribe("irmap/s/@status/*", lambda smp: got.append(smp.key))
+        robot.subscribe("irmap/s/k3/map/*", lambda smp: robot_saw.append(smp.key))
+        time.sleep(1.0)
+        for _ in range(3):
+            robot.publish("irmap/s/k3/scan", b"a scan", "text/plain")          # its own: delivered
+            robot.publish("irmap/s/k3/ism/nn", b"forged patch", "text/plain")  # a learner's: dropped
+            robot.publish("irmap/s/@status/grid", b"forged", "text/plain")     # a base node's: dropped
+            edge.publish("irmap/s/k3/ism/nn", b"a patch", "text/plain")         # its own learner's: delivered
+            edge.publish("irmap/s/k3/ism/classic", b"not its node", "text/plain")
+            edge.publish("irmap/s/k3/scan", b"forged scan", "text/plain")
+            base.publish("irmap/s/k3/map/nn", b"a map", "text/plain")           # the robot may not see it
+            time.sleep(0.3)
+        time.sleep(0.5)
+        assert router is not None
+    assert sorted(set(got)) == ["irmap/s/k3/ism/nn", "irmap/s/k3/map/nn", "irmap/s/k3/scan"], got
+    assert got.count("irmap/s/k3/scan") == 3 and got.count("irmap/s/k3/ism/nn") == 3  # the edge's, not the robot's
+    assert robot_saw == []
