@@ -82,6 +82,51 @@ class Hosts:
         return ["ip", "netns", "exec", self.ns[host]]
 
 
+def relay(listen_port: int, target: tuple[str, int], delay_s: float) -> None:
+    """A TCP relay that holds every chunk ``delay_s`` before passing it on, both ways, in order: the
+    delay of a slow link where the kernel has no ``netem``. Runs until killed (``python -m
+    irmap.deploy.netns --relay PORT HOST:PORT DELAY``, on the host whose link it slows)."""
+    import asyncio
+
+    async def pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        queue: asyncio.Queue = asyncio.Queue()
+
+        async def send() -> None:
+            while True:
+                due, data = await queue.get()
+                if data is None:
+                    break
+                wait = due - asyncio.get_running_loop().time()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                writer.write(data)
+                await writer.drain()
+            writer.close()
+
+        task = asyncio.create_task(send())
+        try:
+            while data := await reader.read(65536):
+                await queue.put((asyncio.get_running_loop().time() + delay_s, data))
+        finally:
+            await queue.put((0.0, None))
+            await task
+
+    async def handle(r1: asyncio.StreamReader, w1: asyncio.StreamWriter) -> None:
+        try:
+            r2, w2 = await asyncio.open_connection(*target)
+        except OSError:  # the far end is not up yet: the dialling side tries again
+            w1.close()
+            return
+        await asyncio.gather(pipe(r1, w2), pipe(r2, w1), return_exceptions=True)
+
+    async def serve() -> None:
+        server = await asyncio.start_server(handle, "127.0.0.1", listen_port)
+        async with server:
+            await server.serve_forever()
+
+    asyncio.run(serve())
+
+
 def certificates(out: Path):
     """The session CA, each host's certificate (naming its link addresses) and the bus credentials."""
     from irmap.framework.tls import init_certs
@@ -140,6 +185,12 @@ def launch_hosts(hosts: Hosts, manifest: Path, out: Path, order=("robot", "edge"
 def main(argv: list[str] | None = None) -> int:
     from irmap.framework.metrics import summary_line
     from irmap.framework.paths import manifest_path
+
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--relay"]:  # --relay PORT HOST:PORT DELAY_S
+        host, _, port = argv[2].rpartition(":")
+        relay(int(argv[1]), (host, int(port)), float(argv[3]))
+        return 0
 
     ap = argparse.ArgumentParser(prog="python -m irmap.deploy.netns", description=(
         "Run a shipped manifest (default: demo) over three hosts made as network namespaces on this machine "

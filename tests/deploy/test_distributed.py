@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from irmap.deploy.netns import Hosts, certificates, distribute, launch_hosts
+from irmap.deploy.netns import LINKS, PORT, Hosts, certificates, distribute, launch_hosts
 from irmap.framework.tls import CREDENTIALS_FILE, init_certs
 
 REPO = Path(__file__).resolve().parents[2]
@@ -171,3 +171,40 @@ def test_a_partition_of_the_edge_host_loses_nothing(hosts, tmp_path):
     # each scan integrated exactly once; a copy that arrived twice across the cut (live and replayed) is
     # counted and dropped, never integrated twice
     assert (s["scans_integrated"], s["scans_lost"]) == (625, 0), s
+
+
+def _scans_per_s(robot_log: str) -> float:
+    """The simulator's rate from its last line: "run over: N scans in T simulated s (W s wall)"."""
+    import re
+
+    n, wall = re.search(r"run over: (\d+) scans in [0-9.]+ simulated s \(([0-9.]+) s wall\)", robot_log).groups()
+    return int(n) / float(wall)
+
+
+def test_a_20_ms_robot_link_changes_the_pace_not_the_map(hosts, tmp_path):
+    """The robot host reaches the base host through a relay that holds every chunk 20 ms each way (the kernel
+    has no netem): the maps are bit for bit those of the direct link, only slower."""
+    certs = tmp_path / "certs"
+    certificates(certs)
+    manifest = distribute(_one_host(), certs, REPO / "deploy")
+    direct, delayed = tmp_path / "direct", tmp_path / "delayed"
+    for out in (direct, delayed):
+        out.mkdir()
+    (direct / "m.yaml").write_text(yaml.safe_dump(manifest))
+    manifest["hosts"]["robot"]["connect"] = ["tls/127.0.0.1:17447"]  # the relay, on the robot host's loopback
+    (delayed / "m.yaml").write_text(yaml.safe_dump(manifest))
+    assert launch_hosts(hosts, direct / "m.yaml", direct, timeout=240) == {"robot": 0, "edge": 0, "base": 0}
+    relay = subprocess.Popen([*hosts.prefix("robot"), sys.executable, "-m", "irmap.deploy.netns", "--relay", "17447",
+                              f"{LINKS['robot'][0]}:{PORT}", "0.020"])
+    try:
+        time.sleep(1.0)
+        rcs = launch_hosts(hosts, delayed / "m.yaml", delayed, timeout=240)
+    finally:
+        relay.kill()
+        relay.wait()
+    assert rcs == {"robot": 0, "edge": 0, "base": 0}, (delayed / "robot.log").read_text()
+    for learner in ("classic", "nn"):
+        assert (direct / "base/maps" / f"{learner}.npz").read_bytes() == \
+               (delayed / "base/maps" / f"{learner}.npz").read_bytes(), learner
+    fast, slow = (_scans_per_s((d / "robot.log").read_text()) for d in (direct, delayed))
+    print(f"scans/s: direct {fast:.0f}, 20 ms link {slow:.0f} (ratio {slow / fast:.2f})")
