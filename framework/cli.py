@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from irmap.framework import codec, progress
+from irmap.framework import codec, installed_version, progress
 from irmap.framework.bus import Bus
 from irmap.framework.errors import BusError, DecodeError, ExitCode, IrmapError, LaunchError
 from irmap.framework.messages import ROOT, NodeStatus, liveliness_key, node_of, session_key
@@ -324,15 +324,6 @@ its manifest: bus: {listen: [tls/0.0.0.0:7447], tls: {ca: ..., cert: ..., key: .
 """
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("irmap")
-    except PackageNotFoundError:  # run from a source tree that was never installed
-        return "(not installed)"
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="irmap",
@@ -341,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="show debug logs")
-    parser.add_argument("--version", action="version", version=f"irmap {_version()}")
+    parser.add_argument("--version", action="version", version=f"irmap {installed_version('(not installed)')}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("check", help="validate a manifest without starting anything",

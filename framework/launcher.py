@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from irmap.framework import codec
+from irmap.framework import codec, installed_version
 from irmap.framework.bus import Bus, Credentials, resolve_listen
 from irmap.framework.errors import BusError, DecodeError, ExitCode, LaunchError
 from irmap.framework.manifest import Manifest, NodeSpec
@@ -407,7 +407,7 @@ class Launcher:
     def _hello(self, base: bool) -> None:
         """The base host answers what it speaks; another host asks and refuses a different protocol."""
         m = self.m
-        mine = HostHello(host=self.host, irmap_version=irmap_version(), schemas=schema_versions())
+        mine = HostHello(host=self.host, irmap_version=installed_version("0+unknown"), schemas=schema_versions())
         if base:
             payload, encoding = codec.encode(mine)
             key = mine.key(m.session)
@@ -447,7 +447,7 @@ class Launcher:
         # not even the output folder that the running session may be using.
         entry_path = register(SessionEntry(m.session, self.endpoints, os.getpid(), str(self.out_dir), m.file,
                                            auth=self.auth.to_dict(), joined=joins,
-                                           tls={k: str(v) for k, v in vars(tls).items()} if tls else None))
+                                           tls=tls.to_dict() if tls else None))
         old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
         def on_signal(signum: int, _frame: object) -> None:
@@ -488,7 +488,7 @@ class Launcher:
                     continue
                 run = RunSpec(session=m.session, name=name, kind=spec.kind, config=m.configs[name].model_dump(mode="json"),
                               connect=connect, zenoh_config=str(zcfg) if zcfg else None,
-                              tls={k: str(v) for k, v in vars(tls).items()} if tls else None,
+                              tls=tls.to_dict() if tls else None,
                               out_dir=str(self.out_dir), log_level=self.log_level)
                 path = run_dir / f"{name}.json"
                 path.write_text(run.model_dump_json(indent=2))
@@ -553,15 +553,6 @@ class Launcher:
         nodes = {c.name: {"exit_codes": c.exit_codes, "restarts": c.n_restarts, "restart_reasons": c.restart_reasons}
                  for c in self.children}
         return merge_metrics(self.out_dir, self.m.session, nodes, warn=lambda line: say("launch", line))
-
-
-def irmap_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("irmap")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 def refuse_protocol(mine: HostHello, theirs: HostHello) -> None:

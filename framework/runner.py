@@ -136,7 +136,7 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     from irmap.framework.tls import TlsFiles
 
-    tls = TlsFiles(**{k: Path(v) for k, v in spec.tls.items()}) if spec.tls else None
+    tls = TlsFiles.from_dict(spec.tls) if spec.tls else None
     bus = Bus.client(spec.connect, Path(spec.zenoh_config) if spec.zenoh_config else None, auth_from_env=True,
                      tls=tls)
     ctx = NodeContext(session=spec.session, name=spec.name, kind=spec.kind, bus=bus, out_dir=out_dir, log=log,

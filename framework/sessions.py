@@ -89,7 +89,7 @@ class SessionEntry:
     def tls_files(self):
         from irmap.framework.tls import TlsFiles
 
-        return TlsFiles(**{k: Path(v) for k, v in self.tls.items()}) if self.tls else None
+        return TlsFiles.from_dict(self.tls) if self.tls else None
 
     @property
     def credentials(self) -> Credentials | None:

@@ -46,6 +46,14 @@ class TlsFiles:
     cert: Path
     key: Path
 
+    def to_dict(self) -> dict[str, str]:
+        """The three paths, as a RunSpec and the session registry hold them (paths only, never a key)."""
+        return {"ca": str(self.ca), "cert": str(self.cert), "key": str(self.key)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, str]) -> TlsFiles:
+        return cls(Path(d["ca"]), Path(d["cert"]), Path(d["key"]))
+
     def zenoh_settings(self) -> dict[str, object]:
         """``transport/link/tls`` settings: listen and connect with this certificate, accept only the CA's."""
         return {

@@ -24,11 +24,11 @@ import io
 import json
 import zipfile
 from dataclasses import dataclass, field
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
 
+from irmap.framework import installed_version
 from irmap.framework.errors import IrmapError
 from irmap.framework.mapping.robot import DEFAULT_ROBOT, RobotDescription, robot_arg, shipped_robot, shipped_robots
 from irmap.learners_onnx.features import cells_in_range
@@ -40,13 +40,6 @@ _ARRAYS = ("ir", "pose", "world", "scan_index", "cells", "labels")
 
 class DatasetError(IrmapError):
     """A dataset file cannot be read or does not hold what a dataset holds."""
-
-
-def irmap_version() -> str:
-    try:
-        return version("irmap")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 @dataclass
@@ -178,7 +171,7 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
         "worlds": [{"name": w.name, "sha256": world_sha256(w, path), "file": str(path) if path else None,
                     "sim_seed": seed + k} for k, (w, path) in enumerate(loaded)],
         "seed": int(seed), "duration_s": float(duration_s), "resolution": float(resolution),
-        "every": int(every), "irmap_version": irmap_version(),
+        "every": int(every), "irmap_version": installed_version("unknown"),
     }
     if robot.name != DEFAULT_ROBOT:  # absent: the Khepera III, so the shipped datasets keep their sha256
         meta["robot"] = robot.name

@@ -61,6 +61,7 @@ class ClassicNode(Node):
     def setup(self) -> None:
         cfg: Config = self.config
         self.ism = None  # built for the robot's description at the first scan
+        self._refused: str | None = None  # why it cannot be built for that robot
         self.model_hash = ""
         self.last_seq = -1
         # every scan once, in order; after a restart, from the slowest consumer's progress on (framework/replay.py)
@@ -78,12 +79,12 @@ class ClassicNode(Node):
         robot, why = self.ctx.scan_robot(scan)
         if why is not None:
             return why
-        if self.ism is None:
+        if self.ism is None and self._refused is None:
             try:
                 self.ism, self.model_hash = build_ism(self.config, robot)
-            except ValueError as exc:
-                return f"wrong_robot: {exc}"
-        return None
+            except ValueError as exc:  # the robot's description is the session's: refused once, refused always
+                self._refused = f"wrong_robot: {exc}"
+        return self._refused
 
     def _on_scan(self, scan: Scan) -> None:
         cfg: Config = self.config
