@@ -6,6 +6,9 @@ It joins the session with the credentials of its registry entry (a buggy
 or malicious node of the session: an outsider has none, tests/framework/
 test_auth.py), waits for a scan, sends the corpus below on the ``classic``
 stream and prints, as one JSON line, what it sent per expected refusal.
+Before it leaves it waits for the grid's ``NodeStatus`` (protocol 5.6) to
+count every payload it sent as rejected: a Zenoh session closed at once
+may drop what its queues still hold, and the test would miss it.
 """
 
 from __future__ import annotations
@@ -44,13 +47,21 @@ def main(entry_path: str) -> int:
     conf.insert_json5("transport/auth/usrpwd/user", json.dumps(entry["auth"]["user"]))
     conf.insert_json5("transport/auth/usrpwd/password", json.dumps(entry["auth"]["password"]))
     seen, got = [], threading.Event()
+    rejected, counted = [0], threading.Event()
 
     def on_scan(sample: zenoh.Sample) -> None:
         seen.append(msgpack.unpackb(sample.payload.to_bytes())["seq"])
         got.set()
 
+    def on_status(sample: zenoh.Sample) -> None:
+        rejected[0] = msgpack.unpackb(sample.payload.to_bytes())["rejected"]
+        if rejected[0] >= expected[0]:
+            counted.set()
+
+    expected = [1 << 62]
     with zenoh.open(conf) as z:
         sub = z.declare_subscriber(f"irmap/{session}/k3/scan", on_scan)
+        status = z.declare_subscriber(f"irmap/{session}/@status/grid", on_status)
         if not got.wait(60):
             print(json.dumps({"error": "no scan in 60 s"}))
             return 1
@@ -67,11 +78,16 @@ def main(entry_path: str) -> int:
             "decode": [b"\xc1\xc1garbage",
                        msgpack.packb({"robot": "k3", "seq": cur + 2, "learner": "classic"})],  # fields missing
         }
+        expected[0] = sum(len(p) for p in corpus.values())
         for payloads in corpus.values():
             for p in payloads:
                 pub.put(p, encoding=ENCODING)
+        if not counted.wait(30):
+            print(json.dumps({"error": f"the grid counted {rejected[0]} of {expected[0]} rejected in 30 s"}))
+            return 1
         pub.undeclare()
         sub.undeclare()
+        status.undeclare()
     print(json.dumps({reason: len(p) for reason, p in corpus.items()}))
     return 0
 
