@@ -8,12 +8,18 @@ only for links that are TLS with mutual authentication. What a host may *send*
 restricted to its role's keys and its own nodes' names; what reaches it is not
 (the router delivers to a host what it subscribed to, and it could subscribe only
 to its role's keys). The base host, which runs the router, the grid, the logger
-and the CLI's swaps and map queries, may send anything.
+and the CLI's swaps and map queries, may send anything. What the router refuses
+is counted by :class:`DenialAudit`, logged and written to ``metrics.json``
+(``bus.denied``).
 """
 
 from __future__ import annotations
 
-from typing import Any
+import os
+import re
+import sys
+import threading
+from typing import Any, Callable
 
 from irmap.framework.messages import ROOT
 
@@ -35,9 +41,11 @@ def _keys(session: str, *parts: str) -> list[str]:
     return [f"{ROOT}/{session}/{p}" for p in parts]
 
 
-def host_rules(session: str, role: str, nodes: list[str]) -> dict[str, list[str]]:
-    """message kind -> the key expressions a host of ``role`` running ``nodes`` may send it on."""
+def host_rules(session: str, role: str, nodes: list[str], streams: list[str] = ()) -> dict[str, list[str]]:
+    """message kind -> the key expressions a host of ``role`` running ``nodes`` may send it on; ``streams``:
+    the learner streams its nodes publish under another name than their own (a learner's ``learner``)."""
     own = lambda *templates: [t.format(n=n) for t in templates for n in nodes]  # noqa: E731
+    patches = [f"*/ism/{n}" for n in dict.fromkeys([*nodes, *streams])]
     rules = {
         # every node: its status and progress, its liveliness token, watching the others', learning where
         # they are after a restart; every host's launcher the same, and asking what the base host speaks
@@ -57,15 +65,17 @@ def host_rules(session: str, role: str, nodes: list[str]) -> dict[str, list[str]
         rules["reply"] += served
     elif role == "edge":  # the learners: the scans in, their own patches out, their swaps
         rules["declare_subscriber"] += _keys(session, "*/scan")
-        rules["put"] += _keys(session, *own("*/ism/{n}"))
-        served = _keys(session, *own("@replay/*/ism/{n}", "*/swap/{n}/prepare", "*/swap/{n}/commit"))
+        rules["put"] += _keys(session, *patches)
+        served = _keys(session, *(f"@replay/{p}" for p in patches), *own("*/swap/{n}/prepare", "*/swap/{n}/commit"))
         rules["declare_queryable"] += served
         rules["reply"] += served
     return {k: v for k, v in rules.items() if v}
 
 
-def access_control(session: str, hosts: dict[str, str], nodes_of: dict[str, list[str]]) -> dict[str, Any]:
-    """Zenoh's ``access_control`` block: ``hosts`` maps a host name to its role, ``nodes_of`` to its nodes."""
+def access_control(session: str, hosts: dict[str, str], nodes_of: dict[str, list[str]],
+                   streams_of: dict[str, list[str]] | None = None) -> dict[str, Any]:
+    """Zenoh's ``access_control`` block: ``hosts`` maps a host name to its role, ``nodes_of`` to its nodes,
+    ``streams_of`` to the learner streams its nodes name otherwise than themselves."""
     rules: list[dict[str, Any]] = [
         {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": ALL_MESSAGES,
          "key_exprs": every_key(session)}]
@@ -77,7 +87,8 @@ def access_control(session: str, hosts: dict[str, str], nodes_of: dict[str, list
                           "key_exprs": every_key(session)})
             ids.append(f"{host}-all")
         else:
-            for message, keys in host_rules(session, role, nodes_of.get(host, [])).items():
+            streams = (streams_of or {}).get(host, [])
+            for message, keys in host_rules(session, role, nodes_of.get(host, []), streams).items():
                 rid = f"{host}-{message}"
                 rules.append({"id": rid, "permission": "allow", "flows": ["ingress"], "messages": [message],
                               "key_exprs": keys})
@@ -86,3 +97,94 @@ def access_control(session: str, hosts: dict[str, str], nodes_of: dict[str, list
         policies.append({"id": host, "rules": ["deliver", *ids], "subjects": [host]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+#: Zenoh's access-control decisions, which it logs at trace level (zenoh 1.x:
+#: ``zenoh/src/net/routing/interceptor/access_control.rs``); nothing else is turned on
+ACL_LOG_FILTER = "zenoh::net::routing::interceptor::access_control=trace"
+_ANSI = re.compile(rb"\x1b\[[0-9;]*m")  # the log's colours
+#: "<zid> on Interface(lo)+CertCommonName(robot)+... is ..." (the decisions made when a key is first seen)
+_SUBJECT = re.compile(r"([0-9a-f]{6,}) on \S*CertCommonName\(([^)]*)\)")
+#: one message refused: "Using cached result: <zid> is unauthorized to Put (ingress) on <key>"
+_DENIED = re.compile(r"Using cached result: ([0-9a-f]{6,}) is unauthorized to (.+?) \(ingress\) on (\S+)")
+
+
+class DenialAudit:
+    """Counts what the router's access control refused, per host, message and key, from Zenoh's log.
+
+    Zenoh 1.x offers no count of refused messages to Python (its ``stats``
+    feature is not in the wheel), but it logs every decision at trace level
+    to the process's standard output (zenoh-python's ``init_log_from_env_or``):
+    one line per message, naming the peer, and, when the peer's key is first
+    seen, its certificate's common name (the host). The audit turns on that
+    one log target (unless ``RUST_LOG`` says otherwise), takes file
+    descriptor 1 through a pipe, counts the refusals, writes
+    ``first(host, message, key)`` (a line) to the real standard output at the
+    first of each kind, drops the other decisions, and passes every other
+    line on. :meth:`stop` gives file descriptor 1 back.
+    """
+
+    #: where zenoh-python writes its log
+    FD = 1
+
+    def __init__(self, first: Callable[[str, str, str], str] | None = None):
+        self.first = first
+        self._hosts: dict[str, str] = {}  # zid -> host (certificate common name)
+        self._counts: dict[str, dict[str, int]] = {}
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._saved: int | None = None
+
+    def start(self) -> DenialAudit:
+        import zenoh
+
+        read, write = os.pipe()
+        self._saved = os.dup(self.FD)
+        sys.stdout.flush()
+        os.dup2(write, self.FD)
+        os.close(write)
+        self._thread = threading.Thread(target=self._pump, args=(read,), name="acl audit", daemon=True)
+        self._thread.start()
+        zenoh.init_log_from_env_or(ACL_LOG_FILTER)  # once per process; a later call changes nothing
+        return self
+
+    def _pump(self, read: int) -> None:
+        with os.fdopen(read, "rb", buffering=0) as pipe, os.fdopen(os.dup(self._saved), "wb", buffering=0) as out:
+            for raw in iter(pipe.readline, b""):
+                if b"interceptor::access_control" not in raw:
+                    out.write(raw)
+                    continue
+                said = self._note(_ANSI.sub(b"", raw).decode("utf-8", "replace"))
+                if said:  # to the real standard output: a write into the pipe could wait for this very thread
+                    out.write(said.encode() + b"\n")
+
+    def _note(self, line: str) -> str | None:
+        subject = _SUBJECT.search(line)
+        if subject:
+            self._hosts[subject.group(1)] = subject.group(2)
+        denied = _DENIED.search(line)
+        if not denied:
+            return None
+        zid, message, key = denied.groups()
+        host = self._hosts.get(zid, zid)
+        what = f"{message.lower().replace(' ', '_').replace('/', '_')} {key}"
+        with self._lock:
+            per_host = self._counts.setdefault(host, {})
+            per_host[what] = per_host.get(what, 0) + 1
+            first = per_host[what] == 1
+        return self.first(host, message, key) if first and self.first else None
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        """host -> ``"<message> <key>"`` -> messages refused."""
+        with self._lock:
+            return {h: dict(c) for h, c in self._counts.items()}
+
+    def stop(self) -> None:
+        if self._saved is None:
+            return
+        sys.stdout.flush()
+        os.dup2(self._saved, self.FD)  # the pipe's last write end closes: the pump reads to its end
+        os.close(self._saved)
+        self._saved = None
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)

@@ -116,6 +116,7 @@ class Launcher:
         self._signal: int | None = None
         self.end_reason = ""
         self.failed_nodes: list[str] = []
+        self.audit = None  # framework.acl.DenialAudit, on the base host of a session with access control
         self.endpoints: list[str] = []
         self.bus: Bus | None = None
         #: one id per launch: a restarted node knows it is the same run (the Rerun logger's recording id)
@@ -402,7 +403,9 @@ class Launcher:
         from irmap.framework.acl import access_control
 
         return access_control(m.session, {h: s.role for h, s in m.hosts.items()},
-                              {h: [n for n, s in m.nodes.items() if s.host == h] for h in m.hosts})
+                              {h: [n for n, s in m.nodes.items() if s.host == h] for h in m.hosts},
+                              {h: [s.config["learner"] for s in m.nodes.values()
+                                   if s.host == h and isinstance(s.config.get("learner"), str)] for h in m.hosts})
 
     def _hello(self, base: bool) -> None:
         """The base host answers what it speaks; another host asks and refuses a different protocol."""
@@ -468,13 +471,22 @@ class Launcher:
                 f.unlink(missing_ok=True)  # a node's log holds its run: its restarts append, a new run starts anew
             zcfg = Path(m.bus.zenoh_config) if m.bus.zenoh_config else None
             if opens_router:
-                self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls, acl=self._acl())
+                acl = self._acl()
+                if acl is not None:  # what the router refuses is counted and said (framework/acl.py)
+                    from irmap.framework.acl import DenialAudit
+
+                    self.audit = DenialAudit(lambda host, message, key: (
+                        f"    launch | WARNING access control refused host {host}: {message} on {key} "
+                        f"(not its role's; each one counted in metrics.json bus.denied)")).start()
+                self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls, acl=acl)
             else:  # another host of the session: a client of the base host's router, as its nodes are
                 self.bus = self._join(zcfg, tls)
         except BaseException:
             entry_path.unlink(missing_ok=True)
             for s, h in old_handlers.items():
                 signal.signal(s, h)
+            if self.audit is not None:
+                self.audit.stop()
             raise
         rc = 0
         try:
@@ -535,6 +547,8 @@ class Launcher:
             metrics = self._merge_metrics()
             entry_path.unlink(missing_ok=True)
             self.bus.close()
+            if self.audit is not None:
+                self.audit.stop()
         lost = {name: m.get("scans_lost") for name, m in (metrics.get("streams") or {}).items()
                 if m.get("scans_lost")}
         if self.failed_nodes:
@@ -552,7 +566,8 @@ class Launcher:
     def _merge_metrics(self) -> dict[str, Any]:
         nodes = {c.name: {"exit_codes": c.exit_codes, "restarts": c.n_restarts, "restart_reasons": c.restart_reasons}
                  for c in self.children}
-        return merge_metrics(self.out_dir, self.m.session, nodes, warn=lambda line: say("launch", line))
+        extra = {"bus": {"denied": self.audit.counts()}} if self.audit is not None else None
+        return merge_metrics(self.out_dir, self.m.session, nodes, warn=lambda line: say("launch", line), extra=extra)
 
 
 def refuse_protocol(mine: HostHello, theirs: HostHello) -> None:

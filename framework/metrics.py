@@ -81,6 +81,9 @@ def json_text(data: Any) -> str:
 
 def summary_line(metrics: dict[str, Any]) -> str:
     parts = [f"scans published {metrics['scans_published']}"] if "scans_published" in metrics else []
+    robots = (metrics.get("sim") or {}).get("robots")
+    if parts and isinstance(robots, list) and len(robots) > 1:
+        parts[0] += f" by each of {len(robots)} robots"
     for stream, m in sorted((metrics.get("streams") or {}).items()):
         s = f"{stream}: integrated {m.get('scans_integrated', '?')}, lost {m.get('scans_lost', '?')}"
         if m.get("fitness_all") is not None:
@@ -101,13 +104,19 @@ def balance(merged: dict[str, Any]) -> None:
     The simulator counts what it published, the grid what it integrated; the
     difference is what was lost, whatever the grid could know of it (a grid
     stopped before the simulator's last scans reached it undercounts).
+    ``scans_published`` is each robot's count (robots step together); a
+    stream that fuses several robots (``robots``) expects it of each.
     """
     published = merged.get("scans_published")
     if not isinstance(published, int):
         return
     for m in (merged.get("streams") or {}).values():
         if isinstance(m.get("scans_integrated"), int):
-            m["scans_lost"] = max(0, published - m["scans_integrated"])
+            robots = m.get("robots") if isinstance(m.get("robots"), dict) else {}
+            for r in robots.values():
+                if isinstance(r, dict) and isinstance(r.get("scans_integrated"), int):
+                    r["scans_lost"] = max(0, published - r["scans_integrated"])
+            m["scans_lost"] = max(0, published * max(1, len(robots)) - m["scans_integrated"])
 
 
 def merge_metrics(out_dir: Path, session: str, nodes: dict[str, Any] | None = None,

@@ -32,6 +32,9 @@ class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     robot: Name = "k3"
+    #: the ``learner`` of its patches (key ``<robot>/ism/<learner>``); default the node's name. Nodes of
+    #: different robots (a world with ``robots:``) give the same one, and a grid fuses their maps
+    learner: Name | None = None
     resolution: Annotated[float, Field(gt=0)] = PAPER_RESOLUTION
     #: which pose places the patch: the true pose (the paper assumes known poses) or odometry
     pose: Literal["true", "odom"] = "true"
@@ -90,8 +93,8 @@ class ClassicNode(Node):
         cfg: Config = self.config
         pose = scan.pose_true if cfg.pose == "true" else scan.pose_odom
         cells, logodds = self.ism.patch(scan.ir, pose)
-        self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=self.ctx.name, model_hash=self.model_hash,
-                                  resolution=cfg.resolution, cells=cells, logodds=logodds))
+        self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=cfg.learner or self.ctx.name,
+                                  model_hash=self.model_hash, resolution=cfg.resolution, cells=cells, logodds=logodds))
         self.last_seq = scan.seq
         self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=scan.seq))
 

@@ -60,8 +60,8 @@ from irmap.framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
 from irmap.framework.statefile import node_state_dir, write_atomic
 from irmap.framework.png import write_png
 from irmap.plugins.map_image import map_rgb, side_by_side, truth_on
-from irmap.framework.mapping.occupancy import (DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, dense_cells, map_fitness, save_npz,
-                                           save_ros_map)
+from irmap.framework.mapping.occupancy import (DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, dense_cells, fuse, map_fitness,
+                                               save_npz, save_ros_map)
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.world import WorldFile
 
@@ -71,7 +71,7 @@ DEFAULT_EXTENT = (-25.0, -25.0, 25.0, 25.0)
 #: bytes per cell of a MapSnapshot: float32 log-odds + uint8 observed
 SNAPSHOT_BYTES_PER_CELL = 5
 #: checkpoint file format version
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 #: the rejection reason of a patch of a learner stream the grid does not map
 UNKNOWN_LEARNER = "unknown_learner"
 
@@ -79,8 +79,15 @@ UNKNOWN_LEARNER = "unknown_learner"
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    #: the robot whose patches it maps; with ``robots``, the name its fused maps are published under
+    #: (``irmap/<session>/<robot>/map/<learner>``)
     robot: Name = "k3"
-    #: learner streams to map (node names of ISM nodes), each into its own grid
+    #: several robots (a world with ``robots:``): each learner's patches of every one of them, fused into
+    #: one map per learner (occupancy.fuse); each robot's map is also written, ``maps/<learner>.<robot>.npz``
+    robots: Annotated[list[Name], Field(min_length=1)] | None = None
+    #: with ``robots``, also publish each robot's maps (and their quality) under its own id
+    per_robot_maps: bool = False
+    #: learner streams to map (the ``learner`` of the ISM nodes' patches), each into its own grid
     learners: Annotated[list[Name], Field(min_length=1)]
     resolution: Annotated[float, Field(gt=0)] = PAPER_RESOLUTION
     #: log-odds clamping bounds [low, high]
@@ -128,10 +135,11 @@ def snapshot_bytes(extent, resolution: float) -> int:
 
 
 class Stream:
-    """One learner's map and its bookkeeping."""
+    """One robot's stream of one learner: its map and its bookkeeping."""
 
-    def __init__(self, name: str, cfg: Config):
-        self.name = name
+    def __init__(self, robot: str, name: str, cfg: Config):
+        self.robot, self.name = robot, name
+        self.id = f"{robot}/{name}"
         self.grid = TiledGrid(cfg.resolution, clamp=tuple(cfg.clamp))
         self.integrated = 0
         self.rejected: dict[str, int] = {}
@@ -154,17 +162,26 @@ class Stream:
         return self.base_lost + (self.ordered.lost if self.ordered else 0)
 
 
+class Run:
+    """What the grid knows of one robot's run (its RunState messages)."""
+
+    def __init__(self) -> None:
+        self.last_seq: int | None = None
+        self.done = False
+        self.done_seq = -1  # the last_seq of the "done" state heard, if any
+
+
 class GridNode(Node):
     Config = Config
 
     def setup(self) -> None:
         cfg: Config = self.config
-        self.streams = {name: Stream(name, cfg) for name in cfg.learners}
+        #: the robots whose patches it fuses, in the order their maps are added (fuse())
+        self.robots = list(cfg.robots or [cfg.robot])
+        self.streams = {(r, name): Stream(r, name, cfg) for r in self.robots for name in cfg.learners}
         self.refused: dict[str, int] = {}  # learners not mapped -> patches dropped (a new dict per new learner)
         self._refused_lock = threading.Lock()
-        self.run_last_seq: int | None = None
-        self.run_done = False
-        self.done_seq = -1  # the last_seq of the "done" state heard, if any
+        self.runs = {r: Run() for r in self.robots}
         self.checkpoint_errors = 0
         self.truth = None
         if cfg.world is not None:
@@ -172,36 +189,60 @@ class GridNode(Node):
 
             self.truth = ground_truth(load_world(cfg.world), cfg.resolution)
         self.bounds = self._bounds()
-        self._progress_sent = -1
+        self._progress_sent = {r: -1 for r in self.robots}
         self._ckpt_seq = -1  # the slowest stream's last seq in the last checkpoint
         self._ckpt_path = node_state_dir(self.ctx.out_dir, self.ctx.name) / "checkpoint.npz"
         self.checkpoints = 0
         self.restored_from: int | None = None
         if self._ckpt_path.exists():
             self._restore()
-        self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(self.ctx.session, robot=cfg.robot))
+        for r in self.robots:
+            self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(self.ctx.session, robot=r))
         self._ask_run_state()
-        for name in cfg.learners:
-            s = self.streams[name]
+        for s in self.streams.values():
             s.ordered = self.ctx.subscribe_stream(
-                IsmPatch, self._on_patch, IsmPatch.key_pattern(self.ctx.session, robot=cfg.robot, learner=name),
-                start_seq=s.last_seq + 1, gate=self._gate,
+                IsmPatch, self._on_patch, IsmPatch.key_pattern(self.ctx.session, robot=s.robot, learner=s.name),
+                start_seq=s.last_seq + 1, gate=lambda patch, replayed=False, s=s: self._gate(s, patch, replayed),
                 on_lost=lambda first, n, s=s: self._progress(s, first + n - 1))  # lost is processed too
-        # any other learner's stream is refused out loud (docs/protocol.md, "How a learner stream joins"); on
-        # the bus thread, before decoding, so the streams it maps are not decoded twice
-        self.ctx.bus.subscribe(IsmPatch.key_pattern(self.ctx.session, robot=cfg.robot), self._on_any_patch)
-        # the current maps on request (`irmap map get|save`, a late-joining viewer)
+        for r in self.robots:
+            # any other learner's stream is refused out loud (docs/protocol.md, "How a learner stream joins"); on
+            # the bus thread, before decoding, so the streams it maps are not decoded twice
+            self.ctx.bus.subscribe(IsmPatch.key_pattern(self.ctx.session, robot=r), self._on_any_patch)
+        # the current maps on request (`irmap map get|save`, a late-joining viewer): the fused maps under
+        # `robot`, and with per_robot_maps each robot's under its own id
         self.ctx.serve(MapSnapshot.key_pattern(self.ctx.session, robot=cfg.robot), self._on_map_query)
+        if self._per_robot:
+            for r in self.robots:
+                self.ctx.serve(MapSnapshot.key_pattern(self.ctx.session, robot=r),
+                               lambda key, payload, r=r: self._on_map_query(key, payload, r))
         # where the grid stands, from the start (-1: nothing yet): a learner restarted before the grid's
-        # first progress hears it, and resumes early enough
-        self._progress_sent = min(s.last_seq for s in self.streams.values())
-        self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=self._progress_sent))
+        # first progress hears it, and resumes early enough; the simulator hears of every robot
+        for r in self.robots:
+            self._progress_sent[r] = min(s.last_seq for s in self._of_robot(r))
+            self.ctx.publish(Progress(robot=r, node=self.ctx.name, seq=self._progress_sent[r]))
+
+    @property
+    def _per_robot(self) -> bool:
+        """Each robot's maps apart as well (``per_robot_maps``, with several robots)."""
+        return self.config.per_robot_maps and len(self.robots) > 1
+
+    def _of_robot(self, robot: str) -> list[Stream]:
+        return [s for s in self.streams.values() if s.robot == robot]
+
+    def _of_learner(self, learner: str) -> list[Stream]:
+        """The learner's streams, one per robot, in the order of ``robots``."""
+        return [self.streams[(r, learner)] for r in self.robots]
+
+    def _map(self, learner: str) -> TiledGrid:
+        """The learner's map: its one robot's, or every robot's fused (occupancy.fuse)."""
+        return fuse([s.grid for s in self._of_learner(learner)])
 
     def _on_any_patch(self, sample: Received) -> None:
         """A sample on ``<robot>/ism/*`` (a bus thread): one of a learner not in ``learners`` is refused and
         counted; the others are the learners' own subscriptions' business."""
-        learner = sample.key.rsplit("/", 1)[-1]
-        if learner in self.streams:
+        parts = sample.key.rsplit("/", 3)
+        robot, learner = parts[-3], parts[-1]
+        if (robot, learner) in self.streams:
             return
         with self._refused_lock:
             n = self.refused.get(learner, 0) + 1
@@ -214,9 +255,8 @@ class GridNode(Node):
             self.ctx.log.warning(
                 "refused stream %s: %s is not in %s.learners [%s]; add it to the manifest "
                 "(nodes.%s.config.learners) to map it. Its patches are dropped and counted (%s)",
-                sample.key.split("/", 2)[-1], learner, self.ctx.name, ", ".join(self.streams), self.ctx.name,
+                sample.key.split("/", 2)[-1], learner, self.ctx.name, ", ".join(self.config.learners), self.ctx.name,
                 UNKNOWN_LEARNER)
-
     def _bounds(self) -> tuple[int, int, int, int]:
         """Cells (i0, j0, i1, j1), end-exclusive, that a patch may touch; refused if its snapshot cannot fit."""
         cfg: Config = self.config
@@ -239,29 +279,32 @@ class GridNode(Node):
         return b
 
     def _ask_run_state(self) -> None:
-        """The simulator's run so far (it answers a query on its RunState key): a restarted grid learns
+        """Each robot's run so far (the simulator answers a query on its RunState key): a restarted grid learns
         how far the run got before any patch arrives."""
-        key = RunState.key_pattern(self.ctx.session, robot=self.config.robot)
-        try:
-            replies = self.ctx.bus.query(key, timeout=2.0)
-        except Exception:
-            return
-        for r in replies:
+        for r in self.robots:
             try:
-                self._on_run(codec.decode_as(RunState, r.payload))
+                replies = self.ctx.bus.query(RunState.key_pattern(self.ctx.session, robot=r), timeout=2.0)
             except Exception:
                 continue
+            for reply in replies:
+                try:
+                    self._on_run(codec.decode_as(RunState, reply.payload))
+                except Exception:
+                    continue
 
     def _on_run(self, msg: RunState) -> None:
+        run = self.runs.get(msg.robot)
+        if run is None:
+            return
         # "running" states carry the last scan so far, "done" the last of all:
         # either bounds what should have been integrated if the run is cut short
-        self.run_last_seq = max(self.run_last_seq if self.run_last_seq is not None else -1, msg.last_seq)
+        run.last_seq = max(run.last_seq if run.last_seq is not None else -1, msg.last_seq)
         if msg.state == "done":
-            self.run_done, self.done_seq = True, msg.last_seq
-        elif msg.last_seq > self.done_seq:
-            self.run_done = False  # a simulator that said "done" and then went on was not done
+            run.done, run.done_seq = True, msg.last_seq
+        elif msg.last_seq > run.done_seq:
+            run.done = False  # a simulator that said "done" and then went on was not done
 
-    def _gate(self, patch: IsmPatch, replayed: bool = False) -> str | None:
+    def _gate(self, s: Stream, patch: IsmPatch, replayed: bool = False) -> str | None:
         """Refuse a patch that no honest learner sends, before it takes its seq's place in its stream.
 
         So a bad patch never displaces the good one of the same scan: that one
@@ -272,10 +315,10 @@ class GridNode(Node):
         not know how far the run went).
         """
         cfg: Config = self.config
-        s = self.streams[patch.learner]
-        known = max(self.run_last_seq if self.run_last_seq is not None else -1, self._progress_sent)
+        run = self.runs[s.robot]
+        known = max(run.last_seq if run.last_seq is not None else -1, self._progress_sent[s.robot])
         reason = None
-        if not replayed and self.run_done and patch.seq > known:
+        if not replayed and run.done and patch.seq > known:
             reason = f"after_end: the run ended at scan {known}"
         elif not replayed and patch.seq > known + cfg.max_ahead:
             reason = f"seq_ahead: more than {cfg.max_ahead} scans past the last scan known published ({known})"
@@ -295,7 +338,7 @@ class GridNode(Node):
         return reason
 
     def _on_patch(self, patch: IsmPatch) -> None:
-        s = self.streams[patch.learner]
+        s = self.streams[(patch.robot, patch.learner)]
         s.grid.integrate(patch.cells, patch.logodds)
         s.integrated += 1
         span = s.models.setdefault(patch.model_hash, [patch.seq, patch.seq])
@@ -303,27 +346,28 @@ class GridNode(Node):
         self._progress(s, patch.seq)
 
     def _progress(self, s: Stream, seq: int) -> None:
-        """Tell the simulator the last scan every stream has processed (at most CHECKPOINT_LEAD past the checkpoint)."""
+        """Tell the simulator the last scan of the robot every stream of it has processed (at most
+        CHECKPOINT_LEAD past the checkpoint, which is of every stream)."""
         s.last_seq = max(s.last_seq, seq)
-        slowest = min(st.last_seq for st in self.streams.values())
-        if slowest >= self._ckpt_seq + self.config.checkpoint_every:
+        if min(st.last_seq for st in self.streams.values()) >= self._ckpt_seq + self.config.checkpoint_every:
             self.checkpoint()
-        done = min(slowest, self._ckpt_seq + CHECKPOINT_LEAD)
-        if done > self._progress_sent:
-            self._progress_sent = done
-            self.ctx.publish(Progress(robot=self.config.robot, node=self.ctx.name, seq=done))
+        done = min(min(st.last_seq for st in self._of_robot(s.robot)), self._ckpt_seq + CHECKPOINT_LEAD)
+        if done > self._progress_sent[s.robot]:
+            self._progress_sent[s.robot] = done
+            self.ctx.publish(Progress(robot=s.robot, node=self.ctx.name, seq=done))
 
     # -- checkpoints -------------------------------------------------------------
     def checkpoint(self) -> None:
         """Write the whole state in one rename (framework.statefile); a SIGKILL leaves the previous one."""
         streams, arrays = {}, {}
-        for n, (name, s) in enumerate(self.streams.items()):
-            streams[name] = {"last_seq": s.last_seq, "integrated": s.integrated, "rejected": s.rejected,
+        for n, s in enumerate(self.streams.values()):
+            streams[s.id] = {"last_seq": s.last_seq, "integrated": s.integrated, "rejected": s.rejected,
                              "models": s.models, "duplicated": s.duplicated, "lost": s.gaps_lost}
             for k, v in s.grid.to_arrays().items():
                 arrays[f"s{n}_{k}"] = v
-        meta = {"version": CHECKPOINT_VERSION, "streams": streams, "order": list(self.streams),
-                "run_last_seq": self.run_last_seq, "run_done": self.run_done, "checkpoints": self.checkpoints + 1,
+        runs = {r: {"last_seq": run.last_seq, "done": run.done, "done_seq": run.done_seq} for r, run in self.runs.items()}
+        meta = {"version": CHECKPOINT_VERSION, "streams": streams, "order": [s.id for s in self.streams.values()],
+                "runs": runs, "checkpoints": self.checkpoints + 1,
                 "rejected_by": self.ctx.counters.snapshot()["rejected_by"], "refused": self._refused_copy()}
         buf = io.BytesIO()
         np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
@@ -341,28 +385,31 @@ class GridNode(Node):
         self._ckpt_seq = min(s.last_seq for s in self.streams.values())
 
     def _restore(self) -> None:
+        order = [s.id for s in self.streams.values()]
         with np.load(self._ckpt_path, allow_pickle=False) as z:
             meta = json.loads(z["meta"].tobytes().decode())
-            if meta.get("version") != CHECKPOINT_VERSION or meta.get("order") != list(self.streams):
+            if meta.get("version") != CHECKPOINT_VERSION or meta.get("order") != order:
                 self.ctx.log.warning("checkpoint %s is of another version or stream list: starting empty", self._ckpt_path)
                 return
-            for n, name in enumerate(meta["order"]):
-                s, m = self.streams[name], meta["streams"][name]
+            for n, s in enumerate(self.streams.values()):
+                m = meta["streams"][s.id]
                 s.grid.load_arrays(z[f"s{n}_keys"], z[f"s{n}_logodds"], z[f"s{n}_observed"])
                 s.last_seq, s.integrated, s.rejected = int(m["last_seq"]), int(m["integrated"]), dict(m["rejected"])
                 s.models = {h: list(v) for h, v in m["models"].items()}
                 s.base_duplicated, s.base_lost = int(m["duplicated"]), int(m["lost"])
-        self.run_last_seq, self.run_done = meta["run_last_seq"], bool(meta["run_done"])
+        for r, m in meta["runs"].items():
+            run = self.runs[r]
+            run.last_seq, run.done, run.done_seq = m["last_seq"], bool(m["done"]), int(m["done_seq"])
         self.refused = {k: int(v) for k, v in meta.get("refused", {}).items()}
         self.checkpoints = int(meta["checkpoints"])
         self._ckpt_seq = min(s.last_seq for s in self.streams.values())
         self.restored_from = self._ckpt_seq
         self.ctx.log.info("restored checkpoint %d: every stream up to scan %d, %s", self.checkpoints, self._ckpt_seq,
-                          ", ".join(f"{s.name} {s.integrated} integrated" for s in self.streams.values()))
+                          ", ".join(f"{s.id} {s.integrated} integrated" for s in self.streams.values()))
 
-    def _dense(self, s: Stream) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
-        """The stream's map cropped to its observed cells (tiles are coarser than that)."""
-        logodds, observed, origin = s.grid.dense()
+    def _dense(self, grid: TiledGrid) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+        """A map cropped to its observed cells (tiles are coarser than that)."""
+        logodds, observed, origin = grid.dense()
         if not observed.any():
             return np.zeros((0, 0), np.float32), np.zeros((0, 0), bool), (0.0, 0.0)
         rows, cols = np.nonzero(observed.any(axis=1))[0], np.nonzero(observed.any(axis=0))[0]
@@ -370,35 +417,45 @@ class GridNode(Node):
         res = self.config.resolution
         return logodds[r0:r1, c0:c1], observed[r0:r1, c0:c1], (origin[0] + c0 * res, origin[1] + r0 * res)
 
-    def snapshot(self, s: Stream, dense=None) -> MapSnapshot:
-        logodds, observed, origin = dense or self._dense(s)
-        return MapSnapshot(robot=self.config.robot, learner=s.name, seq=s.last_seq, resolution=self.config.resolution,
-                           origin=np.asarray(origin, dtype=np.float64), logodds=logodds,
-                           observed=observed.astype(np.uint8))
+    def _maps(self, robot: str | None = None) -> list[tuple[str, str, list[Stream], TiledGrid]]:
+        """(bus robot, learner, streams, map) per learner: the fused maps (``robot`` None), or one robot's."""
+        if robot is None:
+            return [(self.config.robot, name, self._of_learner(name), self._map(name)) for name in self.config.learners]
+        return [(robot, name, [self.streams[(robot, name)]], self.streams[(robot, name)].grid)
+                for name in self.config.learners]
 
-    def _on_map_query(self, key: str, _payload: bytes) -> list[MapSnapshot]:
+    def snapshot(self, robot: str, learner: str, streams: list[Stream], dense) -> MapSnapshot:
+        logodds, observed, origin = dense
+        return MapSnapshot(robot=robot, learner=learner, seq=min(s.last_seq for s in streams),
+                           resolution=self.config.resolution, origin=np.asarray(origin, dtype=np.float64),
+                           logodds=logodds, observed=observed.astype(np.uint8))
+
+    def _on_map_query(self, key: str, _payload: bytes, robot: str | None = None) -> list[MapSnapshot]:
         learner = key.rsplit("/", 1)[-1]
-        return [self.snapshot(s) for name, s in self.streams.items() if learner in ("*", "**", name)]
+        return [self.snapshot(r, name, streams, self._dense(grid)) for r, name, streams, grid in self._maps(robot)
+                if learner in ("*", "**", name)]
 
     def _publish_snapshots(self) -> None:
-        for s in self.streams.values():
-            dense = self._dense(s)  # once per stream and tick: the snapshot and its score share it
-            self.ctx.publish(self.snapshot(s, dense), lossless=False)
-            q = self._fitness(s, dense)
+        views = self._maps() + [m for r in (self.robots if self._per_robot else ()) for m in self._maps(r)]
+        for robot, learner, streams, grid in views:
+            dense = self._dense(grid)  # once per map and tick: the snapshot and its score share it
+            self.ctx.publish(self.snapshot(robot, learner, streams, dense), lossless=False)
+            q = self._fitness(dense)
             if q and np.isfinite(q["fitness_all"]) and np.isfinite(q["fitness_occupied"]):
-                self.ctx.publish(MapQuality(robot=self.config.robot, learner=s.name, seq=s.last_seq,
-                                            scans_integrated=s.integrated, fitness_all=q["fitness_all"],
-                                            fitness_occupied=q["fitness_occupied"], coverage=q["coverage"]),
+                self.ctx.publish(MapQuality(robot=robot, learner=learner, seq=min(s.last_seq for s in streams),
+                                            scans_integrated=sum(s.integrated for s in streams),
+                                            fitness_all=q["fitness_all"], fitness_occupied=q["fitness_occupied"],
+                                            coverage=q["coverage"]),
                                  lossless=False)
 
     def run(self) -> int:
         self.ctx.spin(period=1.0 / self.config.snapshot_hz, tick=self._publish_snapshots)
         return 0
 
-    def _fitness(self, s: Stream, dense=None) -> dict:
+    def _fitness(self, dense) -> dict:
         if self.truth is None:
             return {}
-        logodds, observed, origin = dense or self._dense(s)
+        logodds, observed, origin = dense
         out = map_fitness(logodds, observed, origin, self.config.resolution, self.truth.lookup, self.truth.inside)
         # coverage: the share of the ground truth's cells (arena and walls) observed
         res, t = self.config.resolution, self.truth
@@ -412,39 +469,74 @@ class GridNode(Node):
             self.checkpoint()  # a restart after a clean stop (a later crash of the session) loses nothing either
         maps = self.ctx.out_dir / "maps"
         maps.mkdir(parents=True, exist_ok=True)
-        for s in getattr(self, "streams", {}).values():
-            logodds, observed, origin = self._dense(s)
-            save_npz(maps / f"{s.name}.npz", logodds, observed, self.config.resolution, origin)
-            if observed.any():
-                save_ros_map(maps / s.name, logodds, observed, self.config.resolution, origin)
-                panels = [map_rgb(logodds, observed)]
-                if self.truth is not None:
-                    panels.append(truth_on(observed.shape, origin, self.config.resolution, self.truth.lookup))
-                write_png(maps / f"{s.name}.png", side_by_side(panels))
-            else:
-                self.ctx.log.warning("stream %s integrated nothing: no ROS map written", s.name)
+        if not getattr(self, "streams", None):
+            return
+        for name in self.config.learners:
+            self._save(maps / name, self._map(name), ros=True)
+            if len(self.robots) > 1:
+                for r in self.robots:  # each robot's own map beside the fused one
+                    self._save(maps / f"{name}.{r}", self.streams[(r, name)].grid, ros=False)
         self.ctx.log.info("maps written to %s", maps)
-        for learner, n in sorted(self._refused_copy().items() if hasattr(self, "refused") else ()):
-            self.ctx.log.warning("refused stream %s/ism/%s: %d patches dropped, not in %s.learners",
-                                 self.config.robot, learner, n, self.ctx.name)
+        for learner, n in sorted(self._refused_copy().items()):
+            self.ctx.log.warning("refused stream %s: %d patches dropped, not in %s.learners",
+                                 learner, n, self.ctx.name)
+
+    def _save(self, stem, grid: TiledGrid, ros: bool) -> None:
+        """``stem.npz``, ``stem.png`` (the map beside the ground truth) and, with ``ros``, the ROS map_server pair."""
+        logodds, observed, origin = self._dense(grid)
+        res = self.config.resolution
+        save_npz(stem.with_name(stem.name + ".npz"), logodds, observed, res, origin)
+        if not observed.any():
+            self.ctx.log.warning("%s integrated nothing: no ROS map written", stem.name)
+            return
+        if ros:
+            save_ros_map(stem, logodds, observed, res, origin)
+        panels = [map_rgb(logodds, observed)]
+        if self.truth is not None:
+            panels.append(truth_on(observed.shape, origin, res, self.truth.lookup))
+        write_png(stem.with_name(stem.name + ".png"), side_by_side(panels))
+
+    def _stream_metrics(self, streams: list[Stream]) -> dict:
+        expected = 0
+        for s in streams:
+            # a lower bound when the run is cut short (the last second's RunState)
+            run = self.runs[s.robot]
+            expected += max(run.last_seq if run.last_seq is not None else -1, s.last_seq) + 1
+        integrated = sum(s.integrated for s in streams)
+        rejected: dict[str, int] = {}
+        models: dict[str, list[int]] = {}
+        for s in streams:
+            for k, v in s.rejected.items():
+                rejected[k] = rejected.get(k, 0) + v
+            for h, (a, b) in s.models.items():
+                span = models.setdefault(h, [a, b])
+                span[0], span[1] = min(span[0], a), max(span[1], b)
+        return {
+            "scans_integrated": integrated,
+            "scans_lost": max(0, expected - integrated),
+            "scans_duplicated": sum(s.duplicated for s in streams),
+            "scans_replayed": sum(s.ordered.replayed if s.ordered else 0 for s in streams),
+            "patches_rejected": sum(rejected.values()),
+            "rejected": rejected,
+            "models": {h: {"first_seq": a, "last_seq": b} for h, (a, b) in models.items()},
+        }
 
     def metrics(self) -> dict:
         out = {}
-        for s in getattr(self, "streams", {}).values():
-            # a lower bound when the run is cut short (the last second's RunState)
-            expected = max(self.run_last_seq if self.run_last_seq is not None else -1, s.last_seq) + 1
-            m = {
-                "scans_integrated": s.integrated,
-                "scans_lost": max(0, expected - s.integrated),
-                "scans_duplicated": s.duplicated,
-                "scans_replayed": s.ordered.replayed if s.ordered else 0,
-                "patches_rejected": sum(s.rejected.values()),
-                "rejected": dict(s.rejected),
-                "cells_observed": int(s.grid.n_observed),
-                "models": {h: {"first_seq": a, "last_seq": b} for h, (a, b) in s.models.items()},
-            }
-            m.update(self._fitness(s))
-            out[s.name] = m
+        for name in self.config.learners if getattr(self, "streams", None) else ():
+            streams = self._of_learner(name)
+            m = self._stream_metrics(streams)
+            grid = self._map(name)
+            m["cells_observed"] = int(grid.n_observed)
+            m.update(self._fitness(self._dense(grid)))
+            if len(streams) > 1:
+                m["robots"] = {}
+                for s in streams:
+                    part = self._stream_metrics([s])
+                    part["cells_observed"] = int(s.grid.n_observed)
+                    part.update(self._fitness(self._dense(s.grid)))
+                    m["robots"][s.robot] = part
+            out[name] = m
         refused = self._refused_copy() if hasattr(self, "refused") else {}
         return {"streams": out, "grids": {self.ctx.name: {"checkpoints": getattr(self, "checkpoints", 0),
                                                           "restored_from_seq": getattr(self, "restored_from", None),
@@ -455,7 +547,8 @@ class GridNode(Node):
             return dict(self.refused)
 
     def status_extra(self) -> dict[str, float]:
-        extra = {f"{s.name}.integrated": float(s.integrated) for s in self.streams.values()}
+        extra = {f"{name}.integrated": float(sum(s.integrated for s in self._of_learner(name)))
+                 for name in self.config.learners}
         extra.update({f"{learner}.refused": float(n) for learner, n in self.refused.items()})
         return extra
 

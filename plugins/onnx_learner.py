@@ -127,6 +127,9 @@ class Config(BaseModel):
     #: the .onnx file (learners_onnx/contract.py)
     model: Annotated[FilePath, InFile]
     robot: Name = "k3"
+    #: the ``learner`` of its patches (key ``<robot>/ism/<learner>``); default the node's name. Nodes of
+    #: different robots (a world with ``robots:``) give the same one, and a grid fuses their maps
+    learner: Name | None = None
     resolution: Annotated[float, Field(gt=0)] = PAPER_RESOLUTION
     #: which pose places the patch: the true pose (the paper assumes known poses) or odometry
     pose: Literal["true", "odom"] = "true"
@@ -262,7 +265,7 @@ class OnnxLearnerNode(Node):
             keep &= np.abs(l) >= cfg.min_abs_logodds
         if not keep.all():
             cells, l = cells[keep], l[keep]
-        self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=self.ctx.name, model_hash=m.hash,
+        self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=cfg.learner or self.ctx.name, model_hash=m.hash,
                                   resolution=cfg.resolution, cells=cells, logodds=l))
         self.last_seq = scan.seq
         self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=scan.seq))

@@ -96,7 +96,12 @@ def _ip(value: str) -> str:
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    #: the robot whose scans, patches and maps it shows; with ``robots``, the name of the maps shown
+    #: (the grid's ``robot``: its fused maps)
     robot: Name = "k3"
+    #: several robots (a world with ``robots:``): the first is drawn as ``world/robot`` (beams, odometry,
+    #: raw IR plot, its patches), every other as ``world/robots/<id>`` (pose, outline, beams)
+    robots: Annotated[list[Name], Field(min_length=1)] | None = None
     #: learner streams shown side by side (empty: every stream heard)
     learners: list[Name] = Field(default_factory=list)
     #: world file, to show the ground truth beside the maps (optional)
@@ -198,13 +203,17 @@ class RerunLoggerNode(Node):
         if self.grpc_url is not None:
             self._serve_web_viewer(cfg.web_port or free_port(cfg.bind))
         self._save_state()
-        s, r, mp = self.ctx.session, cfg.robot, cfg.max_pending
-        self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(s, robot=r), max_pending=mp)
-        self.ctx.subscribe(IsmPatch, self._on_patch, IsmPatch.key_pattern(s, robot=r), max_pending=mp)
-        self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(s, robot=r), max_pending=mp)
-        self.ctx.subscribe(MapQuality, self.view.log_quality, MapQuality.key_pattern(s, robot=r), max_pending=mp)
+        s, mp = self.ctx.session, cfg.max_pending
+        first, *others = cfg.robots or [cfg.robot]
+        self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(s, robot=first), max_pending=mp)
+        for other in others:
+            self.ctx.subscribe(Scan, self._on_other_scan, Scan.key_pattern(s, robot=other), max_pending=mp)
+        self.ctx.subscribe(IsmPatch, self._on_patch, IsmPatch.key_pattern(s, robot=first), max_pending=mp)
+        self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(s, robot=cfg.robot), max_pending=mp)
+        self.ctx.subscribe(MapQuality, self.view.log_quality, MapQuality.key_pattern(s, robot=cfg.robot),
+                           max_pending=mp)
         self.ctx.subscribe(NodeStatus, self._on_status, NodeStatus.key_pattern(s), max_pending=mp)
-        self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(s, robot=r))
+        self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(s, robot=first))
 
     # -- the recording's segments ------------------------------------------------
     def _segment_files(self) -> list[Path]:
@@ -332,6 +341,10 @@ class RerunLoggerNode(Node):
             self.last_seq = max(self.last_seq, scan.seq)
         if self._gap_from is not None:  # after the scan: the event gets its time
             self._count_gap(scan.seq)
+
+    def _on_other_scan(self, scan: Scan) -> None:
+        if scan.seq % self.config.scan_every == 0:
+            self.view.log_other_robot(scan)
 
     def _on_patch(self, patch: IsmPatch) -> None:
         state = self._joined.setdefault(patch.learner, "pending")

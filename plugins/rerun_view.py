@@ -12,7 +12,9 @@ bus key expression                Rerun entity path
                                   ``world/robot/body`` (static outline),
                                   ``world/robot/ir`` (the nine beams, robot frame),
                                   ``world/odom`` (odometry pose),
-                                  ``scan/ir`` (raw values, one series per sensor)
+                                  ``scan/ir`` (raw values, one series per sensor);
+                                  the other robots of a world with several:
+                                  ``world/robots/<id>`` (pose), ``.../body``, ``.../ir``
 ``<robot>/ism/<learner>``         ``world/ism/<learner>`` (cell centres)
 ``<robot>/map/<learner>``         ``maps/<learner>`` (image, +y up),
                                   ``world/map/<learner>`` (GridMap in the world)
@@ -64,6 +66,8 @@ SIM_TIME = "sim_time"
 SCAN_SEQ = "scan"
 #: The entity of the robot's pose: one row per scan logged (the logger counts a crash's gap on it).
 ROBOT_ENTITY = "world/robot"
+#: Where the other robots of a world with several are drawn: ``world/robots/<id>``.
+OTHER_ROBOTS_ENTITY = "world/robots"
 #: Map image colour of a cell no scan has observed (distinct from p = 0.5).
 UNOBSERVED_RGB = (150, 170, 200)
 #: ISM point colours at p = 0 (free), 0.5 and 1 (occupied).
@@ -149,6 +153,7 @@ class RerunView:
         self._times: OrderedDict[int, float] = OrderedDict()
         self._last: tuple[int, float] | None = None
         self._static_sent = False
+        self._others_drawn: set[str] = set()  # robots of world/robots/ whose outline is logged
         self._quality_named: set[str] = set()
         self._bounds: tuple[float, float, float, float] | None = None
         #: Number of calls that failed (and were swallowed).
@@ -188,16 +193,31 @@ class RerunView:
         if self._static_sent:
             return
         self._log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        robot = self.robot
+        self._log("world/robot/body", self._outline(self.robot), static=True)
+        self._log("scan/ir", rr.SeriesLines(names=list(self.robot.ir_names)), static=True)
+        self._static_sent = True
+        self._others_drawn.clear()  # a new robot description: the others' outlines again
+
+    @staticmethod
+    def _outline(robot: RobotDescription) -> rr.LineStrips3D:
+        """The body's circle and a heading tick, at the sensors' height, in the robot frame."""
         cx, cy, _ = robot.body.center
         z = float(robot.ir_poses[0, 2])
         a = np.linspace(0.0, 2 * np.pi, 49)
         r = robot.body.radius
         outline = np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a), np.full_like(a, z)])
         heading = np.array([[cx, cy, z], [cx + r, cy, z]])
-        self._log("world/robot/body", rr.LineStrips3D([outline, heading], radii=0.001), static=True)
-        self._log("scan/ir", rr.SeriesLines(names=list(robot.ir_names)), static=True)
-        self._static_sent = True
+        return rr.LineStrips3D([outline, heading], radii=0.001)
+
+    @staticmethod
+    def _beams(robot: RobotDescription, ir: np.ndarray) -> rr.LineStrips3D:
+        """One segment per sensor, as long as its reading implies; hit and miss in two colours."""
+        rng = ir_range(ir, robot)
+        start = robot.ir_poses[:, :3]
+        direction = np.column_stack([np.cos(robot.ir_heading), np.sin(robot.ir_heading), np.zeros(robot.n_ir)])
+        beams = np.stack([start, start + rng[:, None] * direction], axis=1)
+        colors = np.where((rng < robot.ir_max_range)[:, None], BEAM_HIT_RGB, BEAM_MISS_RGB).astype(np.uint8)
+        return rr.LineStrips3D(beams, radii=0.0015, colors=colors, labels=list(robot.ir_names))
 
     def set_robot(self, robot: RobotDescription) -> None:
         """Draw ``robot`` from now on (its outline is logged again when it differs)."""
@@ -248,18 +268,28 @@ class RerunView:
         )
         robot = self.robot
         if len(scan.ir) == robot.n_ir:  # beams only for the robot the view knows
-            rng = ir_range(scan.ir, robot)
-            start = robot.ir_poses[:, :3]
-            direction = np.column_stack([np.cos(robot.ir_heading), np.sin(robot.ir_heading), np.zeros(robot.n_ir)])
-            beams = np.stack([start, start + rng[:, None] * direction], axis=1)
-            colors = np.where((rng < robot.ir_max_range)[:, None], BEAM_HIT_RGB, BEAM_MISS_RGB).astype(np.uint8)
-            self._log("world/robot/ir", rr.LineStrips3D(beams, radii=0.0015, colors=colors,
-                                                        labels=list(robot.ir_names)))
+            self._log("world/robot/ir", self._beams(robot, scan.ir))
         ox, oy, oyaw = (float(v) for v in scan.pose_odom)
         arrow = robot.body.radius * np.array([[np.cos(oyaw), np.sin(oyaw), 0.0]])
         self._log("world/odom", rr.Arrows3D(origins=[[ox, oy, 0.0]], vectors=arrow, colors=[(0, 200, 120)]))
         if seq % self._ir_every == 0:
             self._log("scan/ir", rr.Scalars(np.asarray(scan.ir, dtype=float)))
+
+    @_never_raises
+    def log_other_robot(self, scan: Scan) -> None:
+        """Another robot of the world (``world/robots/<id>``): its true pose, outline and beams, on the same timeline."""
+        seq, t = int(scan.seq), float(scan.t)
+        self._at(seq, t)
+        path = f"{OTHER_ROBOTS_ENTITY}/{scan.robot}"
+        x, y, yaw = (float(v) for v in scan.pose_true)
+        self._log(path, rr.Transform3D(translation=[x, y, 0.0],
+                                       rotation_axis_angle=rr.RotationAxisAngle([0, 0, 1], radians=yaw)))
+        robot = self.robot
+        if scan.robot not in self._others_drawn:
+            self._others_drawn.add(scan.robot)
+            self._log(f"{path}/body", self._outline(robot), static=True)
+        if len(scan.ir) == robot.n_ir:
+            self._log(f"{path}/ir", self._beams(robot, scan.ir))
 
     @_never_raises
     def log_patch(self, patch: IsmPatch) -> None:

@@ -49,20 +49,21 @@ def cmd_random(args: argparse.Namespace) -> int:
 def cmd_check(args: argparse.Namespace) -> int:
     for path in args.files:
         w = load_world(path)
-        print(f"{path}: ok: {w.name}, {w.arena.size[0]} x {w.arena.size[1]} m, {len(w.obstacles)} obstacles")
+        robots = f", {len(w.robots)} robots" if w.robots else ""
+        print(f"{path}: ok: {w.name}, {w.arena.size[0]} x {w.arena.size[1]} m, {len(w.obstacles)} obstacles{robots}")
     return 0
 
 
 def render(world: World, resolution: float, scale: int = 4) -> np.ndarray:
-    """Ground truth as an RGB image (+y up): obstacles black, free white, the start disc orange."""
+    """Ground truth as an RGB image (+y up): obstacles black, free white, each robot's start disc orange."""
     gt = ground_truth(world, resolution)
     rgb = np.where(gt.occupied[..., None], 0, 255).astype(np.uint8).repeat(3, axis=2)
     h, w = gt.occupied.shape
     yy, xx = np.mgrid[0:h, 0:w]
     cx = gt.origin[0] + (xx + 0.5) * resolution
     cy = gt.origin[1] + (yy + 0.5) * resolution
-    sx, sy, _ = world.start.pose
-    rgb[(cx - sx) ** 2 + (cy - sy) ** 2 <= K3.body.radius**2] = (240, 140, 30)
+    for _id, (sx, sy, _) in world.starts():
+        rgb[(cx - sx) ** 2 + (cy - sy) ** 2 <= K3.body.radius**2] = (240, 140, 30)
     return np.kron(rgb[::-1], np.ones((scale, scale, 1), dtype=np.uint8))
 
 

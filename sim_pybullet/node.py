@@ -1,7 +1,11 @@
 """``sim``: the PyBullet Khepera III as a node.
 
 Publishes a ``Scan`` every ``publish_every`` control steps of 16 ms and a
-``RunState`` when it starts and when its run is over. Flow control: the
+``RunState`` when it starts and when its run is over. A world with
+``robots:`` (docs/worlds.md) has several robots: the node drives them all in
+one physics scene, and publishes each one's scans, run state and description
+under its own id (``irmap/<session>/<id>/...``), with the same seq for the
+same step. Flow control: the
 nodes named in ``consumers`` must be alive before the first scan, and the
 simulator never runs more than ``window`` scans ahead of the slowest of them
 (their ``Progress`` messages), so no scan is lost and the same seed gives the
@@ -33,6 +37,9 @@ from irmap.framework.mapping.robot import DEFAULT_ROBOT, STEP_S, RobotFile, robo
 #: the longest drive a config may ask for: a year of simulated time
 MAX_DURATION_S = 365 * 24 * 3600.0
 
+#: the robot's name on the bus when neither the config nor the world names it
+DEFAULT_ROBOT_ID = "k3"
+
 #: a "running" RunState (with the last scan's number) once per simulated second
 RUN_STATE_EVERY = int(round(1.0 / STEP_S))
 from irmap.framework.mapping.world import WorldFile
@@ -62,8 +69,9 @@ class Config(BaseModel):
 
     #: world file (YAML, see docs/worlds.md)
     world: WorldFile
-    #: the robot's name on the bus (its key: ``irmap/<session>/<robot>/scan``)
-    robot: Name = "k3"
+    #: the robot's name on the bus (its key: ``irmap/<session>/<robot>/scan``); a world with
+    #: ``robots:`` names its robots itself, and this must then be left out (default ``k3``)
+    robot: Name | None = None
     #: the robot description file it simulates (docs/robots.md): the shipped Khepera III by default,
     #: ``robots/epuck.yaml`` for the e-puck; served on the bus for the other nodes
     description: RobotFile = robot_file(DEFAULT_ROBOT)
@@ -89,6 +97,17 @@ class Config(BaseModel):
     ir_cone: IRConeConfig | None = None
 
 
+    @model_validator(mode="after")
+    def _robot_or_robots(self) -> Config:
+        from irmap.framework.mapping.world import load_world
+
+        robots = load_world(self.world).robots
+        if robots and self.robot is not None:
+            raise ValueError(f"the world {self.world} names its robots ({', '.join(r.id for r in robots)}): "
+                             f"robot: {self.robot} has no meaning; remove it")
+        return self
+
+
 class SimNode(Node):
     Config = Config
 
@@ -101,27 +120,34 @@ class SimNode(Node):
 
         cfg: Config = self.config
         self.world = load_world(cfg.world)
+        self.robots = [rid or cfg.robot or DEFAULT_ROBOT_ID for rid, _pose in self.world.starts()]
         self.description = load_robot(cfg.description)
         cone = IRCone(**cfg.ir_cone.model_dump()) if cfg.ir_cone is not None else None
         self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone, robot=self.description)
-        # before any scan: a consumer asks for it when its first scan arrives (docs/protocol.md)
-        self.ctx.serve_robot(cfg.robot, self.description, cfg.description.read_text())
-        self.progress = {name: -1 for name in cfg.consumers}
+        text = cfg.description.read_text()
+        for robot in self.robots:
+            # before any scan: a consumer asks for it when its first scan arrives (docs/protocol.md)
+            self.ctx.serve_robot(robot, self.description, text)
+        #: consumer -> robot -> the last scan it processed (a consumer reports the robots it consumes)
+        self.progress: dict[str, dict[str, int]] = {name: {} for name in cfg.consumers}
         self.seq = -1
         self.t = 0.0
         self.alive: set[str] = set()
-        self.ctx.subscribe(Progress, self._on_progress, Progress.key_pattern(self.ctx.session, robot=cfg.robot))
+        for robot in self.robots:
+            self.ctx.subscribe(Progress, self._on_progress, Progress.key_pattern(self.ctx.session, robot=robot))
         self.done_sent = False
         self.ctx.watch(liveliness_key(self.ctx.session), self._on_liveliness)
-        # a restarted simulator publishes again from the slowest consumer's progress on
-        self.resume_seq = self.ctx.resume_point(cfg.robot, rewind=0) if self.ctx.restart else 0
-        for name in self.progress:
-            self.progress[name] = self.resume_seq - 1
-        self.ctx.serve(RunState.key_pattern(self.ctx.session, robot=cfg.robot), lambda _k, _p: [self._state("running")])
+        # a restarted simulator publishes again from the slowest consumer's progress on (of every robot:
+        # they step together)
+        self.resume_seq = (min(self.ctx.resume_point(r, rewind=0) for r in self.robots) if self.ctx.restart else 0)
+        for robot in self.robots:
+            self.ctx.serve(RunState.key_pattern(self.ctx.session, robot=robot),
+                           lambda _k, _p, robot=robot: [self._state("running", robot)])
 
     def _on_progress(self, msg: Progress) -> None:
-        if msg.node in self.progress:
-            self.progress[msg.node] = max(self.progress[msg.node], msg.seq)
+        seen = self.progress.get(msg.node)
+        if seen is not None and msg.robot in self.robots:
+            seen[msg.robot] = max(seen.get(msg.robot, -1), msg.seq)
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
         name = node_of(key)
@@ -136,8 +162,13 @@ class SimNode(Node):
             # (framework/replay.py): the run waits for it, nothing is lost.
             self.ctx.log.info("%s (re)joined at scan %d: it catches up from the replay", name, self.seq)
 
+    def _where(self) -> dict[str, int]:
+        """Each consumer's last scan processed, of every robot it reports (the robots step together);
+        one that has reported none yet is where the run resumed."""
+        return {name: min(seen.values()) if seen else self.resume_seq - 1 for name, seen in self.progress.items()}
+
     def _slowest(self) -> int:
-        return min(self.progress.values()) if self.progress else self.seq
+        return min(self._where().values()) if self.progress else self.seq
 
     def _wait_alive(self) -> None:
         cfg: Config = self.config
@@ -161,16 +192,17 @@ class SimNode(Node):
                 last, since = self._slowest(), time.monotonic()
             elif time.monotonic() - since > cfg.stall_timeout_s:
                 raise LaunchError(f"sim: no progress from the consumers for {cfg.stall_timeout_s:g} s "
-                                  f"at scan {seq}: {self.progress}")
+                                  f"at scan {seq}: {self._where()}")
 
-    def _state(self, state: str) -> RunState:
-        return RunState(robot=self.config.robot, state="done" if self.done_sent else state, last_seq=self.seq,
+    def _state(self, state: str, robot: str) -> RunState:
+        return RunState(robot=robot, state="done" if self.done_sent else state, last_seq=self.seq,
                         t=self.t, world=str(self.config.world))
 
     def _run_state(self, state: str) -> None:
-        msg = self._state(state)
+        msgs = [self._state(state, robot) for robot in self.robots]
         self.done_sent = self.done_sent or state == "done"
-        self.ctx.publish(msg)
+        for msg in msgs:
+            self.ctx.publish(msg)
 
     def run(self) -> int:
         try:
@@ -189,8 +221,8 @@ class SimNode(Node):
         for step in range(n_steps):
             if self.ctx.stop_event.is_set():
                 break
-            s = self.sim.step()
-            self.t = s.t
+            steps = self.sim.step_all()
+            self.t = steps[0].t
             self.ctx.poll()  # every step: a slow publish_every at live pace is no hang
             if step % cfg.publish_every == 0:
                 resimulated = self.seq + 1 < self.resume_seq
@@ -199,17 +231,20 @@ class SimNode(Node):
                     if self.ctx.stop_event.is_set():
                         break
                 self.seq += 1
-                scan = Scan(robot=cfg.robot, seq=self.seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
+                scans = [Scan(robot=robot, seq=self.seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
+                         for robot, s in zip(self.robots, steps)]
                 if resimulated:
                     # before the restart: published already; kept for replay, not sent again
-                    self.ctx.keep(scan)
-                    wall0 = time.monotonic() - s.t
+                    for scan in scans:
+                        self.ctx.keep(scan)
+                    wall0 = time.monotonic() - self.t
                     continue
-                self.ctx.publish(scan)
+                for scan in scans:
+                    self.ctx.publish(scan)
             if step % RUN_STATE_EVERY == 0 and self.seq + 1 >= self.resume_seq:
                 self._run_state("running")  # the grid counts lost scans against it if the run is cut short
             if cfg.realtime:
-                ahead = s.t - (time.monotonic() - wall0)
+                ahead = self.t - (time.monotonic() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)
         self._run_state("done")
@@ -217,7 +252,7 @@ class SimNode(Node):
         while self._slowest() < self.seq and time.monotonic() < deadline and not self.ctx.stop_event.is_set():
             self.ctx.poll(timeout=0.05)
         if self._slowest() < self.seq:
-            self.ctx.log.warning("consumers behind at the end: %s (last scan %d)", self.progress, self.seq)
+            self.ctx.log.warning("consumers behind at the end: %s (last scan %d)", self._where(), self.seq)
         self.ctx.log.info("run over: %d scans in %.1f simulated s (%.1f s wall)",
                           self.seq + 1, self.t, time.monotonic() - wall0)
         return 0
@@ -233,9 +268,12 @@ class SimNode(Node):
         if not hasattr(self, "seq"):
             return {}  # setup failed: nothing ran
         # stopped while re-simulating after a restart: what was published before the crash is at least resume_seq
-        return {"scans_published": max(self.seq + 1, self.resume_seq),
-                "sim": {"simulated_s": round(self.t, 6), "world": str(self.config.world), "seed": self.config.seed,
-                        "robot": self.description.name}}
+        sim = {"simulated_s": round(self.t, 6), "world": str(self.config.world), "seed": self.config.seed,
+               "robot": self.description.name}
+        if len(self.robots) > 1:
+            sim["robots"] = list(self.robots)
+        # of each robot: they step together, so each published as many (with the same seqs)
+        return {"scans_published": max(self.seq + 1, self.resume_seq), "sim": sim}
 
     def status_extra(self) -> dict[str, float]:
         return {"seq": float(self.seq), "t": float(self.t)}

@@ -1,4 +1,9 @@
-"""One simulated Khepera III in one world: physics, IR sensors, odometry, controller.
+"""Simulated robots in one world: physics, IR sensors, odometry, controller.
+
+One robot by default (the world's ``start``); a world with ``robots:`` holds
+several, which collide with each other and see each other with their IR
+sensors (:meth:`Simulation.step_all`). The first robot's draws are those of a
+world of its own, so a one-robot world is simulated exactly as before.
 
 Each :class:`Simulation` owns its PyBullet client (``p.DIRECT``), so several can
 live in one process (training generates data from many worlds at once). Same
@@ -165,6 +170,13 @@ def _outline(sh: Shape) -> np.ndarray:
     return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
 
 
+#: IR reflectance (``red``, sensors.py) of another robot's body: that of a default wall. The
+#: Khepera III's shell is not in khepera3.md; the sensors see it as they see the arena's walls.
+ROBOT_RED = 1.0
+#: where a robot's own body waits while its own rays are cast (it must not see itself), m below the floor
+AWAY_Z = -100.0
+
+
 class IRScene:
     """The world's surfaces for the IR rays: triangle meshes, in a PyBullet client of their own.
 
@@ -201,10 +213,45 @@ class IRScene:
     def cast(self, start, end) -> list:
         return p.rayTestBatch(start, end, physicsClientId=self.client)
 
+    def add_robots(self, n: int, robot: RobotDescription) -> list[int]:
+        """``n`` robot bodies (vertical cylinders across the sensors' plane), away below the floor until placed."""
+        z = robot.ir_height
+        sid = p.createCollisionShape(p.GEOM_CYLINDER, radius=robot.body.radius, height=robot.body.height,
+                                     physicsClientId=self.client)
+        bodies = [p.createMultiBody(0, sid, basePosition=[0, 0, AWAY_Z], physicsClientId=self.client)
+                  for _ in range(n)]
+        for b in bodies:
+            self.factor[b] = RED_BASE + RED_GAIN * ROBOT_RED
+        self._robot_z = z
+        return bodies
+
+    def place(self, body: int, x: float, y: float, away: bool = False) -> None:
+        p.resetBasePositionAndOrientation(body, [x, y, AWAY_Z if away else self._robot_z], [0, 0, 0, 1],
+                                          physicsClientId=self.client)
+
     def close(self) -> None:
         if self.client is not None:
             p.disconnect(self.client)
             self.client = None
+
+
+@dataclass
+class _Other:
+    """A robot after the first of a world with several: its own body, odometry, controller and noise."""
+
+    robot: Robot
+    odom: Odometry
+    controller: Controller
+    rng: np.random.Generator
+    ir: np.ndarray
+    last: SimStep | None = None
+
+
+def robot_seeds(seed: int, k: int) -> tuple[int | list[int], int]:
+    """The IR noise seed and the controller seed of a world's robot ``k`` (robot 0: those of a world of its own)."""
+    if k == 0:
+        return seed, seed + 7919
+    return [seed, k], seed + 7919 + 104729 * k
 
 
 class Simulation:
@@ -213,7 +260,8 @@ class Simulation:
     ``physics`` sets how Bullet integrates a step (:class:`Physics`);
     ``ir_cone`` casts several rays per IR sensor (:class:`~sim_pybullet.sensors.IRCone`;
     default: one ray, Webots' default); ``robot`` is the robot's description
-    (default: the shipped Khepera III).
+    (default: the shipped Khepera III). Every robot of the world is built from
+    it; ``step()`` returns the first robot's step, :meth:`step_all` every robot's.
     """
 
     def __init__(self, world: World, seed: int, step_s: float = STEP_S, controller: Controller | None = None,
@@ -223,14 +271,18 @@ class Simulation:
         self.description = robot = robot or shipped_robot()
         self.n_ir = robot.n_ir
         self.physics = physics
-        self.rng = np.random.default_rng(seed)
+        starts = world.starts()
+        self.ids = [rid for rid, _pose in starts]
+        self.rng = np.random.default_rng(robot_seeds(seed, 0)[0])
         self.ir_model = IRModel(robot.ir_lookup)
         self.ir_cone = ir_cone if ir_cone is not None else IRCone()
         self._fan = RayFan(robot, self.ir_cone.offsets, backoff=RAY_BACKOFF)
         # A separate stream for the controller, so changing the sensor model
         # does not change the path the robot drives.
-        self.controller = controller if controller is not None else Wanderer(seed + 7919, robot=robot)
+        self.controller = controller if controller is not None else Wanderer(robot_seeds(seed, 0)[1], robot=robot)
         self.ir_scene = IRScene(world)
+        self._ir_bodies = self.ir_scene.add_robots(len(starts), robot) if len(starts) > 1 else []
+        self.others: list[_Other] = []
         self.client = p.connect(p.DIRECT)
         try:
             p.setGravity(0, 0, -9.81, physicsClientId=self.client)
@@ -239,16 +291,27 @@ class Simulation:
                                         numSolverIterations=physics.solver_iterations,
                                         enableConeFriction=int(physics.cone_friction), physicsClientId=self.client)
             self.red = build_world(self.client, world)
-            x, y, yaw_deg = world.start.pose
-            self.robot = Robot(self.client, (x, y, math.radians(yaw_deg)), robot)
+            bots = [Robot(self.client, (x, y, math.radians(yaw_deg)), robot) for _id, (x, y, yaw_deg) in starts]
+            self.robot = bots[0]
             self._settle()
             self.odom = Odometry(self.robot.pose(), self.robot.wheel_angles(), robot)
+            for k, bot in enumerate(bots[1:], start=1):
+                noise, steer = robot_seeds(seed, k)
+                self.others.append(_Other(bot, Odometry(bot.pose(), bot.wheel_angles(), robot), Wanderer(steer, robot=robot),
+                                          np.random.default_rng(noise), np.zeros(self.n_ir, np.float32)))
         except BaseException:
             p.disconnect(self.client)
             self.ir_scene.close()
             raise
         self.t = 0.0
-        self.ir = self._read_ir(self.robot.pose())
+        if self.others:
+            poses = [self.robot.pose_tuple()] + [o.robot.pose_tuple() for o in self.others]
+            self._place(poses)
+            self.ir = self._read_ir_of(0, poses)
+            for k, o in enumerate(self.others, start=1):
+                o.ir = self._read_ir_of(k, poses)
+        else:
+            self.ir = self._read_ir(self.robot.pose())
 
     def _settle(self) -> None:
         # Let the robot drop onto its wheels and caster before time starts.
@@ -270,18 +333,48 @@ class Simulation:
         f = np.array([factor[h[0]] if h[0] >= 0 else 1.0 for h in hits]).reshape(self.n_ir, -1)
         return self.ir_cone.table_distance(dist, f, self.ir_model.max_range)
 
-    def _read_ir(self, pose) -> np.ndarray:
-        return self.ir_model.read(self.table_distances(pose), self.rng)
+    def _read_ir(self, pose, rng: np.random.Generator | None = None) -> np.ndarray:
+        return self.ir_model.read(self.table_distances(pose), self.rng if rng is None else rng)
+
+    def _place(self, poses) -> None:
+        """Every robot's body where it is, for the others' rays."""
+        for body, (x, y, _yaw) in zip(self._ir_bodies, poses):
+            self.ir_scene.place(body, x, y)
+
+    def _read_ir_of(self, k: int, poses) -> np.ndarray:
+        """Robot ``k``'s readings: the others' bodies in place, its own out of the way."""
+        body, (x, y, _yaw) = self._ir_bodies[k], poses[k]
+        self.ir_scene.place(body, x, y, away=True)
+        try:
+            return self._read_ir(poses[k], self.rng if k == 0 else self.others[k - 1].rng)
+        finally:
+            self.ir_scene.place(body, x, y)
 
     def step(self) -> SimStep:
+        """One control step of every robot; the first robot's step (:meth:`step_all`: every robot's)."""
         left, right = self.controller(self.ir, self.t)
         self.robot.set_wheels(left, right)
+        for o in self.others:
+            o.robot.set_wheels(*o.controller(o.ir, self.t))
         p.stepSimulation(physicsClientId=self.client)
         self.t += self.step_s
         pose = self.robot.pose_tuple()
-        self.ir = self._read_ir(pose)
+        if self.others:
+            poses = [pose] + [o.robot.pose_tuple() for o in self.others]
+            self._place(poses)
+            self.ir = self._read_ir_of(0, poses)
+            for k, o in enumerate(self.others, start=1):
+                o.ir = self._read_ir_of(k, poses)
+                o.last = SimStep(self.t, o.ir.copy(), np.array(poses[k]), o.odom.update(o.robot.wheel_angles_tuple()))
+        else:
+            self.ir = self._read_ir(pose)
         odom = self.odom.update(self.robot.wheel_angles_tuple())
         return SimStep(self.t, self.ir.copy(), np.array(pose), odom)
+
+    def step_all(self) -> list[SimStep]:
+        """One control step; each robot's :class:`SimStep`, in the world's order."""
+        first = self.step()
+        return [first] + [o.last for o in self.others]
 
     def close(self) -> None:
         if self.client is not None:

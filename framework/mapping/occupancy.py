@@ -12,7 +12,7 @@ x in [j*res, (j+1)*res), y in [i*res, (i+1)*res). A dense array with origin
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Iterator, NamedTuple
+from typing import Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import yaml
@@ -227,6 +227,36 @@ class TiledGrid:
             lo[r : r + s, c : c + s] = tile
             ob[r : r + s, c : c + s] = self._observed[(ti, tj)]
         return lo, ob, (j0 * self.resolution, i0 * self.resolution)
+
+
+def fuse(grids: Sequence[TiledGrid]) -> TiledGrid:
+    """Several robots' maps of one learner as one: per cell, l = clamp(sum of the robots' l), in the given order.
+
+    Each robot's map is equation (8) over its own scans; their evidence is
+    independent, so it adds in log-odds (the paper's equation 9 over all the
+    scans). Summing whole maps in a fixed order, rather than interleaving the
+    robots' patches as they arrive, makes the fused map independent of arrival
+    order: the same seed gives the same map bit for bit. One grid is returned as is.
+    """
+    if len(grids) == 1:
+        return grids[0]
+    first = grids[0]
+    out = TiledGrid(first.resolution, first.tile, first.clamp)
+    lo, hi = first.clamp
+    for g in grids:
+        if (g.resolution, g.tile) != (first.resolution, first.tile):
+            raise ValueError("fuse: grids of different resolutions or tiles")
+        for key, tile in g._logodds.items():
+            acc = out._logodds.get(key)
+            if acc is None:
+                out._logodds[key] = tile.copy()
+                out._observed[key] = g._observed[key].copy()
+            else:
+                acc += tile
+                out._observed[key] |= g._observed[key]
+    for tile in out._logodds.values():
+        np.clip(tile, lo, hi, out=tile)
+    return out
 
 
 # -- equation (10) ---------------------------------------------------------

@@ -1,4 +1,4 @@
-"""World files: the arena, its obstacles and the robot's start pose; and their ground truth.
+"""World files: the arena, its obstacles and the start pose of each robot; and their ground truth.
 
 Pure (numpy + pydantic, no PyBullet): the mapping side imports it to score maps
 against :func:`ground_truth`. Units are metres and degrees in the files.
@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, PlainValidator
 from pydantic_core import PydanticCustomError
 
 from irmap.framework.errors import ManifestError
+from irmap.framework.messages import Name
 from irmap.framework.paths import ValidFile
 from irmap.framework.yamlconf import SourceMap, load_model, validate
 from irmap.framework.mapping.geometry import cells_overlapping_polygon, disc_polygon_distance, is_simple, rect, signed_area
@@ -218,17 +219,42 @@ class Start(_Model):
     pose: tuple[Coord, Coord, Yaw]  # x (m), y (m), yaw (deg)
 
 
+#: the most robots one world (and one ``sim`` node) holds
+MAX_ROBOTS = 8
+
+
+class RobotStart(_Model):
+    """One robot of a world with several: its id on the bus and its start pose."""
+
+    id: Name  # the <robot> of its bus keys
+    pose: tuple[Coord, Coord, Yaw]  # x (m), y (m), yaw (deg)
+
+
 class World(_Model):
     name: str
     arena: Arena
     obstacles: Annotated[list[Obstacle], _at_most(MAX_OBSTACLES, "obstacles")] = []
-    start: Start
+    #: the start pose of the one robot (its id is the ``sim`` node's ``robot``) ...
+    start: Start | None = None
+    #: ... or several robots, each with its id and start pose (one ``sim`` node drives them all)
+    robots: Annotated[list[RobotStart], _at_most(MAX_ROBOTS, "robots")] = []
+
+    def starts(self) -> list[tuple[str | None, tuple[float, float, float]]]:
+        """``(id, pose)`` per robot, in file order; the id is None for the one robot of ``start``."""
+        if self.robots:
+            return [(r.id, tuple(r.pose)) for r in self.robots]
+        return [(None, tuple(self.start.pose))]
 
     @pydantic.model_validator(mode="after")
     def _placement(self) -> World:
         # One validator for all placement rules so every problem is reported,
         # each at the obstacle (or start pose) it is about.
         errors = []
+        if (self.start is None) == (not self.robots):
+            msg = ("give the robot's start pose (start: {pose: [x, y, yaw]}) or several robots "
+                   "(robots: [{id: a, pose: [x, y, yaw]}, ...]), not both" if self.start is not None
+                   else "no robot: give start: {pose: [x, y, yaw]}, or robots: [{id: a, pose: [x, y, yaw]}, ...]")
+            raise _error(("start",) if self.start is not None else (), msg, None)
         sx, sy = self.arena.size
         shapes = [ob.shape(self.arena.height) for ob in self.obstacles]
         for i, sh in enumerate(shapes):
@@ -237,14 +263,27 @@ class World(_Model):
             if x0 < -eps or y0 < -eps or x1 > sx + eps or y1 > sy + eps:
                 errors.append({"type": PydanticCustomError("world", "obstacle lies outside the arena [0, {sx}] x [0, {sy}]",
                                                             {"sx": sx, "sy": sy}), "loc": ("obstacles", i), "input": None})
-        centre = np.array(self.start.pose[:2], float)
-        for i, sh in enumerate(shapes):
-            if sh.disc_overlaps(centre, K3.body.radius):
-                errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps obstacles.{i}",
-                                                            {"r": K3.body.radius, "i": i}), "loc": ("start", "pose"), "input": None})
-        if not (K3.body.radius <= centre[0] <= sx - K3.body.radius and K3.body.radius <= centre[1] <= sy - K3.body.radius):
-            errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps a wall", {"r": K3.body.radius}),
-                           "loc": ("start", "pose"), "input": None})
+        r = K3.body.radius
+        locs = [("start", "pose")] if self.start is not None else [("robots", k, "pose") for k in range(len(self.robots))]
+        centres = [np.array(pose[:2], float) for _id, pose in self.starts()]
+        for k, (loc, centre) in enumerate(zip(locs, centres)):
+            for i, sh in enumerate(shapes):
+                if sh.disc_overlaps(centre, r):
+                    errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps obstacles.{i}",
+                                                                {"r": r, "i": i}), "loc": loc, "input": None})
+            if not (r <= centre[0] <= sx - r and r <= centre[1] <= sy - r):
+                errors.append({"type": PydanticCustomError("world", "robot (radius {r} m) overlaps a wall", {"r": r}),
+                               "loc": loc, "input": None})
+            for other in range(k):
+                if np.hypot(*(centre - centres[other])) < 2 * r:
+                    errors.append({"type": PydanticCustomError("world", "robot overlaps robots.{o} (their centres are "
+                                                                "less than 2 x {r} m apart)", {"o": other, "r": r}),
+                                   "loc": loc, "input": None})
+        ids = [rb.id for rb in self.robots]
+        for k, rid in enumerate(ids):
+            if rid in ids[:k]:
+                errors.append({"type": PydanticCustomError("world", "robot id {id} is given twice", {"id": rid}),
+                               "loc": ("robots", k, "id"), "input": rid})
         area = sum((b[2] - b[0]) * (b[3] - b[1]) for b in (sh.bounds() for sh in shapes))
         perimeter = sum(sh.perimeter() for sh in shapes)
         for total, limit, what in ((area, MAX_OBSTACLE_AREA, f"bounding boxes cover {area:.1f} m^2"),

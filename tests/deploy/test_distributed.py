@@ -63,6 +63,9 @@ def test_three_hosts_over_tls_map_exactly_as_one_host(hosts, tmp_path):
         s = m["streams"][learner]
         assert (s["scans_integrated"], s["scans_lost"], s["scans_duplicated"]) == (188, 0, 0), s
     assert json.loads((tmp_path / "robot" / "metrics.json").read_text())["scans_published"] == 188
+    # the router's access control refused nothing the shipped nodes send (framework/acl.py, DenialAudit)
+    assert m["bus"]["denied"] == {}, m["bus"]
+    assert "access control refused" not in logs["base"]
 
     # the same nodes on one host, plaintext loopback: the same maps, bit for bit
     one = tmp_path / "one.yaml"

@@ -15,6 +15,7 @@ from irmap.framework.mapping.occupancy import (
     PIXEL_UNKNOWN,
     TiledGrid,
     fitness,
+    fuse,
     load_npz,
     logodds,
     map_fitness,
@@ -82,6 +83,19 @@ def test_tiles_follow_the_area_seen():
     assert lo.dtype == np.float32 and ob.dtype == bool
     assert origin == (0.0, 0.0)
     assert ob.sum() == 5 and lo[0, 0] == 1.0 and lo[4001, 4002] == -1.0
+
+
+def test_fuse_adds_the_robots_maps_and_clamps_once():
+    a, b = TiledGrid(0.025, tile=4, clamp=(-2.0, 2.0)), TiledGrid(0.025, tile=4, clamp=(-2.0, 2.0))
+    a.integrate(np.array([[0, 0], [1, 1], [9, 9]]), np.array([1.5, -1.0, 0.5], np.float32))
+    b.integrate(np.array([[0, 0], [1, 1], [-3, 2]]), np.array([1.5, 0.25, -0.5], np.float32))
+    f = fuse([a, b])
+    cells = np.array([[0, 0], [1, 1], [9, 9], [-3, 2], [5, 5]])
+    np.testing.assert_array_equal(f.values(cells), np.array([2.0, -0.75, 0.5, -0.5, 0.0], np.float32))
+    assert f.n_observed == 4 and fuse([a]) is a
+    np.testing.assert_array_equal(a.values(cells[:1]), [1.5])  # the parts are left as they were
+    with pytest.raises(ValueError):
+        fuse([a, TiledGrid(0.05, tile=4)])
 
 
 def test_negative_indices():

@@ -128,6 +128,16 @@ def test_a_session_over_tls_loses_nothing(tmp_path, certs):
     assert "on tls/localhost:" in r.stdout and "scans published 125; classic: integrated 125, lost 0" in r.stdout
 
 
+def test_a_learner_publishing_under_a_shared_stream_name_may_put_and_serve_it():
+    """Learner nodes of several robots name their stream alike (config ``learner``): their host may put it."""
+    from irmap.framework.acl import host_rules
+
+    rules = host_rules("s", "edge", ["nn_a", "nn_b"], ["nn", "nn"])
+    assert rules["put"][-3:] == ["irmap/s/*/ism/nn_a", "irmap/s/*/ism/nn_b", "irmap/s/*/ism/nn"]
+    assert "irmap/s/@replay/*/ism/nn" in rules["reply"] and "irmap/s/*/swap/nn_a/commit" in rules["reply"]
+    assert "irmap/s/*/swap/nn/commit" not in rules["reply"]  # a swap names the node
+
+
 def test_access_control_lets_a_host_send_only_its_roles_keys(tmp_path):
     """Deny by default: a valid certificate of the robot host cannot forge a learner's patches or a base node's
     status, nor subscribe to the maps; the edge host may publish its own learner's patches only."""
@@ -160,3 +170,52 @@ def test_access_control_lets_a_host_send_only_its_roles_keys(tmp_path):
     assert sorted(set(got)) == ["irmap/s/k3/ism/nn", "irmap/s/k3/map/nn", "irmap/s/k3/scan"], got
     assert got.count("irmap/s/k3/scan") == 3 and got.count("irmap/s/k3/ism/nn") == 3  # the edge's, not the robot's
     assert robot_saw == []
+
+
+AUDIT_SCRIPT = r'''
+import json, sys, time
+from pathlib import Path
+from irmap.framework.acl import DenialAudit, access_control
+from irmap.framework.bus import Bus
+from irmap.framework.tls import init_certs
+
+folder, port = Path(sys.argv[1]), int(sys.argv[2])
+made = init_certs(folder, ["base", "robot"])
+acl = access_control("s", {"base": "base", "robot": "robot"}, {"base": ["grid"], "robot": ["sim"]})
+audit = DenialAudit(lambda host, message, key: f"REFUSED {host} {message} {key}").start()
+ep = [f"tls/localhost:{port}"]
+got = []
+with Bus.router(ep, tls=made["base"], acl=acl) as router, Bus.client(ep, tls=made["robot"]) as robot:
+    router.subscribe("irmap/s/**", lambda smp: got.append(smp.key))
+    router.subscribe("irmap/s/@status/*", lambda smp: got.append(smp.key))
+    time.sleep(1.0)
+    for _ in range(5):
+        robot.publish("irmap/s/k3/ism/nn", b"forged patch", "text/plain")
+    for _ in range(2):
+        robot.publish("irmap/s/@status/grid", b"forged status", "text/plain")
+    for _ in range(3):
+        robot.publish("irmap/s/k3/scan", b"its own", "text/plain")
+    print("a line of python on stdout", flush=True)
+    deadline = time.monotonic() + 10
+    while got.count("irmap/s/k3/scan") < 3 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.5)
+audit.stop()
+print("RESULT " + json.dumps({"counts": audit.counts(), "delivered": sorted(got)}))
+'''
+
+
+def test_what_access_control_refuses_is_counted_per_host_message_and_key(tmp_path):
+    """The router's refusals, read from Zenoh's own decisions: counted exactly, said once per kind, and the
+    process's other output passes through (a process of its own: Zenoh's log is set once per process)."""
+    done = subprocess.run([sys.executable, "-c", AUDIT_SCRIPT, str(tmp_path / "c"), str(free_port("127.0.0.1"))],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                          env={k: v for k, v in os.environ.items() if k != "RUST_LOG"})
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout.split("RESULT ", 1)[1])
+    assert out["delivered"] == ["irmap/s/k3/scan"] * 3
+    assert out["counts"] == {"robot": {"put irmap/s/k3/ism/nn": 5, "put irmap/s/@status/grid": 2}}
+    said = [line for line in done.stdout.splitlines() if line.startswith("REFUSED")]
+    assert sorted(said) == ["REFUSED robot Put irmap/s/@status/grid", "REFUSED robot Put irmap/s/k3/ism/nn"]
+    assert "a line of python on stdout" in done.stdout
+    assert "access_control" not in done.stdout + done.stderr  # Zenoh's decisions are the audit's, not the user's

@@ -131,6 +131,36 @@ def test_start_inside_obstacle_points_at_start(tmp_path):
     assert err.value.problems == [f"{path}:6 start.pose: robot (radius 0.064 m) overlaps obstacles.0"]
 
 
+TWO = "name: two\narena: {size: [1.0, 0.8]}\nobstacles:\n  - {type: cylinder, center: [0.5, 0.4], radius: 0.05}\n"
+
+
+@pytest.mark.parametrize("robots, problem", [
+    ("robots:\n  - {id: a, pose: [0.2, 0.2, 0]}\n  - {id: b, pose: [0.25, 0.2, 0]}\n",
+     "7 robots.1.pose: robot overlaps robots.0 (their centres are less than 2 x 0.064 m apart)"),
+    ("robots:\n  - {id: a, pose: [0.2, 0.2, 0]}\n  - {id: a, pose: [0.8, 0.6, 0]}\n",
+     "7 robots.1.id: robot id a is given twice"),
+    ("robots:\n  - {id: a, pose: [0.2, 0.2, 0]}\n  - {id: b, pose: [0.55, 0.4, 0]}\n",
+     "7 robots.1.pose: robot (radius 0.064 m) overlaps obstacles.0"),
+    ("robots:\n  - {id: A b, pose: [0.2, 0.2, 0]}\n", "6 robots.0.id: string should match pattern"),
+    ("start: {pose: [0.2, 0.2, 0]}\nrobots:\n  - {id: a, pose: [0.8, 0.6, 0]}\n",
+     "5 start: give the robot's start pose (start: {pose: [x, y, yaw]}) or several robots"),
+    ("", "no robot: give start: {pose: [x, y, yaw]}, or robots: [{id: a, pose: [x, y, yaw]}, ...]"),
+])
+def test_a_world_of_several_robots_refuses_what_cannot_be_placed(tmp_path, robots, problem):
+    path = tmp_path / "x.yaml"
+    path.write_text(TWO + robots)
+    with pytest.raises(ManifestError) as err:
+        load_world(path)
+    assert any(problem in p for p in err.value.problems), err.value.problems
+
+
+def test_a_world_of_several_robots_lists_their_starts(tmp_path):
+    path = tmp_path / "x.yaml"
+    path.write_text(TWO + "robots:\n  - {id: a, pose: [0.2, 0.2, 0]}\n  - {id: b, pose: [0.8, 0.6, 90]}\n")
+    w = load_world(path)
+    assert w.start is None and w.starts() == [("a", (0.2, 0.2, 0.0)), ("b", (0.8, 0.6, 90.0))]
+
+
 # -- hostile and oversized worlds ---------------------------------------------------------------
 
 def _text(arena="{size: [1.0, 0.8]}", obstacles="  - {type: box, center: [0.7, 0.6], size: [0.1, 0.1]}\n",
