@@ -182,6 +182,17 @@ def launch_hosts(hosts: Hosts, manifest: Path, out: Path, order=("robot", "edge"
                 p.kill()
 
 
+def path_lines(*out_dirs: Path) -> list[str]:
+    """With IRMAP_TRACE_EVERY set: one line per learner stream, where its scans' time went (framework/trace.py)."""
+    from irmap.framework.trace import scan_path, trace_every
+
+    if not trace_every():
+        return []
+    return [f"path {stream}: {p['scans']} scans, bus share {p['bus_share']}, median end-to-end "
+            f"{p['median_ms']['e2e']} ms, compute {p['median_ms']['compute']} ms"
+            for stream, p in scan_path(*out_dirs).items()]
+
+
 def main(argv: list[str] | None = None) -> int:
     from irmap.framework.metrics import summary_line
     from irmap.framework.paths import manifest_path
@@ -200,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--manifest", default="demo", help="a shipped manifest's name or a file (default demo)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE.KEY=VALUE",
                     help="as irmap launch --set, on every host")
+    ap.epilog = ("With IRMAP_TRACE_EVERY=N in the environment every host stamps each N-th scan along its path, "
+                 "and a line per learner stream says where its time went (framework/trace.py).")
     args = ap.parse_args(argv)
     why = Hosts.available()
     if why:
@@ -222,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         robot = json.loads((out / "robot" / "metrics.json").read_text())  # the simulator's count of its scans
         m.setdefault("scans_published", robot.get("scans_published"))
         print(summary_line(m))
+        for line in path_lines(*(out / h for h in rcs)):
+            print(line)
     except (OSError, ValueError):
         print(f"error: the base host wrote no metrics: see {out / 'base.log'}", file=sys.stderr)
         return 1

@@ -31,6 +31,7 @@ from irmap.framework.errors import BusError, DecodeError, ManifestError
 from irmap.framework.mapping.robot import RobotDescription, parse_robot
 from irmap.framework.messages import Message, Progress, ReplayRequest, RobotDescriptionMsg, session_key
 from irmap.framework.replay import CHECKPOINT_LEAD, OrderedStream, ReplayRing
+from irmap.framework.trace import Tracer, trace_every
 
 M = TypeVar("M", bound=Message)
 
@@ -117,6 +118,9 @@ class NodeContext:
         #: how many times this node was restarted within the run (0: a fresh start)
         self.restart = int(os.environ.get("IRMAP_RESTART", "0") or 0)
         self._robots: dict[str, RobotDescription] = {}
+        #: wall-clock stamps of sampled seqs along a scan's path, with IRMAP_TRACE_EVERY (framework/trace.py)
+        every = trace_every()
+        self.tracer: Tracer | None = Tracer(every) if every else None
 
     # -- robots ------------------------------------------------------------------
     def serve_robot(self, robot: str, description: RobotDescription, text: str) -> None:
@@ -177,6 +181,8 @@ class NodeContext:
         key = msg.key(self.session)
         if type(msg).replayable:
             self._keep(key, msg.seq, payload, encoding)
+            if self.tracer is not None and self.tracer.wants(msg.seq):
+                self.tracer.on_publish(self._replay_key(key)[0], msg.seq)
         elif type(msg) is Progress:
             with self._progress_lock:
                 self._progress[key] = (payload, encoding)
@@ -220,14 +226,16 @@ class NodeContext:
 
     # -- subscribing ---------------------------------------------------------
     def subscribe(
-        self, cls: type[M], handler: Callable[[M], None], key: str | None = None, max_pending: int | None = None
+        self, cls: type[M], handler: Callable[[M], None], key: str | None = None, max_pending: int | None = None,
+        *, traced: str | None = None,
     ) -> None:
         """Queue every valid ``cls`` message under ``key`` (default: all of them) for ``handler``.
 
         With ``max_pending``, a message that arrives while that many of this
         subscription are still queued is dropped and counted: for nodes that
         must never slow the pipeline (the Rerun logger). Without it nothing
-        is dropped; the simulator's flow control bounds the queue.
+        is dropped; the simulator's flow control bounds the queue. ``traced``:
+        the stream name under which the tracer stamps each sampled receipt.
         """
         key = key or cls.key_pattern(self.session)
         # each counter is written by one thread only (bus thread / node thread)
@@ -250,6 +258,8 @@ class NodeContext:
                 self.reject(sample.key, exc)
                 return
             self.counters.add("received")
+            if traced is not None and self.tracer is not None and self.tracer.wants(msg.seq):
+                self.tracer.on_receive(traced, msg.seq)
             if max_pending is not None and enqueued[0] - dispatched[0] >= max_pending:
                 self.counters.add("dropped")
                 return
@@ -299,10 +309,21 @@ class NodeContext:
                 return
             stream.offer(msg, replayed)
 
+        tracer = self.tracer
+        if tracer is not None:  # the handler's own time, seq by seq, in order (framework/trace.py)
+            inner = handler
+
+            def handler(msg: M) -> None:
+                if not tracer.wants(msg.seq):
+                    return inner(msg)
+                start = time.time()
+                inner(msg)
+                tracer.on_handled(stream_part, msg.seq, start, time.time())
+
         stream = OrderedStream(key, start_seq, handler, fetch, lost)
         stream.offer_gated = offer  # the replay fetch offers through the same gate
         self.streams.append(stream)
-        self.subscribe(cls, offer, key)
+        self.subscribe(cls, offer, key, traced=stream_part)
         stream.start()
         return stream
 

@@ -224,6 +224,8 @@ def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int
         mdir = out_dir / "metrics"
         mdir.mkdir(parents=True, exist_ok=True)
         write_atomic(mdir / f"{ctx.name}.json", json_text(metrics))
+        if ctx.tracer is not None:
+            ctx.tracer.dump(out_dir / "trace" / f"{ctx.name}.json")
     except Exception:
         ctx.log.exception("writing metrics failed")
         rc = rc or 1
