@@ -20,7 +20,7 @@ from typing import Any
 #: what the framework writes under ``nodes.<node>``: the runner the node's counters, the launcher its exit codes
 #: and restarts. A third-party node's metric of one of these names is left out, with a warning.
 FRAMEWORK_NODE_KEYS = frozenset({"received", "rejected", "published", "dropped", "exit_codes", "restarts",
-                                 "restart_reasons"})
+                                 "restart_reasons", "cpu_s"})
 #: the distribution whose kinds write their (documented) metrics at the top level
 OWN_DISTRIBUTION = "irmap"
 

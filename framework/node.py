@@ -118,6 +118,8 @@ class NodeContext:
         #: how many times this node was restarted within the run (0: a fresh start)
         self.restart = int(os.environ.get("IRMAP_RESTART", "0") or 0)
         self._robots: dict[str, RobotDescription] = {}
+        #: the process's CPU time when run() began (framework.runner): nodes.<name>.cpu_s is what the run cost
+        self.cpu_at_run: float | None = None
         #: wall-clock stamps of sampled seqs along a scan's path, with IRMAP_TRACE_EVERY (framework/trace.py)
         every = trace_every()
         self.tracer: Tracer | None = Tracer(every) if every else None

@@ -182,6 +182,7 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
         status_thread = threading.Thread(target=status_loop, name="status", daemon=True)
         status_thread.start()
         log.info("alive (pid %d)", os.getpid())
+        ctx.cpu_at_run = time.process_time()  # the CPU a node's run costs, every thread (nodes.<name>.cpu_s)
         rc = int(node.run() or 0)
     except IrmapError as exc:
         log.error("%s", exc)
@@ -221,6 +222,8 @@ def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int
         # another package's kind writes under nodes.<name>: its keys cannot collide with another node's
         metrics = node_part(ctx.name, ctx.counters.snapshot(), node.metrics() or {},
                             namespaced=third_party_kind(ctx.kind), warn=lambda line: ctx.log.warning("%s", line))
+        if ctx.cpu_at_run is not None:
+            metrics["nodes"][ctx.name]["cpu_s"] = round(time.process_time() - ctx.cpu_at_run, 4)
         mdir = out_dir / "metrics"
         mdir.mkdir(parents=True, exist_ok=True)
         write_atomic(mdir / f"{ctx.name}.json", json_text(metrics))

@@ -253,8 +253,8 @@ class SimNode(Node):
             self.ctx.poll(timeout=0.05)
         if self._slowest() < self.seq:
             self.ctx.log.warning("consumers behind at the end: %s (last scan %d)", self._where(), self.seq)
-        self.ctx.log.info("run over: %d scans in %.1f simulated s (%.1f s wall)",
-                          self.seq + 1, self.t, time.monotonic() - wall0)
+        self.run_wall_s = time.monotonic() - wall0
+        self.ctx.log.info("run over: %d scans in %.1f simulated s (%.1f s wall)", self.seq + 1, self.t, self.run_wall_s)
         return 0
 
     def close(self) -> None:
@@ -270,6 +270,8 @@ class SimNode(Node):
         # stopped while re-simulating after a restart: what was published before the crash is at least resume_seq
         sim = {"simulated_s": round(self.t, 6), "world": str(self.config.world), "seed": self.config.seed,
                "robot": self.description.name}
+        if getattr(self, "run_wall_s", None) is not None:
+            sim["run_wall_s"] = round(self.run_wall_s, 4)  # first scan to the last consumer's progress
         if len(self.robots) > 1:
             sim["robots"] = list(self.robots)
         # of each robot: they step together, so each published as many (with the same seqs)
