@@ -35,6 +35,10 @@ from irmap.framework.trace import Tracer, trace_every
 
 M = TypeVar("M", bound=Message)
 
+#: A busy node reports its Progress every this many scans at most; one that has caught up (nothing left
+#: in its inbox) reports at once. Half the simulator's default window (16): the run never waits on a
+#: report held back, and the simulator hears an eighth as many (docs/protocol.md, section 7).
+PROGRESS_EVERY = 8
 #: how often a node's rejected payloads are logged at most (one line per key per period)
 REJECT_LOG_PERIOD_S = 5.0
 #: How long a node asks for a robot's description before it gives up (s): the simulator
@@ -110,6 +114,9 @@ class NodeContext:
         #: the last Progress per key, published again once a second (a restarted node learns where others are)
         self._progress: dict[str, tuple[bytes, str]] = {}
         self._progress_lock = threading.Lock()
+        #: per key: the seq of the last Progress sent, and one held back while busy (PROGRESS_EVERY)
+        self._progress_seq: dict[str, int] = {}
+        self._progress_held: dict[str, tuple[int, bytes, str]] = {}
         self.streams: list[OrderedStream] = []
         #: hang watchdog (framework.runner): when the node thread last dispatched or polled, and
         #: how many operations that may take long on purpose (a swap) are under way
@@ -187,9 +194,26 @@ class NodeContext:
                 self.tracer.on_publish(self._replay_key(key)[0], msg.seq)
         elif type(msg) is Progress:
             with self._progress_lock:
+                last = self._progress_seq.get(key)
+                if last is not None and 0 <= msg.seq - last < PROGRESS_EVERY and not self._inbox.empty():
+                    self._progress_held[key] = (msg.seq, payload, encoding)  # sent when caught up (poll)
+                    return
+                self._progress_held.pop(key, None)
+                self._progress_seq[key] = msg.seq
                 self._progress[key] = (payload, encoding)
         self.bus.publish(key, payload, encoding, lossless=lossless)
         self.counters.add("published")
+
+    def flush_progress(self) -> None:
+        """Publish every Progress held back while the node was busy (it has caught up, or it stops)."""
+        with self._progress_lock:
+            held, self._progress_held = self._progress_held, {}
+            for key, (seq, payload, encoding) in held.items():
+                self._progress_seq[key] = seq
+                self._progress[key] = (payload, encoding)
+        for key, (_seq, payload, encoding) in held.items():
+            self.bus.publish(key, payload, encoding)
+            self.counters.add("published")
 
     def keep(self, msg: Message) -> None:
         """Hold a message of a numbered stream for replay without publishing it (a restarted simulator
@@ -208,6 +232,7 @@ class NodeContext:
 
     def republish_progress(self) -> None:
         """Each Progress once more (the runner's status thread calls it every second)."""
+        self.flush_progress()
         with self._progress_lock:
             items = list(self._progress.items())
         for key, (payload, encoding) in items:
@@ -479,10 +504,14 @@ class NodeContext:
         self.last_dispatch = time.monotonic()
         for stream in self.streams:
             stream.poke(self.last_dispatch)
+        if self._progress_held and self._inbox.empty():  # caught up: what it held back goes before it waits
+            self.flush_progress()
         try:
             first = self._inbox.get(timeout=timeout) if timeout > 0 else self._inbox.get_nowait()
         except queue.Empty:
             self.last_dispatch = time.monotonic()
+            if self._progress_held:
+                self.flush_progress()
             return 0
         budget = self._inbox.qsize()
         item, n = first, 0
@@ -496,10 +525,14 @@ class NodeContext:
             self.last_dispatch = time.monotonic()
             n += 1
             if n > budget or self.stop_event.is_set():
+                if self._progress_held and self._inbox.empty():
+                    self.flush_progress()
                 return n
             try:
                 item = self._inbox.get_nowait()
             except queue.Empty:
+                if self._progress_held:  # caught up: what it held back goes now
+                    self.flush_progress()
                 return n
 
     def spin(self, period: float = 0.1, tick: Callable[[], None] | None = None) -> None:

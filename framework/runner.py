@@ -212,6 +212,7 @@ def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int
 
     try:
         node.close()
+        ctx.flush_progress()  # what a busy node held back: its last scans are processed, say so
     except Exception:
         ctx.log.exception("close failed")
         rc = rc or 1

@@ -324,6 +324,7 @@ class RerunLoggerNode(Node):
         return 0
 
     def _tick(self) -> None:
+        self.view.flush()  # the scans held for columns: at most a tick old in the recording and the viewer
         self._log_due_maps()
         if time.monotonic() >= self._state_due:
             self._save_state()
@@ -427,6 +428,7 @@ class RerunLoggerNode(Node):
         rec = getattr(self, "rec", None)
         if rec is None:
             return
+        self.view.flush()
         self._log_due_maps(all_pending=True)  # the run's last maps
         self._settle_streams()
         if self._gap_from is not None and self._run_last_seq is not None:  # restarted after the run's last scan

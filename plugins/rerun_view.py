@@ -73,6 +73,10 @@ UNOBSERVED_RGB = (150, 170, 200)
 #: ISM point colours at p = 0 (free), 0.5 and 1 (occupied).
 FREE_RGB, PRIOR_RGB, OCCUPIED_RGB = (40, 150, 255), (170, 170, 170), (230, 40, 40)
 BEAM_HIT_RGB, BEAM_MISS_RGB = (255, 140, 0), (120, 120, 120)
+#: The odometry pose's arrow.
+ODOM_RGB = (0, 200, 120)
+#: Scans held by RerunView.log_scan before they are sent as columns (at most a tick's worth, 0.1 s, at live pace).
+SCAN_BATCH = 32
 TRUTH_RGBA = (30, 30, 30, 255)
 #: The quality series of a learner, as named in ``MapQuality`` (equation 10, and coverage).
 QUALITY_FIELDS = ("fitness_all", "fitness_occupied", "coverage")
@@ -154,6 +158,8 @@ class RerunView:
         self._last: tuple[int, float] | None = None
         self._static_sent = False
         self._others_drawn: set[str] = set()  # robots of world/robots/ whose outline is logged
+        self._scans: list[Scan] = []  # held by log_scan until flush
+        self._patches: dict[str, list[tuple]] = {}  # learner -> patches held by log_patch until flush
         self._quality_named: set[str] = set()
         self._bounds: tuple[float, float, float, float] | None = None
         #: Number of calls that failed (and were swallowed).
@@ -164,6 +170,9 @@ class RerunView:
     def _log(self, path: str | list[str], *archetypes: Any, static: bool = False) -> None:
         # strict=True: a bad archetype raises into _never_raises instead of a RerunWarning.
         self._stream.log(path, *archetypes, static=static, strict=True)
+
+    def _send_columns(self, path: str, *, indexes: list, columns: Any) -> None:
+        self._stream.send_columns(path, indexes=indexes, columns=columns, strict=True)
 
     def _time_of(self, seq: int) -> float | None:
         """The scan's time if seen, else extrapolated from the last two scans seen (caller holds the lock)."""
@@ -210,13 +219,16 @@ class RerunView:
         return rr.LineStrips3D([outline, heading], radii=0.001)
 
     @staticmethod
-    def _beams(robot: RobotDescription, ir: np.ndarray) -> rr.LineStrips3D:
-        """One segment per sensor, as long as its reading implies; hit and miss in two colours."""
+    def _beams(robot: RobotDescription, ir: np.ndarray, archetype: bool = True):
+        """One segment per sensor, as long as its reading implies; hit and miss in two colours
+        (``archetype`` False: the segments and colours as arrays, for columns)."""
         rng = ir_range(ir, robot)
         start = robot.ir_poses[:, :3]
         direction = np.column_stack([np.cos(robot.ir_heading), np.sin(robot.ir_heading), np.zeros(robot.n_ir)])
         beams = np.stack([start, start + rng[:, None] * direction], axis=1)
         colors = np.where((rng < robot.ir_max_range)[:, None], BEAM_HIT_RGB, BEAM_MISS_RGB).astype(np.uint8)
+        if not archetype:
+            return beams, colors
         return rr.LineStrips3D(beams, radii=0.0015, colors=colors, labels=list(robot.ir_names))
 
     def set_robot(self, robot: RobotDescription) -> None:
@@ -251,7 +263,13 @@ class RerunView:
 
     @_never_raises
     def log_scan(self, scan: Scan) -> None:
-        """The robot's true pose, its beams (as long as the readings imply), odometry, raw values."""
+        """The robot's true pose, its beams (as long as the readings imply), odometry, raw values.
+
+        Scans are held and sent as columns (``rr.send_columns``), SCAN_BATCH at
+        a time or at :meth:`flush`: a quarter of the CPU of one ``log`` call per
+        entity and scan. The rows are those ``log`` would write, on the same
+        timelines.
+        """
         self._send_static()
         seq, t = int(scan.seq), float(scan.t)
         with self._lock:
@@ -260,20 +278,55 @@ class RerunView:
             while len(self._times) > self._seq_memory:
                 self._times.popitem(last=False)
             self._last = (seq, t)
-        self._at(seq, t)
-        x, y, yaw = (float(v) for v in scan.pose_true)
-        self._log(
-            ROBOT_ENTITY,
-            rr.Transform3D(translation=[x, y, 0.0], rotation_axis_angle=rr.RotationAxisAngle([0, 0, 1], radians=yaw)),
-        )
+        self._scans.append(scan)
+        if len(self._scans) >= SCAN_BATCH:
+            self.flush()
+
+    @_never_raises
+    def flush(self) -> None:
+        """Send the scans and patches held by :meth:`log_scan` and :meth:`log_patch` (the logger calls it
+        every tick and when it stops)."""
+        for learner in list(self._patches):
+            self._flush_patches(learner)
+        if not self._scans:
+            return
+        scans, self._scans = self._scans, []
+        seqs = np.array([sc.seq for sc in scans], np.int64)
+        ts = np.array([sc.t for sc in scans], np.float64)
+        true = np.array([sc.pose_true for sc in scans], np.float64)
+        odom = np.array([sc.pose_odom for sc in scans], np.float64)
+        n = len(scans)
+
+        def index(keep: np.ndarray) -> list[rr.TimeColumn]:
+            return [rr.TimeColumn(SCAN_SEQ, sequence=seqs[keep]), rr.TimeColumn(SIM_TIME, duration=ts[keep])]
+
+        every = np.ones(n, bool)
+        half = true[:, 2] / 2
+        quat = np.column_stack([np.zeros(n), np.zeros(n), np.sin(half), np.cos(half)])
+        translation = np.column_stack([true[:, :2], np.zeros(n)])
+        self._send_columns(ROBOT_ENTITY, indexes=index(every), columns=rr.Transform3D.columns(
+            translation=translation, quaternion=quat))
         robot = self.robot
-        if len(scan.ir) == robot.n_ir:  # beams only for the robot the view knows
-            self._log("world/robot/ir", self._beams(robot, scan.ir))
-        ox, oy, oyaw = (float(v) for v in scan.pose_odom)
-        arrow = robot.body.radius * np.array([[np.cos(oyaw), np.sin(oyaw), 0.0]])
-        self._log("world/odom", rr.Arrows3D(origins=[[ox, oy, 0.0]], vectors=arrow, colors=[(0, 200, 120)]))
-        if seq % self._ir_every == 0:
-            self._log("scan/ir", rr.Scalars(np.asarray(scan.ir, dtype=float)))
+        known = np.array([len(sc.ir) == robot.n_ir for sc in scans])  # beams only for the robot the view knows
+        if known.any():
+            strips, colors = [], []
+            for sc in (sc for sc, k in zip(scans, known) if k):
+                b = self._beams(robot, sc.ir, archetype=False)
+                strips.extend(b[0])
+                colors.append(b[1])
+            labels = list(robot.ir_names) * int(known.sum())
+            self._send_columns("world/robot/ir", indexes=index(known), columns=rr.LineStrips3D.columns(
+                strips=strips, colors=np.concatenate(colors), labels=labels, radii=np.full(len(strips), 0.0015)).partition([robot.n_ir] * int(known.sum())),
+                )
+        arrows = robot.body.radius * np.column_stack([np.cos(odom[:, 2]), np.sin(odom[:, 2]), np.zeros(n)])
+        self._send_columns("world/odom", indexes=index(every), columns=rr.Arrows3D.columns(
+            origins=np.column_stack([odom[:, :2], np.zeros(n)]), vectors=arrows,
+            colors=np.tile(np.array([ODOM_RGB], np.uint8), (n, 1))))
+        raw = seqs % self._ir_every == 0
+        if raw.any():
+            values = [np.asarray(sc.ir, dtype=float) for sc, k in zip(scans, raw) if k]
+            self._send_columns("scan/ir", indexes=index(raw), columns=rr.Scalars.columns(
+                scalars=np.concatenate(values)).partition([len(v) for v in values]))
 
     @_never_raises
     def log_other_robot(self, scan: Scan) -> None:
@@ -293,13 +346,36 @@ class RerunView:
 
     @_never_raises
     def log_patch(self, patch: IsmPatch) -> None:
-        """The ISM's answer for one scan: cell centres coloured by p (blue free, grey 0.5, red occupied)."""
-        self._at(int(patch.seq))
+        """The ISM's answer for one scan: cell centres coloured by p (blue free, grey 0.5, red occupied).
+
+        Held and sent as columns, as the scans are (:meth:`log_scan`)."""
+        seq = int(patch.seq)
+        with self._lock:
+            t = self._time_of(seq) if seq >= 0 else None
         res = float(patch.resolution)
         cells = np.asarray(patch.cells).reshape(-1, 2)
         centres = np.column_stack([(cells[:, 1] + 0.5) * res, (cells[:, 0] + 0.5) * res, np.full(len(cells), 0.003)])
-        colors = _prob_colors(np.asarray(patch.logodds).reshape(-1))
-        self._log(["world", "ism", patch.learner], rr.Points3D(centres, colors=colors, radii=0.45 * res))
+        # checked here: a bad patch is counted now, and never spoils the batch it would join
+        colors = np.asarray(_prob_colors(np.asarray(patch.logodds).reshape(-1)), dtype=np.uint8).reshape(len(cells), 3)
+        held = self._patches.setdefault(patch.learner, [])
+        held.append((seq, t, centres, colors, 0.45 * res))
+        if len(held) >= SCAN_BATCH:
+            self._flush_patches(patch.learner)
+
+    def _flush_patches(self, learner: str) -> None:
+        held = self._patches.pop(learner, [])
+        for timed in (True, False):  # a patch whose scan's time is unknown is on the scan timeline only
+            rows = [h for h in held if (h[1] is not None) == timed]
+            if not rows:
+                continue
+            index = [rr.TimeColumn(SCAN_SEQ, sequence=[r[0] for r in rows])]
+            if timed:
+                index.append(rr.TimeColumn(SIM_TIME, duration=[r[1] for r in rows]))
+            lengths = [len(r[2]) for r in rows]
+            self._send_columns(f"world/ism/{learner}", indexes=index, columns=rr.Points3D.columns(
+                positions=np.concatenate([r[2] for r in rows]), colors=np.concatenate([r[3] for r in rows]),
+                radii=np.concatenate([np.full(n, r[4]) for n, r in zip(lengths, rows)])).partition(lengths),
+                )
 
     @_never_raises
     def log_map(self, snapshot: MapSnapshot) -> None:

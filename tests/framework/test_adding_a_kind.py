@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from irmap.framework.node import PROGRESS_EVERY
+
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "docs" / "examples" / "irmap_wallcount"
 THIRDPARTY = Path(__file__).parent / "thirdparty"
@@ -70,7 +72,8 @@ def test_the_example_kind_installs_apart_runs_paced_and_writes_its_metrics_under
     expected = _near_wall(REPO / "deploy" / "worlds" / "demo.yaml", 1, published, 200.0)
     assert 0 < expected < published  # the drive comes near a wall, and leaves it
     assert (walls["scans"], walls["near_wall"], walls["received"]) == (published, expected, published)
-    assert walls["published"] == published and walls["rejected"] == {}  # one Progress per scan
+    # a Progress per scan handled, of which the framework holds back those of a busy node (PROGRESS_EVERY)
+    assert published / PROGRESS_EVERY <= walls["published"] <= published and walls["rejected"] == {}
     assert not {"scans", "near_wall"} & set(m)  # another package's metrics: under its node only
 
     # .venv itself does not have it

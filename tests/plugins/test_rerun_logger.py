@@ -350,6 +350,7 @@ def _log_scans_then_wait(out: str, batches: list[range]) -> None:
             _deliver(bus, _scan(seq))
         while ctx.poll():
             pass
+        node.view.flush()  # what the logger does every tick: the scans it holds for columns go out
         node.rec.flush()
         sizes.append((Path(out) / "session.rrd").stat().st_size)
     print(*sizes, flush=True)

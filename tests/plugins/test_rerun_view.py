@@ -118,6 +118,7 @@ def session_rrd(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, RerunVi
     view.log_status(status)
     view.log_text("swap mlp -> classic", level="warning")
     view.log_text("mlp: model a -> b at scan 120", seq=120)
+    view.flush()  # the scans it holds for columns
     stream.flush()
     stream.disconnect()  # writes the footer: the file is complete
     return path, view
@@ -234,6 +235,16 @@ class TimeRecorder:
     def log(self, path, *archetypes, static: bool = False, strict: bool = False) -> None:
         self.logged.append(("/".join(path) if isinstance(path, list) else path, dict(self.now), static))
 
+    def send_columns(self, path, indexes, columns, strict: bool = False) -> None:
+        """Columns (the view's held scans and patches): each row at its own index values."""
+        cols = [(ix.timeline_name(), ix.as_arrow_array().to_pylist()) for ix in indexes]
+        for row in range(len(cols[0][1])):
+            now = {}
+            for name, values in cols:
+                v = values[row]
+                now[name] = v.total_seconds() if hasattr(v, "total_seconds") else v
+            self.logged.append((path, now, False))
+
     def at(self, path: str) -> dict[str, float]:
         return [now for p, now, static in self.logged if p == path and not static][-1]
 
@@ -245,6 +256,8 @@ def test_patches_maps_and_events_get_their_scans_time_even_when_that_scan_was_no
     for seq in (0, 5, 10):  # the logger logged one scan in 5
         view.log_scan(_scan(seq, rng))
     view.log_patch(_patch(10, "classic", rng))
+    view.flush()  # scans and patches are held, then sent as columns
+    assert stream.at("world/robot") == {"scan": 10, SIM_TIME: pytest.approx(10 * STEP_S)}
     assert stream.at("world/ism/classic") == {"scan": 10, SIM_TIME: pytest.approx(10 * STEP_S)}
     view.log_quality(_quality(12, "classic"))  # beyond the last scan seen: extrapolated
     assert stream.at("quality/classic/coverage") == {"scan": 12, SIM_TIME: pytest.approx(12 * STEP_S)}
