@@ -540,8 +540,9 @@ class NodeContext:
         next_tick = time.monotonic() + period
         while not self.stop_event.is_set():
             self.poll(timeout=min(period, max(0.0, next_tick - time.monotonic())) or 0.001)
-            if tick is not None and time.monotonic() >= next_tick:
-                tick()
+            if time.monotonic() >= next_tick:  # without a tick too: else it would wait 1 ms at a time
+                if tick is not None:
+                    tick()
                 next_tick = time.monotonic() + period
         self.poll()
 
