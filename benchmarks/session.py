@@ -12,7 +12,8 @@ a shared machine falls on all alike. For each it prints:
 
 * the simulator's run time (first scan to its slowest consumer's last
   progress: ``metrics.json`` ``sim.run_wall_s``), its speed (simulated s per
-  wall s), and that speed as a ratio to the simulator-only session's;
+  wall s), and that speed as a ratio to the simulator-only session's (whose
+  run, well under a second, is the median of three);
 * the session's whole wall time (process starts, imports and shutdown
   included);
 * each process's CPU during the run (``nodes.<name>.cpu_s``: from the end of
@@ -47,6 +48,9 @@ from irmap.framework.bench import Benchmark, BenchError, Results, progress_bar
 from irmap.framework.paths import manifest_path
 
 SESSIONS = ("sim", "demo", "compare")
+#: the simulator alone runs this many times a round (its run is short: its timing is noisy); the median is the
+#: round's baseline
+SIM_RUNS = 3
 #: every this many scans are stamped along their path (framework/trace.py)
 TRACE_EVERY = 16
 
@@ -126,7 +130,12 @@ def cmd_bench_session(args: argparse.Namespace) -> Results:
                          quiet=args.quiet) as bar:
         for r in range(args.rounds):
             for n in names:
-                runs[n].append(run_session(n, specs[n], Path(tmp) / f"r{r}"))
+                if n == "sim":  # a run of well under a second: the median of SIM_RUNS is the round's baseline
+                    tries = sorted((run_session(n, specs[n], Path(tmp) / f"r{r}-{k}") for k in range(SIM_RUNS)),
+                                   key=lambda x: x["speed"])
+                    runs[n].append(tries[len(tries) // 2])
+                else:
+                    runs[n].append(run_session(n, specs[n], Path(tmp) / f"r{r}"))
                 bar.update(1)
         if args.live:
             spec = manifest("demo", world, args.live, args.seed, realtime=True)
