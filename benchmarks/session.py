@@ -24,7 +24,9 @@ a shared machine falls on all alike. For each it prints:
 
 ``--live S`` also runs the demo at live pace (``realtime: true``) for S
 simulated seconds and prints how many cores its processes use (their run
-CPU over the run's wall time) and the logger's share. No test asserts these
+CPU over the run's wall time) and the logger's share; then again with the
+simulator publishing in bursts of ``--burst`` scans (``sim.realtime_burst``),
+and the ratio of the two. No test asserts these
 figures: they are measured, on whatever machine runs them.
 """
 
@@ -60,13 +62,16 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def manifest(name: str, world: Path, duration: float, seed: int, realtime: bool = False) -> dict[str, Any]:
-    """The session ``name`` as a manifest of absolute paths, on ``world`` for ``duration`` simulated s."""
+def manifest(name: str, world: Path, duration: float, seed: int, realtime: bool = False,
+             burst: int = 1) -> dict[str, Any]:
+    """The session ``name`` as a manifest of absolute paths, on ``world`` for ``duration`` simulated s
+    (at live pace with ``realtime``, in bursts of ``burst`` scans)."""
     if name == "sim":
         return {"session": "bench-sim", "nodes": {"sim": {"kind": "sim", "ends_session": True, "config": {
             "world": str(world), "duration_s": duration, "seed": seed, "realtime": realtime}}}}
     src = manifest_path(name)
-    sets = [f"sim.world={world}", f"sim.duration_s={duration}", f"sim.seed={seed}", f"sim.realtime={str(realtime).lower()}"]
+    sets = [f"sim.world={world}", f"sim.duration_s={duration}", f"sim.seed={seed}", f"sim.realtime={str(realtime).lower()}",
+            f"sim.realtime_burst={burst}"]
     raw = yaml.safe_load(src.read_text())
     for node, spec in raw["nodes"].items():
         if "world" in (spec.get("config") or {}) and node != "sim":
@@ -118,15 +123,15 @@ def cmd_bench_session(args: argparse.Namespace) -> Results:
     unknown = [s for s in args.sessions if s not in SESSIONS]
     if unknown:
         raise BenchError(f"bench session: unknown session(s) {', '.join(unknown)}", [f"known: {', '.join(SESSIONS)}"])
-    if not args.duration > 0 or args.rounds < 1 or args.live < 0:
-        raise BenchError("bench session: --duration must be > 0, --rounds >= 1, --live >= 0")
+    if not args.duration > 0 or args.rounds < 1 or args.live < 0 or not 1 <= args.burst <= 64:
+        raise BenchError("bench session: --duration must be > 0, --rounds >= 1, --live >= 0, --burst 1 to 64")
     world = resolve_world(args.world).resolve()
     names = list(dict.fromkeys(["sim", *args.sessions]))  # the simulator alone first: ratios are to it
     specs = {n: manifest(n, world, args.duration, args.seed) for n in names}
     runs: dict[str, list[dict]] = {n: [] for n in names}
-    live = None
+    live, bursts = None, list(dict.fromkeys([1, args.burst]))
     with tempfile.TemporaryDirectory(prefix="irmap-bench-session-") as tmp, \
-            progress_bar(len(names) * args.rounds + bool(args.live), "bench session", "session",
+            progress_bar(len(names) * args.rounds + (len(bursts) if args.live else 0), "bench session", "session",
                          quiet=args.quiet) as bar:
         for r in range(args.rounds):
             for n in names:
@@ -137,11 +142,15 @@ def cmd_bench_session(args: argparse.Namespace) -> Results:
                 else:
                     runs[n].append(run_session(n, specs[n], Path(tmp) / f"r{r}"))
                 bar.update(1)
-        if args.live:
-            spec = manifest("demo", world, args.live, args.seed, realtime=True)
-            live = run_session("demo", spec, Path(tmp) / "live")
-            live["cores"] = sum(live["cpu_s"].values()) / live["run_wall_s"]
-            live["logger_share"] = live["cpu_s"].get("rerun", 0.0) / max(1e-9, sum(live["cpu_s"].values()))
+        for burst in bursts if args.live else ():
+            spec = manifest("demo", world, args.live, args.seed, realtime=True, burst=burst)
+            run = run_session("demo", spec, Path(tmp) / f"live{burst}")
+            run["burst"] = burst
+            run["cores"] = sum(run["cpu_s"].values()) / run["run_wall_s"]
+            run["logger_share"] = run["cpu_s"].get("rerun", 0.0) / max(1e-9, sum(run["cpu_s"].values()))
+            live = live or run  # the first: one scan at a time, as the shipped manifests run
+            if burst != 1:
+                live["burst_run"] = run
             bar.update(1)
     base = [x["speed"] for x in runs["sim"]]
     sessions = []
@@ -181,6 +190,10 @@ def table(f: dict) -> list[str]:
         lines.append(f"\nlive pace (realtime: true), demo, {lv['simulated_s']:g} simulated s in {lv['run_wall_s']:.1f} s: "
                      f"{lv['cores']:.3f} cores in all, the logger {lv['logger_share']:.1%} of them; bus share {share}")
         lines.append(f"  {_cpu_line(lv)}")
+        b = lv.get("burst_run")
+        if b:
+            lines.append(f"  in bursts of {b['burst']} scans (sim.realtime_burst): {b['cores']:.3f} cores "
+                         f"({b['cores'] / lv['cores']:.2f} of one at a time), the logger {b['logger_share']:.1%}")
     lines.append("bus share: (end-to-end - learner and grid handlers) / end-to-end, over every "
                  f"{f['trace_every']}th scan (framework/trace.py)")
     return lines
@@ -193,6 +206,8 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--duration", type=float, default=60.0, help="simulated seconds per session (default 60)")
     s.add_argument("--seed", type=int, default=1, help="simulation seed (default 1)")
     s.add_argument("--rounds", type=int, default=1, help="run every session this many times, in turns (default 1)")
+    s.add_argument("--burst", type=int, default=8,
+                   help="the live run also in bursts of this many scans (sim.realtime_burst; default 8, 1: not)")
     s.add_argument("--live", type=float, default=20.0,
                    help="also run the demo at live pace for this many simulated s and measure its cores "
                         "(default 20; 0: skip)")

@@ -79,6 +79,9 @@ class Config(BaseModel):
     duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S, allow_inf_nan=False)] = 60.0
     #: pace to the wall clock instead of running as fast as the consumers allow
     realtime: bool = False
+    #: at live pace, keep the wall clock every this many steps and publish the scans between in one burst:
+    #: every consumer wakes that many times less often (docs/performance.md), for up to burst x 16 ms of delay
+    realtime_burst: Annotated[int, Field(ge=1, le=64)] = 1
     seed: int = 0
     #: publish a scan every N control steps of 16 ms (1 = every step, 62.5 Hz)
     publish_every: Annotated[int, Field(ge=1)] = 1
@@ -243,7 +246,7 @@ class SimNode(Node):
                     self.ctx.publish(scan)
             if step % RUN_STATE_EVERY == 0 and self.seq + 1 >= self.resume_seq:
                 self._run_state("running")  # the grid counts lost scans against it if the run is cut short
-            if cfg.realtime:
+            if cfg.realtime and (step + 1) % cfg.realtime_burst == 0:
                 ahead = self.t - (time.monotonic() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)
