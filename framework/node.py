@@ -254,8 +254,8 @@ class NodeContext:
     # -- subscribing ---------------------------------------------------------
     def subscribe(
         self, cls: type[M], handler: Callable[[M], None], key: str | None = None, max_pending: int | None = None,
-        *, traced: str | None = None,
-    ) -> None:
+        *, traced: str | None = None, declare: bool = True,
+    ) -> Callable[[Received], None]:
         """Queue every valid ``cls`` message under ``key`` (default: all of them) for ``handler``.
 
         With ``max_pending``, a message that arrives while that many of this
@@ -263,6 +263,9 @@ class NodeContext:
         must never slow the pipeline (the Rerun logger). Without it nothing
         is dropped; the simulator's flow control bounds the queue. ``traced``:
         the stream name under which the tracer stamps each sampled receipt.
+        Returns the bus callback; with ``declare`` False no subscriber is
+        declared, and the caller feeds the callback the samples of ``key``
+        (one subscriber of a wildcard routing to several streams).
         """
         key = key or cls.key_pattern(self.session)
         # each counter is written by one thread only (bus thread / node thread)
@@ -293,11 +296,14 @@ class NodeContext:
             enqueued[0] += 1
             self._inbox.put((run_handler, msg))
 
-        self.bus.subscribe(key, on_sample)
+        if declare:
+            self.bus.subscribe(key, on_sample)
+        return on_sample
 
     def subscribe_stream(self, cls: type[M], handler: Callable[[M], None], key: str, start_seq: int = 0,
                          gate: Callable[[M], str | None] | None = None,
-                         on_lost: Callable[[int, int], None] | None = None) -> OrderedStream:
+                         on_lost: Callable[[int, int], None] | None = None, *,
+                         declare: bool = True) -> OrderedStream:
         """Every ``cls`` message of the numbered stream ``key`` exactly once, in ``seq`` order, from ``start_seq``.
 
         Gaps are filled from the publisher's replay ring; what it no longer
@@ -307,6 +313,8 @@ class NodeContext:
         reason (counted and logged as a rejection) or None; the publisher is
         then asked for its own copy of that seq, and if that is refused too
         the seq is lost. ``on_lost(first, n)`` is told of every seq lost.
+        With ``declare`` False the caller feeds ``stream.on_sample`` the samples
+        of ``key`` from a subscriber of its own (:meth:`subscribe`).
         """
         if not cls.replayable:
             raise TypeError(f"{cls.schema_name} is not a numbered stream")
@@ -350,7 +358,7 @@ class NodeContext:
         stream = OrderedStream(key, start_seq, handler, fetch, lost)
         stream.offer_gated = offer  # the replay fetch offers through the same gate
         self.streams.append(stream)
-        self.subscribe(cls, offer, key, traced=stream_part)
+        stream.on_sample = self.subscribe(cls, offer, key, traced=stream_part, declare=declare)
         stream.start()
         return stream
 

@@ -203,10 +203,12 @@ class GridNode(Node):
             s.ordered = self.ctx.subscribe_stream(
                 IsmPatch, self._on_patch, IsmPatch.key_pattern(self.ctx.session, robot=s.robot, learner=s.name),
                 start_seq=s.last_seq + 1, gate=lambda patch, replayed=False, s=s: self._gate(s, patch, replayed),
-                on_lost=lambda first, n, s=s: self._progress(s, first + n - 1))  # lost is processed too
+                on_lost=lambda first, n, s=s: self._progress(s, first + n - 1),  # lost is processed too
+                declare=False)  # fed by the one subscriber below
         for r in self.robots:
-            # any other learner's stream is refused out loud (docs/protocol.md, "How a learner stream joins"); on
-            # the bus thread, before decoding, so the streams it maps are not decoded twice
+            # one subscriber per robot, <robot>/ism/*: a mapped stream's patch goes to its ordered stream, any other
+            # learner's is refused out loud (docs/protocol.md, "How a learner stream joins") on the bus thread,
+            # before decoding. One callback a patch, not two.
             self.ctx.bus.subscribe(IsmPatch.key_pattern(self.ctx.session, robot=r), self._on_any_patch)
         # the current maps on request (`irmap map get|save`, a late-joining viewer): the fused maps under
         # `robot`, and with per_robot_maps each robot's under its own id
@@ -238,11 +240,14 @@ class GridNode(Node):
         return fuse([s.grid for s in self._of_learner(learner)])
 
     def _on_any_patch(self, sample: Received) -> None:
-        """A sample on ``<robot>/ism/*`` (a bus thread): one of a learner not in ``learners`` is refused and
-        counted; the others are the learners' own subscriptions' business."""
+        """A sample on ``<robot>/ism/*`` (a bus thread): one of a mapped stream goes to that stream (decoded,
+        checked, queued for the node thread); one of a learner not in ``learners`` is refused and counted."""
         parts = sample.key.rsplit("/", 3)
         robot, learner = parts[-3], parts[-1]
-        if (robot, learner) in self.streams:
+        stream = self.streams.get((robot, learner))
+        if stream is not None:
+            if parts[-2] == "ism":
+                stream.ordered.on_sample(sample)
             return
         with self._refused_lock:
             n = self.refused.get(learner, 0) + 1
