@@ -43,9 +43,11 @@ def _keys(session: str, *parts: str) -> list[str]:
 
 def host_rules(session: str, role: str, nodes: list[str], streams: list[str] = ()) -> dict[str, list[str]]:
     """message kind -> the key expressions a host of ``role`` running ``nodes`` may send it on; ``streams``:
-    the learner streams its nodes publish under another name than their own (a learner's ``learner``)."""
+    ``<robot>/<learner>`` of the learner streams its nodes publish under another name than their own (a
+    learner's ``learner``, which nodes of several robots share: each may put its own robot's only)."""
     own = lambda *templates: [t.format(n=n) for t in templates for n in nodes]  # noqa: E731
-    patches = [f"*/ism/{n}" for n in dict.fromkeys([*nodes, *streams])]
+    shared = [f"{st.split('/', 1)[0]}/ism/{st.split('/', 1)[1]}" for st in streams]
+    patches = list(dict.fromkeys([*(f"*/ism/{n}" for n in nodes), *shared]))
     rules = {
         # every node: its status and progress, its liveliness token, watching the others', learning where
         # they are after a restart; every host's launcher the same, and asking what the base host speaks
@@ -140,23 +142,36 @@ class DenialAudit:
 
         read, write = os.pipe()
         self._saved = os.dup(self.FD)
+        out = os.dup(self._saved)  # the pump's own: stop() closes _saved
         sys.stdout.flush()
         os.dup2(write, self.FD)
         os.close(write)
-        self._thread = threading.Thread(target=self._pump, args=(read,), name="acl audit", daemon=True)
+        self._thread = threading.Thread(target=self._pump, args=(read, out), name="acl audit", daemon=True)
         self._thread.start()
         zenoh.init_log_from_env_or(ACL_LOG_FILTER)  # once per process; a later call changes nothing
         return self
 
-    def _pump(self, read: int) -> None:
-        with os.fdopen(read, "rb", buffering=0) as pipe, os.fdopen(os.dup(self._saved), "wb", buffering=0) as out:
-            for raw in iter(pipe.readline, b""):
+    def _pump(self, read: int, out_fd: int) -> None:
+        # buffered: Zenoh writes a line per decision, allowed ones too, and a reader of a byte per system
+        # call would fill the pipe and stall the router's threads on their log
+        with os.fdopen(read, "rb") as pipe, os.fdopen(out_fd, "wb", buffering=0) as out:
+            alive = True  # a closed standard output (irmap launch ... | head) must not stop the counting
+
+            def write(data: bytes) -> None:
+                nonlocal alive
+                if alive:
+                    try:
+                        out.write(data)
+                    except OSError:
+                        alive = False
+
+            for raw in pipe:
                 if b"interceptor::access_control" not in raw:
-                    out.write(raw)
+                    write(raw)
                     continue
                 said = self._note(_ANSI.sub(b"", raw).decode("utf-8", "replace"))
                 if said:  # to the real standard output: a write into the pipe could wait for this very thread
-                    out.write(said.encode() + b"\n")
+                    write(said.encode() + b"\n")
 
     def _note(self, line: str) -> str | None:
         subject = _SUBJECT.search(line)

@@ -124,7 +124,7 @@ class Launcher:
         self._next_hang_check = 0.0
         #: the last Progress of each node's current process (the drain after a stop waits on them), and
         #: every node that ever reported one
-        self.progress: dict[str, int] = {}
+        self.progress: dict[str, dict[str, int]] = {}  # node -> robot -> the last scan it reported
         self.progress_nodes: set[str] = set()
 
     @property
@@ -189,7 +189,8 @@ class Launcher:
         except DecodeError:
             return
         with self._alive_lock:
-            self.progress[msg.node] = max(self.progress.get(msg.node, -1), msg.seq)
+            robots = self.progress.setdefault(msg.node, {})
+            robots[msg.robot] = max(robots.get(msg.robot, -1), msg.seq)
             self.progress_nodes.add(msg.node)
 
     def _revive(self, child: Child) -> bool:
@@ -234,8 +235,9 @@ class Launcher:
         deadline = time.monotonic() + DRAIN_S
         while time.monotonic() < deadline:
             with self._alive_lock:
-                behind = {n: self.progress.get(n, -1) for n in self.progress_nodes & local
-                          if self.progress.get(n, -1) < published - 1}
+                # a node is as far as its slowest robot (a grid of several robots reports each)
+                where = {n: min(self.progress.get(n, {}).values(), default=-1) for n in self.progress_nodes & local}
+                behind = {n: seq for n, seq in where.items() if seq < published - 1}
             if not behind:
                 return
             time.sleep(POLL_S)
@@ -404,7 +406,7 @@ class Launcher:
 
         return access_control(m.session, {h: s.role for h, s in m.hosts.items()},
                               {h: [n for n, s in m.nodes.items() if s.host == h] for h in m.hosts},
-                              {h: [s.config["learner"] for s in m.nodes.values()
+                              {h: [f"{s.config.get('robot') or 'k3'}/{s.config['learner']}" for s in m.nodes.values()
                                    if s.host == h and isinstance(s.config.get("learner"), str)] for h in m.hosts})
 
     def _hello(self, base: bool) -> None:
@@ -544,11 +546,11 @@ class Launcher:
                 self._stop(child)
             for s, h in old_handlers.items():
                 signal.signal(s, h)
-            metrics = self._merge_metrics()
-            entry_path.unlink(missing_ok=True)
             self.bus.close()
             if self.audit is not None:
-                self.audit.stop()
+                self.audit.stop()  # after the router: every refusal it logged is counted before the merge
+            metrics = self._merge_metrics()
+            entry_path.unlink(missing_ok=True)
         lost = {name: m.get("scans_lost") for name, m in (metrics.get("streams") or {}).items()
                 if m.get("scans_lost")}
         if self.failed_nodes:

@@ -359,7 +359,10 @@ class GridNode(Node):
         done = min(min(st.last_seq for st in self._of_robot(s.robot)), self._ckpt_seq + CHECKPOINT_LEAD)
         if done > self._progress_sent[s.robot]:
             self._progress_sent[s.robot] = done
-            self.ctx.publish(Progress(robot=s.robot, node=self.ctx.name, seq=done))
+            # every robot's at once: the simulator paces on the slowest robot a consumer reports, and must
+            # hear of them all from the first report it gets (one it missed at the start included)
+            for r in self.robots:
+                self.ctx.publish(Progress(robot=r, node=self.ctx.name, seq=self._progress_sent[r]))
 
     # -- checkpoints -------------------------------------------------------------
     def checkpoint(self) -> None:

@@ -129,12 +129,14 @@ def test_a_session_over_tls_loses_nothing(tmp_path, certs):
 
 
 def test_a_learner_publishing_under_a_shared_stream_name_may_put_and_serve_it():
-    """Learner nodes of several robots name their stream alike (config ``learner``): their host may put it."""
+    """Learner nodes of several robots name their stream alike (config ``learner``): their host may put it,
+    for its own nodes' robots only (the other robot's stream of that name may be on another host)."""
     from irmap.framework.acl import host_rules
 
-    rules = host_rules("s", "edge", ["nn_a", "nn_b"], ["nn", "nn"])
-    assert rules["put"][-3:] == ["irmap/s/*/ism/nn_a", "irmap/s/*/ism/nn_b", "irmap/s/*/ism/nn"]
-    assert "irmap/s/@replay/*/ism/nn" in rules["reply"] and "irmap/s/*/swap/nn_a/commit" in rules["reply"]
+    rules = host_rules("s", "edge", ["nn_a", "nn_b"], ["k3a/nn", "k3b/nn"])
+    assert rules["put"][-4:] == ["irmap/s/*/ism/nn_a", "irmap/s/*/ism/nn_b", "irmap/s/k3a/ism/nn", "irmap/s/k3b/ism/nn"]
+    assert "irmap/s/@replay/k3a/ism/nn" in rules["reply"] and "irmap/s/*/swap/nn_a/commit" in rules["reply"]
+    assert "irmap/s/*/ism/nn" not in rules["put"]
     assert "irmap/s/*/swap/nn/commit" not in rules["reply"]  # a swap names the node
 
 
