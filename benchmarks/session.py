@@ -91,7 +91,7 @@ def manifest(name: str, world: Path, duration: float, seed: int, realtime: bool 
 
 def run_session(name: str, spec: dict[str, Any], folder: Path) -> dict[str, Any]:
     """Launch one session; its times, each process's CPU and the path of its scans."""
-    from irmap.framework.trace import scan_path
+    from irmap.framework.trace import scan_path, weighted_share
 
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{name}.yaml"
@@ -110,12 +110,10 @@ def run_session(name: str, spec: dict[str, Any], folder: Path) -> dict[str, Any]
     run_wall, simulated = m["sim"]["run_wall_s"], m["sim"]["simulated_s"]
     paths = scan_path(out)
     e2e = [p["median_ms"]["e2e"] for p in paths.values()]
-    shares = [(p["bus_share"], p["scans"]) for p in paths.values() if p["bus_share"] is not None]
-    n = sum(k for _, k in shares)
     return {"session": name, "wall_s": wall, "run_wall_s": run_wall, "simulated_s": simulated,
             "speed": simulated / run_wall, "scans": m["scans_published"], "cpu_s": cpu,
             "launcher_cpu_s": max(0.0, tree_cpu - sum(cpu.values())), "tree_cpu_s": tree_cpu,
-            "bus_share": sum(s * k for s, k in shares) / n if n else None,
+            "bus_share": weighted_share(paths),
             "median_e2e_ms": sorted(e2e)[len(e2e) // 2] if e2e else None, "paths": paths}
 
 

@@ -46,7 +46,7 @@ def host_rules(session: str, role: str, nodes: list[str], streams: list[str] = (
     ``<robot>/<learner>`` of the learner streams its nodes publish under another name than their own (a
     learner's ``learner``, which nodes of several robots share: each may put its own robot's only)."""
     own = lambda *templates: [t.format(n=n) for t in templates for n in nodes]  # noqa: E731
-    shared = [f"{st.split('/', 1)[0]}/ism/{st.split('/', 1)[1]}" for st in streams]
+    shared = ["{}/ism/{}".format(*st.split("/", 1)) for st in streams]
     patches = list(dict.fromkeys([*(f"*/ism/{n}" for n in nodes), *shared]))
     rules = {
         # every node: its status and progress, its liveliness token, watching the others', learning where

@@ -126,9 +126,14 @@ def scan_path(*out_dirs: Path) -> dict[str, Any]:
     return out
 
 
-def bus_share(*out_dirs: Path) -> float | None:
-    """The bus share over every stream of :func:`scan_path`, weighted by their scans; None without stamps."""
-    paths = scan_path(*out_dirs)
+def weighted_share(paths: dict[str, Any]) -> float | None:
+    """The bus share over every stream of a :func:`scan_path` result, weighted by their scans; None without."""
     shares = [(p["bus_share"], p["scans"]) for p in paths.values() if p["bus_share"] is not None]
     n = sum(k for _, k in shares)
-    return round(sum(s * k for s, k in shares) / n, 4) if n else None
+    return sum(s * k for s, k in shares) / n if n else None
+
+
+def bus_share(*out_dirs: Path) -> float | None:
+    """:func:`weighted_share` of the stamps in ``out_dirs``, to four decimals."""
+    share = weighted_share(scan_path(*out_dirs))
+    return round(share, 4) if share is not None else None

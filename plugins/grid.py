@@ -246,8 +246,7 @@ class GridNode(Node):
         robot, learner = parts[-3], parts[-1]
         stream = self.streams.get((robot, learner))
         if stream is not None:
-            if parts[-2] == "ism":
-                stream.ordered.on_sample(sample)
+            stream.ordered.on_sample(sample)
             return
         with self._refused_lock:
             n = self.refused.get(learner, 0) + 1

@@ -219,16 +219,18 @@ class RerunView:
         return rr.LineStrips3D([outline, heading], radii=0.001)
 
     @staticmethod
-    def _beams(robot: RobotDescription, ir: np.ndarray, archetype: bool = True):
-        """One segment per sensor, as long as its reading implies; hit and miss in two colours
-        (``archetype`` False: the segments and colours as arrays, for columns)."""
+    def _beam_segments(robot: RobotDescription, ir: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One segment per sensor, as long as its reading implies, and its colour (hit or miss)."""
         rng = ir_range(ir, robot)
         start = robot.ir_poses[:, :3]
         direction = np.column_stack([np.cos(robot.ir_heading), np.sin(robot.ir_heading), np.zeros(robot.n_ir)])
         beams = np.stack([start, start + rng[:, None] * direction], axis=1)
         colors = np.where((rng < robot.ir_max_range)[:, None], BEAM_HIT_RGB, BEAM_MISS_RGB).astype(np.uint8)
-        if not archetype:
-            return beams, colors
+        return beams, colors
+
+    @classmethod
+    def _beams(cls, robot: RobotDescription, ir: np.ndarray) -> rr.LineStrips3D:
+        beams, colors = cls._beam_segments(robot, ir)
         return rr.LineStrips3D(beams, radii=0.0015, colors=colors, labels=list(robot.ir_names))
 
     def set_robot(self, robot: RobotDescription) -> None:
@@ -300,26 +302,26 @@ class RerunView:
         def index(keep: np.ndarray) -> list[rr.TimeColumn]:
             return [rr.TimeColumn(SCAN_SEQ, sequence=seqs[keep]), rr.TimeColumn(SIM_TIME, duration=ts[keep])]
 
-        every = np.ones(n, bool)
+        every = index(np.ones(n, bool))  # every row: the pose and the odometry
         half = true[:, 2] / 2
         quat = np.column_stack([np.zeros(n), np.zeros(n), np.sin(half), np.cos(half)])
         translation = np.column_stack([true[:, :2], np.zeros(n)])
-        self._send_columns(ROBOT_ENTITY, indexes=index(every), columns=rr.Transform3D.columns(
+        self._send_columns(ROBOT_ENTITY, indexes=every, columns=rr.Transform3D.columns(
             translation=translation, quaternion=quat))
         robot = self.robot
         known = np.array([len(sc.ir) == robot.n_ir for sc in scans])  # beams only for the robot the view knows
         if known.any():
             strips, colors = [], []
             for sc in (sc for sc, k in zip(scans, known) if k):
-                b = self._beams(robot, sc.ir, archetype=False)
-                strips.extend(b[0])
-                colors.append(b[1])
+                beams, color = self._beam_segments(robot, sc.ir)
+                strips.extend(beams)
+                colors.append(color)
             labels = list(robot.ir_names) * int(known.sum())
             self._send_columns("world/robot/ir", indexes=index(known), columns=rr.LineStrips3D.columns(
                 strips=strips, colors=np.concatenate(colors), labels=labels, radii=np.full(len(strips), 0.0015)).partition([robot.n_ir] * int(known.sum())),
                 )
         arrows = robot.body.radius * np.column_stack([np.cos(odom[:, 2]), np.sin(odom[:, 2]), np.zeros(n)])
-        self._send_columns("world/odom", indexes=index(every), columns=rr.Arrows3D.columns(
+        self._send_columns("world/odom", indexes=every, columns=rr.Arrows3D.columns(
             origins=np.column_stack([odom[:, :2], np.zeros(n)]), vectors=arrows,
             colors=np.tile(np.array([ODOM_RGB], np.uint8), (n, 1))))
         raw = seqs % self._ir_every == 0
