@@ -277,13 +277,14 @@ def cmd_echo(args: argparse.Namespace) -> int:
                     break
                 continue
             try:
-                msg = codec.decode(sample.payload, sample.encoding)
+                msgs = codec.decode_all(sample.payload, sample.encoding)  # a batch: each of its messages
             except DecodeError as exc:
                 print(f"{sample.key}: undecodable: {exc}")
                 continue
-            fields = " ".join(f"{k}={_show(getattr(msg, k))}" for k in type(msg).model_fields)
-            print(f"{sample.key} {type(msg).__name__} {fields}", flush=True)
-            shown += 1
+            for msg in msgs[:None if args.count is None else args.count - shown]:
+                fields = " ".join(f"{k}={_show(getattr(msg, k))}" for k in type(msg).model_fields)
+                print(f"{sample.key} {type(msg).__name__} {fields}", flush=True)
+                shown += 1
     return 0 if shown or args.count is None else 1
 
 

@@ -22,13 +22,17 @@ import numpy as np
 import pydantic
 
 from irmap.framework.errors import DecodeError
-from irmap.framework.messages import MESSAGES, Message, _ArraySpec
+from irmap.framework.messages import BATCH_SCHEMA, MESSAGES, Message, _ArraySpec
 
 MIME = "application/msgpack"
 #: dtypes an array may have on the wire (all little-endian or single-byte)
 WIRE_DTYPES = {"<f4", "<f8", "<i4", "<i8", "<u4", "|u1", "|i1", "<i2", "<u2"}
 #: refuse absurd payloads before allocating for them
 MAX_PAYLOAD = 64 * 1024 * 1024
+#: the encoding of a batch: several messages of one numbered stream in one sample (docs/protocol.md, "Batches")
+BATCH_ENCODING = f"{MIME};{BATCH_SCHEMA[0]}/{BATCH_SCHEMA[1]}"
+#: the most messages one batch may carry
+MAX_BATCH = 256
 
 
 def encoding_of(cls: type[Message]) -> str:
@@ -95,15 +99,21 @@ def _unpack_array(name: str, value: object) -> np.ndarray:
     return np.frombuffer(data, dtype=dt).reshape(shape)
 
 
-def decode_as(cls: type[Message], payload: bytes) -> Message:
+def _unpack_map(what: str, payload: bytes) -> dict:
+    """The MessagePack map of one payload (``what`` names it in the DecodeError)."""
     if len(payload) > MAX_PAYLOAD:
-        raise DecodeError(f"{cls.schema_name}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+        raise DecodeError(f"{what}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
-        raise DecodeError(f"{cls.schema_name}: not MessagePack ({type(exc).__name__}: {exc})") from None
+        raise DecodeError(f"{what}: not MessagePack ({type(exc).__name__}: {exc})") from None
     if not isinstance(body, dict):
-        raise DecodeError(f"{cls.schema_name}: payload must be a map, got {type(body).__name__}")
+        raise DecodeError(f"{what}: payload must be a map, got {type(body).__name__}")
+    return body
+
+
+def decode_as(cls: type[Message], payload: bytes) -> Message:
+    body = _unpack_map(cls.schema_name, payload)
     arrays = _array_fields(cls)
     fields = {}
     for key, value in body.items():
@@ -120,3 +130,44 @@ def decode_as(cls: type[Message], payload: bytes) -> Message:
 def decode(payload: bytes, encoding: str) -> Message:
     """Decode and validate one payload; raises :class:`DecodeError` only."""
     return decode_as(parse_encoding(encoding), payload)
+
+
+def encode_batch(cls: type[Message], payloads: list[bytes]) -> tuple[bytes, str]:
+    """``(payload, BATCH_ENCODING)`` of one batch: ``payloads`` are messages of ``cls`` as :func:`encode` made them."""
+    return msgpack.packb({"schema": encoding_of(cls), "items": list(payloads)}, use_bin_type=True), BATCH_ENCODING
+
+
+def decode_batch(payload: bytes) -> tuple[type[Message], list[bytes]]:
+    """The message class and the items of one batch; :class:`DecodeError` if the envelope is not sound
+    (each item is decoded on its own, with :func:`decode_as`, so one bad item costs only itself)."""
+    body = _unpack_map(BATCH_SCHEMA[0], payload)
+    if set(body) != {"schema", "items"}:
+        raise DecodeError("irmap.Batch: payload must be a map with keys schema, items")
+    schema, items = body["schema"], body["items"]
+    if not isinstance(schema, str):
+        raise DecodeError("irmap.Batch: schema must be a string such as 'application/msgpack;irmap.Scan/2'")
+    cls = parse_encoding(schema)
+    if not cls.replayable:
+        raise DecodeError(f"irmap.Batch: {cls.schema_name} is not a numbered stream; only those travel in batches")
+    if not isinstance(items, list) or not 1 <= len(items) <= MAX_BATCH or not all(isinstance(i, bytes) for i in items):
+        raise DecodeError(f"irmap.Batch: items must be a list of 1 to {MAX_BATCH} binary payloads")
+    return cls, items
+
+
+def count_items(payload: bytes, encoding: str) -> int:
+    """How many messages one sample carries without decoding them: a batch's items, else 1 (an unsound
+    envelope too: it is one payload refused)."""
+    if encoding != BATCH_ENCODING:
+        return 1
+    try:
+        return len(decode_batch(payload)[1])
+    except DecodeError:
+        return 1
+
+
+def decode_all(payload: bytes, encoding: str) -> list[Message]:
+    """Every message of one sample: a batch's, in order, or the one message (:class:`DecodeError` only)."""
+    if encoding == BATCH_ENCODING:
+        cls, items = decode_batch(payload)
+        return [decode_as(cls, item) for item in items]
+    return [decode(payload, encoding)]

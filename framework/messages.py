@@ -394,9 +394,15 @@ MESSAGES: dict[str, type[Message]] = {
 }
 
 
+#: The envelope of several messages of one numbered stream in one sample (framework/codec.py,
+#: docs/protocol.md "Batches"): not a message of its own, but a schema a host must speak.
+BATCH_SCHEMA = ("irmap.Batch", 1)
+
+
 def schema_versions() -> dict[str, int]:
-    """Every schema of :data:`MESSAGES` with its version: what a host compares when it joins."""
-    return {name: cls.version for name, cls in sorted(MESSAGES.items())}
+    """Every schema of :data:`MESSAGES`, and the batch envelope, with its version: what a host compares
+    when it joins."""
+    return dict(sorted({**{name: cls.version for name, cls in MESSAGES.items()}, BATCH_SCHEMA[0]: BATCH_SCHEMA[1]}.items()))
 
 #: ``irmap/<session>/@node/<name>``: a node's liveliness token.
 def liveliness_key(session: str, node: str = "*") -> str:

@@ -39,6 +39,10 @@ M = TypeVar("M", bound=Message)
 #: in its inbox) reports at once. Half the simulator's default window (16): the run never waits on a
 #: report held back, and the simulator hears an eighth as many (docs/protocol.md, section 7).
 PROGRESS_EVERY = 8
+#: The most messages of one numbered stream a node sends in one batch (``publish(..., batch=True)``,
+#: docs/protocol.md "Batches"). A busy node's batch is also cut by its next Progress (every
+#: PROGRESS_EVERY scans at most), so this bounds only a source that batches on its own (the simulator).
+BATCH_MAX = 16
 #: how often a node's rejected payloads are logged at most (one line per key per period)
 REJECT_LOG_PERIOD_S = 5.0
 #: How long a node asks for a robot's description before it gives up (s): the simulator
@@ -117,6 +121,15 @@ class NodeContext:
         #: per key: the seq of the last Progress sent, and one held back while busy (PROGRESS_EVERY)
         self._progress_seq: dict[str, int] = {}
         self._progress_held: dict[str, tuple[int, bytes, str]] = {}
+        #: per key: (message class, payloads) held back by publish(batch=True), sent together (flush_batches)
+        self._batches: dict[str, tuple[type[Message], list[bytes]]] = {}
+        #: a batch's pop and send under one lock: two threads flushing never reorder a stream's batches
+        self._send_lock = threading.RLock()
+        #: a batch is sent once it holds this many messages
+        self.batch_max = BATCH_MAX
+        #: False (reactive nodes): what is held goes out as soon as the inbox is empty. True (a source that
+        #: knows better, the simulator): only when full, before any other message, or on flush_batches()
+        self.batch_until_flush = False
         self.streams: list[OrderedStream] = []
         #: hang watchdog (framework.runner): when the node thread last dispatched or polled, and
         #: how many operations that may take long on purpose (a swap) are under way
@@ -185,13 +198,26 @@ class NodeContext:
             self.stop_event.wait(0.2)
 
     # -- publishing ------------------------------------------------------------
-    def publish(self, msg: Message, *, lossless: bool = True) -> None:
+    def publish(self, msg: Message, *, lossless: bool = True, batch: bool = False) -> None:
+        """Put ``msg`` on the bus. A Progress within PROGRESS_EVERY of the last one sent is held back while
+        the inbox is not empty. With ``batch`` (numbered streams only) the message is held and sent with
+        the next ones of its stream in one sample (docs/protocol.md "Batches"): when ``batch_max`` are
+        held, when the inbox is empty, or before this node's next message of any other kind, so that a
+        Progress never goes out before the scans or patches it covers."""
         payload, encoding = codec.encode(msg)
         key = msg.key(self.session)
-        if type(msg).replayable:
+        cls = type(msg)
+        if cls.replayable:
             self._keep(key, msg.seq, payload, encoding)
             if self.tracer is not None and self.tracer.wants(msg.seq):
                 self.tracer.on_publish(self._replay_key(key)[0], msg.seq)
+            if batch:
+                with self._send_lock:
+                    held = self._batches.setdefault(key, (cls, []))[1]
+                    held.append(payload)
+                    if len(held) >= self.batch_max:
+                        self._send_batch(key)
+                return
         elif type(msg) is Progress:
             with self._progress_lock:
                 last = self._progress_seq.get(key)
@@ -201,19 +227,45 @@ class NodeContext:
                 self._progress_held.pop(key, None)
                 self._progress_seq[key] = msg.seq
                 self._progress[key] = (payload, encoding)
-        self.bus.publish(key, payload, encoding, lossless=lossless)
+        with self._send_lock:
+            if self._batches:
+                self.flush_batches()
+            self.bus.publish(key, payload, encoding, lossless=lossless)
         self.counters.add("published")
 
+    def _send_batch(self, key: str) -> None:
+        """Send what is held of ``key``: one message alone as itself, several as one batch (under _send_lock)."""
+        cls, held = self._batches.pop(key)
+        if len(held) == 1:
+            self.bus.publish(key, held[0], codec.encoding_of(cls))
+        else:
+            self.bus.publish(key, *codec.encode_batch(cls, held))
+        self.counters.add("published", len(held))
+
+    def flush_batches(self) -> None:
+        """Send every message held by ``publish(batch=True)``."""
+        with self._send_lock:
+            for key in list(self._batches):
+                self._send_batch(key)
+
     def flush_progress(self) -> None:
-        """Publish every Progress held back while the node was busy (it has caught up, or it stops)."""
-        with self._progress_lock:
-            held, self._progress_held = self._progress_held, {}
-            for key, (seq, payload, encoding) in held.items():
-                self._progress_seq[key] = seq
-                self._progress[key] = (payload, encoding)
-        for key, (_seq, payload, encoding) in held.items():
-            self.bus.publish(key, payload, encoding)
-            self.counters.add("published")
+        """Publish every batch and Progress held back while the node was busy (it has caught up, or it stops)."""
+        with self._send_lock:
+            if self._batches:
+                self.flush_batches()
+            with self._progress_lock:
+                held, self._progress_held = self._progress_held, {}
+                for key, (seq, payload, encoding) in held.items():
+                    self._progress_seq[key] = seq
+                    self._progress[key] = (payload, encoding)
+            for key, (_seq, payload, encoding) in held.items():
+                self.bus.publish(key, payload, encoding)
+                self.counters.add("published")
+
+    def _caught_up(self) -> None:
+        """The inbox is empty: what was held back while busy goes out now."""
+        if self._progress_held or (self._batches and not self.batch_until_flush):
+            self.flush_progress()
 
     def keep(self, msg: Message) -> None:
         """Hold a message of a numbered stream for replay without publishing it (a restarted simulator
@@ -254,7 +306,7 @@ class NodeContext:
     # -- subscribing ---------------------------------------------------------
     def subscribe(
         self, cls: type[M], handler: Callable[[M], None], key: str | None = None, max_pending: int | None = None,
-        *, traced: str | None = None, declare: bool = True,
+        *, traced: str | None = None, declare: bool = True, many: Callable[[list[M]], None] | None = None,
     ) -> Callable[[Received], None]:
         """Queue every valid ``cls`` message under ``key`` (default: all of them) for ``handler``.
 
@@ -263,6 +315,9 @@ class NodeContext:
         must never slow the pipeline (the Rerun logger). Without it nothing
         is dropped; the simulator's flow control bounds the queue. ``traced``:
         the stream name under which the tracer stamps each sampled receipt.
+        A batch (docs/protocol.md "Batches") is decoded item by item, and a bad
+        item costs only itself; its good messages are queued together and go
+        to ``many(messages)`` if given, else to ``handler`` one by one.
         Returns the bus callback; with ``declare`` False no subscriber is
         declared, and the caller feeds the callback the samples of ``key``
         (one subscriber of a wildcard routing to several streams).
@@ -275,26 +330,54 @@ class NodeContext:
             dispatched[0] += 1
             handler(msg)
 
+        def run_many(msgs: list[M]) -> None:
+            dispatched[0] += len(msgs)
+            if many is not None:
+                many(msgs)
+                return
+            for msg in msgs:  # as poll() does for one: a handler's failure drops its message only
+                try:
+                    handler(msg)
+                except Exception:
+                    self.counters.add_rejected("handler")
+                    self.log.exception("handler failed on %s seq=%s; message dropped", type(msg).__name__,
+                                       getattr(msg, "seq", "-"))
+
         def on_sample(sample: Received) -> None:
             try:
-                got = codec.parse_encoding(sample.encoding)
+                if sample.encoding == codec.BATCH_ENCODING:
+                    got, items = codec.decode_batch(sample.payload)
+                else:
+                    got, items = codec.parse_encoding(sample.encoding), (sample.payload,)
                 if got is not cls:
                     raise DecodeError(f"expected {cls.schema_name}, got {got.schema_name}")
-                msg = codec.decode_as(cls, sample.payload)
-                if msg.key(self.session) != sample.key:
-                    # the key is derived from the fields: a mismatch is a lying sender
-                    raise DecodeError(f"fields say {msg.key(self.session)}, published on {sample.key}")
             except DecodeError as exc:
                 self.reject(sample.key, exc)
                 return
-            self.counters.add("received")
-            if traced is not None and self.tracer is not None and self.tracer.wants(msg.seq):
-                self.tracer.on_receive(traced, msg.seq)
-            if max_pending is not None and enqueued[0] - dispatched[0] >= max_pending:
-                self.counters.add("dropped")
+            msgs = []
+            for item in items:
+                try:
+                    msg = codec.decode_as(cls, item)
+                    if msg.key(self.session) != sample.key:
+                        # the key is derived from the fields: a mismatch is a lying sender
+                        raise DecodeError(f"fields say {msg.key(self.session)}, published on {sample.key}")
+                except DecodeError as exc:
+                    self.reject(sample.key, exc)
+                    continue
+                self.counters.add("received")
+                if traced is not None and self.tracer is not None and self.tracer.wants(msg.seq):
+                    self.tracer.on_receive(traced, msg.seq)
+                if max_pending is not None and enqueued[0] + len(msgs) - dispatched[0] >= max_pending:
+                    self.counters.add("dropped")
+                    continue
+                msgs.append(msg)
+            if not msgs:
                 return
-            enqueued[0] += 1
-            self._inbox.put((run_handler, msg))
+            enqueued[0] += len(msgs)
+            if len(msgs) == 1:
+                self._inbox.put((run_handler, msgs[0]))
+            else:
+                self._inbox.put((run_many, msgs))
 
         if declare:
             self.bus.subscribe(key, on_sample)
@@ -303,7 +386,7 @@ class NodeContext:
     def subscribe_stream(self, cls: type[M], handler: Callable[[M], None], key: str, start_seq: int = 0,
                          gate: Callable[[M], str | None] | None = None,
                          on_lost: Callable[[int, int], None] | None = None, *,
-                         declare: bool = True) -> OrderedStream:
+                         declare: bool = True, many: Callable[[list[M]], None] | None = None) -> OrderedStream:
         """Every ``cls`` message of the numbered stream ``key`` exactly once, in ``seq`` order, from ``start_seq``.
 
         Gaps are filled from the publisher's replay ring; what it no longer
@@ -313,6 +396,9 @@ class NodeContext:
         reason (counted and logged as a rejection) or None; the publisher is
         then asked for its own copy of that seq, and if that is refused too
         the seq is lost. ``on_lost(first, n)`` is told of every seq lost.
+        ``many(messages)``, if given, takes the place of ``handler`` for the
+        messages that became deliverable together (a batch, a replay): still
+        each once and in order, for a node that computes them in one go.
         With ``declare`` False the caller feeds ``stream.on_sample`` the samples
         of ``key`` from a subscriber of its own (:meth:`subscribe`).
         """
@@ -336,17 +422,24 @@ class NodeContext:
             if on_lost is not None:
                 on_lost(first, n)
 
-        def offer(msg: M, replayed: bool = False) -> None:
+        def passes(msg: M, replayed: bool) -> bool:
             reason = gate(msg, replayed) if gate is not None else None
             if reason is not None:
                 self.reject(key, ValueError(f"seq {msg.seq}: {reason}"), reason=reason.split(":")[0])
                 stream.refused(msg.seq, replayed)
-                return
-            stream.offer(msg, replayed)
+                return False
+            return True
+
+        def offer(msg: M, replayed: bool = False) -> None:
+            if passes(msg, replayed):
+                stream.offer(msg, replayed)
+
+        def offer_many(msgs: list[M], replayed: bool = False) -> None:
+            stream.offer_many([m for m in msgs if passes(m, replayed)], replayed)
 
         tracer = self.tracer
         if tracer is not None:  # the handler's own time, seq by seq, in order (framework/trace.py)
-            inner = handler
+            inner, inner_many = handler, many
 
             def handler(msg: M) -> None:
                 if not tracer.wants(msg.seq):
@@ -355,10 +448,19 @@ class NodeContext:
                 inner(msg)
                 tracer.on_handled(stream_part, msg.seq, start, time.time())
 
-        stream = OrderedStream(key, start_seq, handler, fetch, lost)
-        stream.offer_gated = offer  # the replay fetch offers through the same gate
+            if inner_many is not None:
+                def many(msgs: list[M]) -> None:
+                    start = time.time()
+                    inner_many(msgs)
+                    end = time.time()
+                    for msg in msgs:
+                        if tracer.wants(msg.seq):
+                            tracer.on_handled(stream_part, msg.seq, start, end)
+
+        stream = OrderedStream(key, start_seq, handler, fetch, lost, deliver_many=many)
+        stream.offer_gated_many = offer_many  # the replay fetch offers through the same gate
         self.streams.append(stream)
-        stream.on_sample = self.subscribe(cls, offer, key, traced=stream_part, declare=declare)
+        stream.on_sample = self.subscribe(cls, offer, key, traced=stream_part, declare=declare, many=offer_many)
         stream.start()
         return stream
 
@@ -388,8 +490,8 @@ class NodeContext:
                 continue
             got.append(msg)
         got.sort(key=lambda m: m.seq)
-        for msg in got:
-            self._inbox.put((lambda m: stream.offer_gated(m, True), msg))
+        if got:
+            self._inbox.put((lambda ms: stream.offer_gated_many(ms, True), got))
         first, last = (got[0].seq, got[-1].seq) if got else (-1, -1)
         self._inbox.put((lambda _: stream.fetched(from_seq, to_seq, len(got), first, last), None))
 
@@ -512,14 +614,13 @@ class NodeContext:
         self.last_dispatch = time.monotonic()
         for stream in self.streams:
             stream.poke(self.last_dispatch)
-        if self._progress_held and self._inbox.empty():  # caught up: what it held back goes before it waits
-            self.flush_progress()
+        if self._inbox.empty():  # caught up: what it held back goes before it waits
+            self._caught_up()
         try:
             first = self._inbox.get(timeout=timeout) if timeout > 0 else self._inbox.get_nowait()
         except queue.Empty:
             self.last_dispatch = time.monotonic()
-            if self._progress_held:
-                self.flush_progress()
+            self._caught_up()
             return 0
         budget = self._inbox.qsize()
         item, n = first, 0
@@ -533,14 +634,13 @@ class NodeContext:
             self.last_dispatch = time.monotonic()
             n += 1
             if n > budget or self.stop_event.is_set():
-                if self._progress_held and self._inbox.empty():
-                    self.flush_progress()
+                if self._inbox.empty():
+                    self._caught_up()
                 return n
             try:
                 item = self._inbox.get_nowait()
             except queue.Empty:
-                if self._progress_held:  # caught up: what it held back goes now
-                    self.flush_progress()
+                self._caught_up()  # what it held back goes now
                 return n
 
     def spin(self, period: float = 0.1, tick: Callable[[], None] | None = None) -> None:

@@ -98,10 +98,13 @@ class OrderedStream:
     """
 
     def __init__(self, key: str, start_seq: int, deliver: Callable[[object], None],
-                 fetch: Callable[[int, int], None], on_lost: Callable[[int, int], None] | None = None):
+                 fetch: Callable[[int, int], None], on_lost: Callable[[int, int], None] | None = None,
+                 deliver_many: Callable[[list], None] | None = None):
         self.key = key
         self.next_seq = start_seq
         self._deliver = deliver
+        #: takes the place of ``deliver`` for the messages that become deliverable together
+        self._deliver_many = deliver_many
         self._fetch = fetch
         self._on_lost = on_lost
         self.pending: dict[int, object] = {}
@@ -128,14 +131,19 @@ class OrderedStream:
             self._fetch(self.next_seq, -1)
 
     def offer(self, msg, replayed: bool = False) -> None:
-        seq = msg.seq
+        self.offer_many([msg], replayed)
+
+    def offer_many(self, msgs: list, replayed: bool = False) -> None:
+        """Several messages (a batch, a replay); those that become deliverable are delivered together."""
         self.last_activity = time.monotonic()
-        if seq < self.next_seq or seq in self.pending:
-            self.duplicates += 1
-            return
-        if replayed:
-            self.replayed += 1
-        self.pending[seq] = msg
+        for msg in msgs:
+            seq = msg.seq
+            if seq < self.next_seq or seq in self.pending:
+                self.duplicates += 1
+                continue
+            if replayed:
+                self.replayed += 1
+            self.pending[seq] = msg
         self._drain()
         if self.pending and not self.fetching:
             self.fetching = True
@@ -204,13 +212,32 @@ class OrderedStream:
         self._drain()
 
     def _drain(self) -> None:
+        ready: list = []
         while self.next_seq in self.pending:
             msg = self.pending.pop(self.next_seq)
             self.next_seq += 1
             if msg is TOMBSTONE:
+                self._hand_over(ready)  # what came before it, first
+                ready = []
                 self.lost += 1
                 if self._on_lost is not None:
                     self._on_lost(self.next_seq - 1, 1)
                 continue
             self.delivered += 1
-            self._deliver(msg)
+            ready.append(msg)
+        self._hand_over(ready)
+
+    def _hand_over(self, ready: list) -> None:
+        if not ready:
+            return
+        if self._deliver_many is not None and len(ready) > 1:
+            self._deliver_many(ready)
+            return
+        failed = None
+        for msg in ready:  # a handler that fails on one still gets the others (the first failure is raised)
+            try:
+                self._deliver(msg)
+            except Exception as exc:
+                failed = failed or exc
+        if failed is not None:
+            raise failed

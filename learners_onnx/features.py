@@ -64,14 +64,19 @@ def cells_in_range(pose, resolution: float, max_range: float | None = None,
     reach = robot.reach + float(max_range)
     j = np.arange(math.floor((x - reach) / res), math.floor((x + reach) / res) + 1)
     i = np.arange(math.floor((y - reach) / res), math.floor((y + reach) / res) + 1)
-    ii, jj = np.meshgrid(i, j, indexing="ij")  # row-major over (i, j): already sorted
-    cx, cy = (jj.ravel() + 0.5) * res, (ii.ravel() + 0.5) * res
+    cx, cy = (j + 0.5) * res, (i + 0.5) * res
     sx, sy, h = _sensor_frames(np.array([x, y, yaw]), robot)
-    dx, dy = cx[:, None] - sx, cy[:, None] - sy  # (cells, sensors)
-    front = dx * np.cos(h) + dy * np.sin(h) >= 0.0
-    near = dx * dx + dy * dy <= max_range * max_range
-    keep = np.any(front & near, axis=1) & ((cx - x) ** 2 + (cy - y) ** 2 > robot.body.radius**2)
-    return np.stack([ii.ravel()[keep], jj.ravel()[keep]], axis=1).astype(np.int32)
+    # Separable: a cell's offset from a sensor is (column's dx, row's dy), so each term is computed per
+    # column or per row and summed over the (rows, columns, sensors) box: the same numbers, bit for bit,
+    # as per cell, at a fraction of the work.
+    dx, dy = cx[:, None] - sx, cy[:, None] - sy  # (columns, sensors), (rows, sensors)
+    ax, ay = dx * np.cos(h), dy * np.sin(h)
+    front = ay[:, None, :] + ax[None, :, :] >= 0.0
+    near = (dy * dy)[:, None, :] + (dx * dx)[None, :, :] <= max_range * max_range
+    body = (cy - y)[:, None] ** 2 + ((cx - x) ** 2)[None, :] > robot.body.radius**2
+    keep = (front & near).any(axis=2) & body  # (rows, columns): row-major over (i, j), already sorted
+    ki, kj = np.nonzero(keep)
+    return np.stack([i[ki], j[kj]], axis=1).astype(np.int32)
 
 
 def _geometry(pose: np.ndarray, cells: np.ndarray, resolution: float, robot: RobotDescription):

@@ -70,7 +70,7 @@ class ClassicNode(Node):
         # every scan once, in order; after a restart, from the slowest consumer's progress on (framework/replay.py)
         self.ctx.subscribe_stream(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot),
                                   start_seq=self.ctx.resume_point(cfg.robot), gate=self._gate,
-                                  on_lost=self._lost)
+                                  on_lost=self._lost, many=self._on_scans)
 
     def _lost(self, first: int, n: int) -> None:
         """A refused or lost scan is processed too: the simulator's pacing must not wait for it."""
@@ -90,13 +90,19 @@ class ClassicNode(Node):
         return self._refused
 
     def _on_scan(self, scan: Scan) -> None:
+        self._on_scans([scan])
+
+    def _on_scans(self, scans: list[Scan]) -> None:
+        """Scans that arrived together: their patches go out together (docs/protocol.md "Batches"), then one Progress."""
         cfg: Config = self.config
-        pose = scan.pose_true if cfg.pose == "true" else scan.pose_odom
-        cells, logodds = self.ism.patch(scan.ir, pose)
-        self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=cfg.learner or self.ctx.name,
-                                  model_hash=self.model_hash, resolution=cfg.resolution, cells=cells, logodds=logodds))
-        self.last_seq = scan.seq
-        self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=scan.seq))
+        for scan in scans:
+            pose = scan.pose_true if cfg.pose == "true" else scan.pose_odom
+            cells, logodds = self.ism.patch(scan.ir, pose)
+            self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=cfg.learner or self.ctx.name,
+                                      model_hash=self.model_hash, resolution=cfg.resolution, cells=cells,
+                                      logodds=logodds), batch=True)
+        self.last_seq = scans[-1].seq
+        self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=self.last_seq))
 
     def status_extra(self) -> dict[str, float]:
         return {"seq": float(self.last_seq)}

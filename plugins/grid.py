@@ -37,7 +37,7 @@ a learner stream joins"). The grid maps the streams of ``learners`` and no
 other: the first patch on ``<robot>/ism/<learner>`` of any other learner is
 logged once (which stream, and what to add to the manifest), and every one is
 counted as a rejection (``unknown_learner``) and per stream
-(``grids.<node>.refused_streams``), without being decoded; its status
+(``grids.<node>.refused_streams``), without being decoded (a batch counts its items); its status
 (``<learner>.refused``) tells the Rerun logger the stream is refused.
 """
 
@@ -248,14 +248,15 @@ class GridNode(Node):
         if stream is not None:
             stream.ordered.on_sample(sample)
             return
+        k = codec.count_items(sample.payload, sample.encoding)  # a batch's patches, each counted
         with self._refused_lock:
-            n = self.refused.get(learner, 0) + 1
-            if n == 1:  # a new dict: status_extra() iterates the old one without a lock
+            n = self.refused.get(learner, 0) + k
+            if n == k:  # a new dict: status_extra() iterates the old one without a lock
                 self.refused = {**self.refused, learner: n}
             else:
                 self.refused[learner] = n
-        self.ctx.counters.add_rejected(UNKNOWN_LEARNER)
-        if n == 1:
+        self.ctx.counters.add_rejected(UNKNOWN_LEARNER, k)
+        if n == k:
             self.ctx.log.warning(
                 "refused stream %s: %s is not in %s.learners [%s]; add it to the manifest "
                 "(nodes.%s.config.learners) to map it. Its patches are dropped and counted (%s)",

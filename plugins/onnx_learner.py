@@ -204,7 +204,7 @@ class OnnxLearnerNode(Node):
         self.robot = None  # the scans' robot description, asked of the bus at the first scan
         self.ctx.subscribe_stream(Scan, self._on_scan, Scan.key_pattern(self.ctx.session, robot=cfg.robot),
                                   start_seq=self.ctx.resume_point(cfg.robot), gate=self._gate,
-                                  on_lost=self._lost)
+                                  on_lost=self._lost, many=self._on_scans)
         self.ctx.serve(self.models.key(SwapRequest), self.models.prepare, timeout=SWAP_ANSWER_TIMEOUT_S)
         self.ctx.serve(self.models.key(SwapCommit), self.models.commit, timeout=SWAP_ANSWER_TIMEOUT_S)
 
@@ -244,31 +244,60 @@ class OnnxLearnerNode(Node):
         return None
 
     def _on_scan(self, scan: Scan) -> None:
+        self._on_scans([scan])
+
+    def _on_scans(self, scans: list[Scan]) -> None:
+        """Scans that arrived together (a batch, a replay), in seq order: each run of them served by one
+        model is computed in one go (one feature matrix, one inference), and each still gets its own patch."""
+        run: list[Scan] = []
+        serving = None
+        for scan in scans:
+            s = self.models.for_scan(scan)  # a swap due by the schedule happens here, in seq order
+            if run and s is not serving:
+                self._serve(run, serving)
+                run = []
+            run.append(scan)
+            serving = s
+        self._serve(run, serving)
+        self.last_seq = scans[-1].seq
+        self.ctx.publish(Progress(robot=self.config.robot, node=self.ctx.name, seq=self.last_seq))
+
+    def _serve(self, scans: list[Scan], s) -> None:
         cfg: Config = self.config
-        s = self.models.for_scan(scan)  # a swap due by the schedule happens here
         m = s.model
-        pose = scan.pose_true if cfg.pose == "true" else scan.pose_odom
         t0 = time.perf_counter()
-        cells = self._cells_in_range(pose, cfg.resolution, robot=self.robot)
-        p = m.predict(m.feature_set.compute(scan.ir, pose, cells, cfg.resolution, m.feature_params, robot=self.robot))
-        step_ms = (time.perf_counter() - t0) * 1e3
-        self.steps_ms.append(step_ms)
+        poses = [scan.pose_true if cfg.pose == "true" else scan.pose_odom for scan in scans]
+        cells = [self._cells_in_range(pose, cfg.resolution, robot=self.robot) for pose in poses]
+        if len(scans) == 1:
+            x = m.feature_set.compute(scans[0].ir, poses[0], cells[0], cfg.resolution, m.feature_params,
+                                      robot=self.robot)
+        else:
+            counts = [len(c) for c in cells]
+            x = m.feature_set.compute_many(np.stack([scan.ir for scan in scans]), np.stack(poses),
+                                           np.repeat(np.arange(len(scans)), counts), np.concatenate(cells),
+                                           cfg.resolution, m.feature_params, robot=self.robot)
+        p_all = m.predict(x)
+        # a scan's step is its share of the run's: features and inference of all of them, over how many
+        step_ms = (time.perf_counter() - t0) * 1e3 / len(scans)
+        self.steps_ms.extend([step_ms] * len(scans))
         with self._recent_lock:
-            self._recent.append(step_ms)
-        l, keep, bad = scan_logodds(p, s.prior, s.ism)
-        if bad:
-            if not self.nonfinite_cells:
-                self.ctx.log.warning("%s gave non-finite P(occupied) for %d cells of scan %d: left out "
-                                     "of its patch (counted in nonfinite_cells)", m.path, bad, scan.seq)
-            self.nonfinite_cells += bad
-        if cfg.min_abs_logodds > 0:
-            keep &= np.abs(l) >= cfg.min_abs_logodds
-        if not keep.all():
-            cells, l = cells[keep], l[keep]
-        self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=cfg.learner or self.ctx.name, model_hash=m.hash,
-                                  resolution=cfg.resolution, cells=cells, logodds=l))
-        self.last_seq = scan.seq
-        self.ctx.publish(Progress(robot=cfg.robot, node=self.ctx.name, seq=scan.seq))
+            self._recent.extend([step_ms] * len(scans))
+        start = 0
+        for scan, c in zip(scans, cells):
+            p = p_all[start:start + len(c)]
+            start += len(c)
+            l, keep, bad = scan_logodds(p, s.prior, s.ism)
+            if bad:
+                if not self.nonfinite_cells:
+                    self.ctx.log.warning("%s gave non-finite P(occupied) for %d cells of scan %d: left out "
+                                         "of its patch (counted in nonfinite_cells)", m.path, bad, scan.seq)
+                self.nonfinite_cells += bad
+            if cfg.min_abs_logodds > 0:
+                keep &= np.abs(l) >= cfg.min_abs_logodds
+            if not keep.all():
+                c, l = c[keep], l[keep]
+            self.ctx.publish(IsmPatch(robot=cfg.robot, seq=scan.seq, learner=cfg.learner or self.ctx.name,
+                                      model_hash=m.hash, resolution=cfg.resolution, cells=c, logodds=l), batch=True)
 
     @staticmethod
     def _stats(ms) -> tuple[float, float]:

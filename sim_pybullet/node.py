@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from irmap.framework.errors import LaunchError
 from irmap.framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
-from irmap.framework.node import Node
+from irmap.framework.node import BATCH_MAX, Node
 from irmap.framework.replay import MAX_WINDOW
 from irmap.framework.mapping.robot import DEFAULT_ROBOT, STEP_S, RobotFile, robot_file
 
@@ -139,6 +139,11 @@ class SimNode(Node):
         for robot in self.robots:
             self.ctx.subscribe(Progress, self._on_progress, Progress.key_pattern(self.ctx.session, robot=robot))
         self.done_sent = False
+        # Scans go out in batches of half the window (docs/protocol.md "Batches"): every consumer wakes
+        # that many times less often, and the other half keeps them busy while a batch travels. At live
+        # pace a batch is what is due by the wall clock (one scan, or realtime_burst of them).
+        self.ctx.batch_until_flush = True
+        self.ctx.batch_max = max(1, min(BATCH_MAX, cfg.window // 2))
         self.ctx.watch(liveliness_key(self.ctx.session), self._on_liveliness)
         # a restarted simulator publishes again from the slowest consumer's progress on (of every robot:
         # they step together)
@@ -189,7 +194,12 @@ class SimNode(Node):
         """Block until publishing ``seq`` keeps at most ``window`` scans unprocessed."""
         cfg: Config = self.config
         last, since = self._slowest(), time.monotonic()
-        while seq - self._slowest() > cfg.window and not self.ctx.stop_event.is_set():
+        if seq - self._slowest() <= cfg.window:
+            return
+        self.ctx.flush_batches()  # what it holds is what they wait for
+        # and once it waits, it waits for room for a whole batch: not a scan at a time as progress trickles in
+        room = cfg.window - (self.ctx.batch_max - 1)
+        while seq - self._slowest() > room and not self.ctx.stop_event.is_set():
             self.ctx.poll(timeout=0.05)
             if self._slowest() != last:
                 last, since = self._slowest(), time.monotonic()
@@ -243,10 +253,11 @@ class SimNode(Node):
                     wall0 = time.monotonic() - self.t
                     continue
                 for scan in scans:
-                    self.ctx.publish(scan)
+                    self.ctx.publish(scan, batch=True)
             if step % RUN_STATE_EVERY == 0 and self.seq + 1 >= self.resume_seq:
                 self._run_state("running")  # the grid counts lost scans against it if the run is cut short
             if cfg.realtime and (step + 1) % cfg.realtime_burst == 0:
+                self.ctx.flush_batches()
                 ahead = self.t - (time.monotonic() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)

@@ -444,7 +444,7 @@ def test_scans_answered_again_after_a_restart_get_the_model_that_answered_them_f
     got: list[IsmPatch] = []
     with Bus.client(router) as watcher:
         watcher.subscribe(IsmPatch.key_pattern("s", robot="k3", learner="nn"),
-                          lambda sample: got.append(codec.decode(sample.payload, sample.encoding)))
+                          lambda sample: got.extend(codec.decode_all(sample.payload, sample.encoding)))
         first, bus = node_with(tmp_path, router)
         with bus:
             first.setup()
@@ -454,6 +454,7 @@ def test_scans_answered_again_after_a_restart_get_the_model_that_answered_them_f
             committed = ask(first, SwapCommit(robot="k3", learner="nn", token=prepared.token))
             for q in range(10, 20):
                 first._on_scan(scan(q))
+            first.ctx.flush_progress()  # what it held back goes out, as the runner has it at a node's end
         # a new process of the node in the same run: it reads the state back and is given scans 5.. again
         second, bus = node_with(tmp_path, router)
         with bus:
@@ -464,6 +465,7 @@ def test_scans_answered_again_after_a_restart_get_the_model_that_answered_them_f
             prepared_c = ask(second, SwapRequest(robot="k3", learner="nn", name="c.onnx", model=C.read_bytes()))
             after_restart = ask(second, SwapCommit(robot="k3", learner="nn", token=prepared_c.token))
             swaps = second.metrics()["learners"]["nn"]["swaps"]
+            second.ctx.flush_progress()
         deadline = time.monotonic() + 10
         while len(got) < 30 and time.monotonic() < deadline:
             time.sleep(0.05)
