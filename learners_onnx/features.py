@@ -79,13 +79,29 @@ def cells_in_range(pose, resolution: float, max_range: float | None = None,
     return np.stack([i[ki], j[kj]], axis=1).astype(np.int32)
 
 
-def _geometry(pose: np.ndarray, cells: np.ndarray, resolution: float, robot: RobotDescription):
-    """Per row: offsets (dx, dy) from each sensor to the cell centre, (N, n) each, and sensor headings (N, n)."""
+def _frames(pose: np.ndarray, robot: RobotDescription) -> tuple[np.ndarray, ...]:
+    """Per scan, (S, n) each: the sensors' x, y, heading, and the heading's cosine and sine.
+
+    Each scan's are computed alone, exactly as :meth:`FeatureSet.compute` computes
+    them for one, so that a scan's features never depend on the scans computed with
+    it (a vectorised cosine may round a lane differently from its tail), and the
+    trigonometry is done once per scan rather than once per row.
+    """
+    parts = []
+    for p in np.asarray(pose, dtype=np.float64).reshape(-1, 3):
+        sx, sy, h = _sensor_frames(p.reshape(1, 3), robot)
+        parts.append((sx, sy, h, np.cos(h), np.sin(h)))
+    return tuple(np.concatenate(column) for column in zip(*parts))
+
+
+def _geometry(frames: tuple[np.ndarray, ...], cells: np.ndarray, resolution: float):
+    """Per row: offsets (dx, dy) from each sensor to the cell centre, (N, n) each, and the sensors'
+    heading, its cosine and sine (``frames``: :func:`_frames` of one scan, or gathered one per row)."""
     cells = np.asarray(cells)
     cx = (cells[:, 1].astype(np.float64) + 0.5) * resolution
     cy = (cells[:, 0].astype(np.float64) + 0.5) * resolution
-    sx, sy, h = _sensor_frames(pose, robot)
-    return cx[:, None] - sx, cy[:, None] - sy, h
+    sx, sy, h, ch, sh = frames
+    return cx[:, None] - sx, cy[:, None] - sy, h, ch, sh
 
 
 class FeatureSet:
@@ -107,9 +123,8 @@ class FeatureSet:
         """Inputs of one scan: ``ir`` float[n sensors], ``pose`` float[3], ``cells`` int[N, 2] -> float32[N, n_inputs]."""
         robot = robot or shipped_robot()
         ir = np.asarray(ir, dtype=np.float64).reshape(1, robot.n_ir)
-        pose = np.asarray(pose, dtype=np.float64).reshape(1, 3)
         cells = np.asarray(cells).reshape(-1, 2)
-        return self._rows(ir, pose, cells, float(resolution), params, robot)
+        return self._rows(ir, _frames(pose, robot), cells, float(resolution), params, robot)
 
     def compute_many(self, ir, pose, scan_index, cells, resolution, params,
                      robot: RobotDescription | None = None) -> np.ndarray:
@@ -120,14 +135,17 @@ class FeatureSet:
         scan_index = np.asarray(scan_index, dtype=np.int64).reshape(-1)
         cells = np.asarray(cells).reshape(-1, 2)
         out = np.empty((len(cells), self.n_inputs), np.float32)
+        frames = _frames(pose, robot)
         for a in range(0, len(cells), _CHUNK):
             s = scan_index[a:a + _CHUNK]
-            out[a:a + _CHUNK] = self._rows(ir[s], pose[s], cells[a:a + _CHUNK], float(resolution), params, robot)
+            out[a:a + _CHUNK] = self._rows(ir[s], tuple(f[s] for f in frames), cells[a:a + _CHUNK],
+                                           float(resolution), params, robot)
         return out
 
-    def _rows(self, ir: np.ndarray, pose: np.ndarray, cells: np.ndarray, res: float, params: dict,
+    def _rows(self, ir: np.ndarray, frames: tuple[np.ndarray, ...], cells: np.ndarray, res: float, params: dict,
               robot: RobotDescription) -> np.ndarray:
-        """``ir`` (S, n sensors) and ``pose`` (S, 3) with S = 1 (broadcast) or S = N (one per row)."""
+        """``ir`` (S, n sensors) and ``frames`` (:func:`_frames`, (S, n) each) with S = 1 (broadcast) or
+        S = N (one per row)."""
         raise NotImplementedError
 
     def __repr__(self) -> str:
@@ -154,8 +172,8 @@ class PaperFeatures(FeatureSet):
     input_names = ["z_t", "d", "theta"]
     K = 4
 
-    def _nearest(self, ir, pose, cells, res, robot):
-        dx, dy, h = _geometry(pose, cells, res, robot)
+    def _nearest(self, ir, frames, cells, res, robot):
+        dx, dy, h, _, _ = _geometry(frames, cells, res)
         d2 = dx * dx + dy * dy
         order = np.argsort(d2, axis=1, kind="stable")[:, : self.K]  # (N, 4) sensor indices
         rows = np.arange(len(cells))[:, None]
@@ -171,9 +189,11 @@ class PaperFeatures(FeatureSet):
         ir = np.asarray(ir, np.float64)
         pose = np.asarray(pose, np.float64)
         s = np.asarray(scan_index, np.int64)
+        frames = _frames(pose, robot)
         zs = []
         for a in range(0, len(cells), _CHUNK):
-            z, _, _ = self._nearest(ir[s[a:a + _CHUNK]], pose[s[a:a + _CHUNK]], np.asarray(cells)[a:a + _CHUNK],
+            rows = s[a:a + _CHUNK]
+            z, _, _ = self._nearest(ir[rows], tuple(f[rows] for f in frames), np.asarray(cells)[a:a + _CHUNK],
                                     float(resolution), robot)
             zs.append(z)
         z = np.concatenate(zs) if zs else np.zeros((0, self.K))
@@ -181,8 +201,8 @@ class PaperFeatures(FeatureSet):
         coef, *_ = np.linalg.lstsq(a_mat, np.asarray(labels, np.float64), rcond=None)
         return {"c": float(coef[0]), "alpha": [float(v) for v in coef[1:]]}
 
-    def _rows(self, ir, pose, cells, res, params, robot):
-        z, d, theta = self._nearest(ir, pose, cells, res, robot)
+    def _rows(self, ir, frames, cells, res, params, robot):
+        z, d, theta = self._nearest(ir, frames, cells, res, robot)
         a = params["alpha"]
         # Written out (not a matmul) so the result per row does not depend on how many rows there are.
         zt = params["c"] + a[0] * z[:, 0] + a[1] * z[:, 1] + a[2] * z[:, 2] + a[3] * z[:, 3]
@@ -215,9 +235,8 @@ class BeamFeatures(FeatureSet):
     K = 3
     input_names = [f"{f}{k}" for k in range(K) for f in ("log_v", "range", "along", "across", "behind")]
 
-    def _rows(self, ir, pose, cells, res, params, robot):
-        dx, dy, h = _geometry(pose, cells, res, robot)
-        ch, sh = np.cos(h), np.sin(h)
+    def _rows(self, ir, frames, cells, res, params, robot):
+        dx, dy, _, ch, sh = _geometry(frames, cells, res)
         along = dx * ch + dy * sh
         across = np.abs(dy * ch - dx * sh)
         off = np.abs(np.arctan2(across, along))  # angle off each beam, [0, pi]

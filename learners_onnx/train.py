@@ -21,7 +21,8 @@ learners are the paper's four:
   so it never leaves [0.12, 0.88] and, on data that is 90 % free, scores
   worse than the class prior alone; ``sigmoid(a logit(p) + b)``, ``a, b``
   fitted on the training split (two numbers, appended to the ONNX graph),
-  makes it a probability again;
+  makes it a probability again; the graph is then fused into one tree
+  ensemble (:mod:`learners_onnx.samme`: the same probabilities, ~6x faster);
 - ``nn``: an MLP ``n_inputs-32-32-2`` (``--hidden`` sets the widths) with the training set's mean and standard
   deviation built in as its first layer, Adam, seeded, one thread.
 
@@ -360,8 +361,10 @@ def train_model(dataset: Dataset, learner: str, feature_set: str | FeatureSet = 
         model = _fit_sklearn(learner, xs, ys, seed)
         raw = _export_sklearn(model, fs.n_inputs)
         if learner == "ada":
+            from irmap.learners_onnx.samme import fuse_samme
+
             model = _Platt(model, *fit_platt(model.predict_proba(xs)[:, 1], ys))
-            raw = model.append(raw)
+            raw = fuse_samme(model.append(raw))  # one tree ensemble: the same probabilities, ~6x faster
         predict_proba = model.predict_proba
 
     p_test = onnx_proba(onnx_session(raw), x_test)[:, 1].astype(np.float64)

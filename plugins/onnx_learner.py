@@ -268,15 +268,11 @@ class OnnxLearnerNode(Node):
         t0 = time.perf_counter()
         poses = [scan.pose_true if cfg.pose == "true" else scan.pose_odom for scan in scans]
         cells = [self._cells_in_range(pose, cfg.resolution, robot=self.robot) for pose in poses]
-        if len(scans) == 1:
-            x = m.feature_set.compute(scans[0].ir, poses[0], cells[0], cfg.resolution, m.feature_params,
-                                      robot=self.robot)
-        else:
-            counts = [len(c) for c in cells]
-            x = m.feature_set.compute_many(np.stack([scan.ir for scan in scans]), np.stack(poses),
-                                           np.repeat(np.arange(len(scans)), counts), np.concatenate(cells),
-                                           cfg.resolution, m.feature_params, robot=self.robot)
-        p_all = m.predict(x)
+        # each scan's features alone (its sensor frames broadcast: cheaper per row than compute_many's
+        # gathered ones, and the same numbers), then one inference for them all
+        xs = [m.feature_set.compute(scan.ir, pose, c, cfg.resolution, m.feature_params, robot=self.robot)
+              for scan, pose, c in zip(scans, poses, cells)]
+        p_all = m.predict(xs[0] if len(xs) == 1 else np.concatenate(xs))
         # a scan's step is its share of the run's: features and inference of all of them, over how many
         step_ms = (time.perf_counter() - t0) * 1e3 / len(scans)
         self.steps_ms.extend([step_ms] * len(scans))

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from irmap.learners_onnx.features import FEATURE_SETS, cells_in_range, get_feature_set
+from irmap.learners_onnx.features import FEATURE_SETS, cells_in_range, get_feature_set, _frames
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.robot import shipped_robot
 
@@ -96,7 +96,7 @@ def test_paper_fit_recovers_a_linear_label():
     parts = [cells_in_range(p, RES) for p in pose]
     si = np.concatenate([np.full(len(c), k) for k, c in enumerate(parts)])
     cells = np.concatenate(parts)
-    z, _, _ = fs._nearest(ir[si], pose[si], cells, RES, K3)
+    z, _, _ = fs._nearest(ir[si], tuple(f[si] for f in _frames(pose, K3)), cells, RES, K3)
     y = 0.2 + z @ np.array([1e-4, -2e-4, 3e-5, 5e-5])
     params = fs.fit(ir, pose, si, cells, y, RES)
     assert params["c"] == pytest.approx(0.2, abs=1e-9)
