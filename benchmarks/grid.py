@@ -63,6 +63,14 @@ STREAM = "bench"
 MODES = ("integrate", "decode + integrate", "bus")
 
 
+def sim_batch(window: int) -> int:
+    """How many scans the simulator sends in one batch with this window (and so how a learner's patches
+    travel: as the scans reached it)."""
+    from irmap.sim_pybullet.node import scan_batch
+
+    return scan_batch(window)
+
+
 def sim_default(field: str):
     """A default of the ``sim`` kind's config (its flow control: ``window``, ``stall_timeout_s``; docs/protocol.md,
     section 7), which this benchmark's publisher follows as the simulator does."""
@@ -115,14 +123,15 @@ class LaunchedGrid:
     """A session of one real ``grid`` node, started by ``irmap launch`` on a manifest written here; this process
     is a client of its router, and publishes to the grid as a learner would."""
 
-    def __init__(self, world: Path, resolution: float, window: int, workdir: Path, cpus: set[int] | None):
+    def __init__(self, world: Path, resolution: float, window: int, workdir: Path, cpus: set[int] | None,
+                 batch: int = 1):
         import yaml
 
         from irmap.framework.bus import free_port
 
         self.session = f"bench-grid-{os.getpid()}"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.window, self.out = window, workdir / "out"
+        self.window, self.batch, self.out = window, batch, workdir / "out"
         self.config = grid_config(world, resolution)
         self.stall_s = float(sim_default("stall_timeout_s"))
         manifest = workdir / "grid.yaml"
@@ -211,14 +220,18 @@ class LaunchedGrid:
     def send(self, payloads: list[bytes], first_seq: int) -> tuple[float, np.ndarray]:
         """Publish the block within the window: seconds from its first publish to its last patch's Progress,
         and the CPU seconds used meanwhile (:meth:`cpu_s`)."""
-        from irmap.framework.codec import encoding_of
+        from irmap.framework.codec import encode_batch, encoding_of
         from irmap.framework.messages import IsmPatch
 
         enc, last = encoding_of(IsmPatch), first_seq + len(payloads) - 1
         c0, t0 = self.cpu_s(), time.perf_counter()
-        for k, payload in enumerate(payloads):
-            self._wait(first_seq + k - self.window)
-            self.bus.publish(self.key, payload, enc)
+        for k in range(0, len(payloads), self.batch):  # each batch once it fits in the window, as the simulator
+            chunk = payloads[k:k + self.batch]
+            self._wait(first_seq + k + len(chunk) - 1 - self.window)
+            if len(chunk) == 1:
+                self.bus.publish(self.key, chunk[0], enc)
+            else:
+                self.bus.publish(self.key, *encode_batch(IsmPatch, chunk))
         self._wait(last)
         return time.perf_counter() - t0, self.cpu_s() - c0
 
@@ -251,7 +264,7 @@ class LaunchedGrid:
 
 def measure(patches: dict[str, list], n: int, turn: int, window: int, world: Path | None,
             resolution: float = PAPER_RESOLUTION, grid_cpu: int | None = None,
-            cpus: set[int] | None = None, *, quiet: bool = False) -> tuple[dict, dict]:
+            cpus: set[int] | None = None, *, quiet: bool = False, batch: int = 1) -> tuple[dict, dict]:
     """Seconds and cells per (kind, mode), the modes in turns; and the grid node's stream metrics (bus only)."""
     from irmap.framework import codec
     from irmap.framework.messages import IsmPatch
@@ -263,7 +276,7 @@ def measure(patches: dict[str, list], n: int, turn: int, window: int, world: Pat
     acc = {(k, m): [0.0, 0, 0, np.zeros(3)] for k in kinds for m in modes}
     n_turns = 1 + -(-n // turn)  # the first is a warm-up
     with tempfile.TemporaryDirectory(prefix="irmap-bench-grid-") as tmp:
-        node = LaunchedGrid(world, resolution, window, Path(tmp), cpus) if "bus" in modes else None
+        node = LaunchedGrid(world, resolution, window, Path(tmp), cpus, batch) if "bus" in modes else None
         robot = (node.config if node is not None else grid_config(world, resolution)).robot
         try:
             if node is not None:
@@ -348,8 +361,12 @@ def cmd_bench_grid(args: argparse.Namespace) -> Results:
     from irmap.benchmarks.sim import resolve_world
     from irmap.framework.mapping.world import load_world
 
-    if args.patches < 1 or args.turn < 1 or args.window < 1 or not args.duration > 0:
-        raise BenchError("bench grid: --patches, --turn, --window and --duration must be > 0")
+    if args.batch is None:
+        args.batch = sim_batch(args.window)
+    if args.patches < 1 or args.turn < 1 or args.window < 1 or args.batch < 1 or not args.duration > 0:
+        raise BenchError("bench grid: --patches, --turn, --window, --batch and --duration must be > 0")
+    if args.batch > args.window:
+        raise BenchError(f"bench grid: --batch {args.batch} does not fit in --window {args.window}")
     (_, learner), = resolve_models([args.learner])
     world = resolve_world(args.world).resolve()
     allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
@@ -358,11 +375,13 @@ def cmd_bench_grid(args: argparse.Namespace) -> Results:
     ir, pose = record_scans(load_world(world), args.duration, args.seed, quiet=args.quiet)
     patches = make_patches(ir, pose, learner, PAPER_RESOLUTION)
     acc, metrics = measure(patches, args.patches, args.turn, args.window, None if args.no_bus else world,
-                           PAPER_RESOLUTION, grid_cpu, allowed if cpu is not None else None, quiet=args.quiet)
+                           PAPER_RESOLUTION, grid_cpu, allowed if cpu is not None else None, quiet=args.quiet,
+                           batch=args.batch)
     bus = not args.no_bus
     f = {"world": world.stem, "duration_s": args.duration, "seed": args.seed, "scans": len(ir),
          "classic_range_model": str(RANGE_MODEL) if RANGE_MODEL.is_file() else None, "learner": learner.stem,
          "patches": args.patches, "turn": args.turn, "window": args.window if bus else None,
+         "batch": args.batch if bus else None,
          "pinned_cpu": cpu, "grid_cpu": grid_cpu if bus and cpu is not None else None, "cpus": os.cpu_count(),
          "kinds": summary(acc, patches),
          "grid_node": {"sent": metrics["sent"], **{k: metrics.get(k) for k in
@@ -374,7 +393,8 @@ def cmd_bench_grid(args: argparse.Namespace) -> Results:
     lines = [f"irmap bench grid: patches of {f['scans']} scans of {f['world']} ({f['duration_s']:g} simulated s, "
              f"seed {f['seed']}): classic ({'deploy/range_model.json' if f['classic_range_model'] else 'lookup table'}) "
              f"and {f['learner']} (every cell in range); {f['patches']} of each kind, in turns of {f['turn']}"
-             + (f", window {f['window']}" if bus else "") + f"; {where}; {f['cpus']} CPUs on this machine",
+             + (f", window {f['window']}, batches of {f['batch']}" if bus else "")
+             + f"; {where}; {f['cpus']} CPUs on this machine",
              "", *table(f["kinds"]),
              "integrate: TiledGrid.integrate in this process; decode + integrate: codec.decode_as first"
              + ("; bus: a grid node fed over Zenoh, timed by its Progress; bus / integrate: ratio of patches/s; CPU "
@@ -396,6 +416,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=int, default=window,
                    help=f"patches published and not yet in the grid's Progress, at most (default {window}, "
                         "the simulator's)")
+    p.add_argument("--batch", type=int, default=None,
+                   help=f"patches per sample on the bus (docs/protocol.md 7c; default as the simulator batches its "
+                        "scans, and so a learner its patches: half the window, at most 16; 1: one a sample)")
     p.add_argument("--learner", default="nn", metavar="MODEL",
                    help="the learner whose patches are sent: a shipped model's name or an .onnx file (default nn)")
     p.add_argument("--world", default=DEFAULT_WORLD,

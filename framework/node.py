@@ -36,7 +36,7 @@ from irmap.framework.trace import Tracer, trace_every
 M = TypeVar("M", bound=Message)
 
 #: A busy node reports its Progress every this many scans at most; one that has caught up (nothing left
-#: in its inbox) reports at once. Half the simulator's default window (16): the run never waits on a
+#: in its inbox) reports at once. A quarter of the simulator's default window (32): the run never waits on a
 #: report held back, and the simulator hears an eighth as many (docs/protocol.md, section 7).
 PROGRESS_EVERY = 8
 #: The most messages of one numbered stream a node sends in one batch (``publish(..., batch=True)``,
@@ -130,6 +130,8 @@ class NodeContext:
         #: False (reactive nodes): what is held goes out as soon as the inbox is empty. True (a source that
         #: knows better, the simulator): only when full, before any other message, or on flush_batches()
         self.batch_until_flush = False
+        #: batches being handed to their handlers right now (node thread only)
+        self._busy = 0
         self.streams: list[OrderedStream] = []
         #: hang watchdog (framework.runner): when the node thread last dispatched or polled, and
         #: how many operations that may take long on purpose (a swap) are under way
@@ -221,7 +223,8 @@ class NodeContext:
         elif type(msg) is Progress:
             with self._progress_lock:
                 last = self._progress_seq.get(key)
-                if last is not None and 0 <= msg.seq - last < PROGRESS_EVERY and not self._inbox.empty():
+                busy = self._busy or not self._inbox.empty()
+                if last is not None and 0 <= msg.seq - last < PROGRESS_EVERY and busy:
                     self._progress_held[key] = (msg.seq, payload, encoding)  # sent when caught up (poll)
                     return
                 self._progress_held.pop(key, None)
@@ -332,16 +335,20 @@ class NodeContext:
 
         def run_many(msgs: list[M]) -> None:
             dispatched[0] += len(msgs)
-            if many is not None:
-                many(msgs)
-                return
-            for msg in msgs:  # as poll() does for one: a handler's failure drops its message only
-                try:
-                    handler(msg)
-                except Exception:
-                    self.counters.add_rejected("handler")
-                    self.log.exception("handler failed on %s seq=%s; message dropped", type(msg).__name__,
-                                       getattr(msg, "seq", "-"))
+            self._busy += 1  # a batch is work waiting too: its Progress is held back as for a full inbox
+            try:
+                if many is not None:
+                    many(msgs)
+                    return
+                for msg in msgs:  # as poll() does for one: a handler's failure drops its message only
+                    try:
+                        handler(msg)
+                    except Exception:
+                        self.counters.add_rejected("handler")
+                        self.log.exception("handler failed on %s seq=%s; message dropped", type(msg).__name__,
+                                           getattr(msg, "seq", "-"))
+            finally:
+                self._busy -= 1
 
         def on_sample(sample: Received) -> None:
             try:

@@ -62,7 +62,7 @@ from irmap.framework.png import write_png
 from irmap.plugins.map_image import map_rgb, side_by_side, truth_on
 from irmap.framework.mapping.occupancy import (DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, dense_cells, fuse, map_fitness,
                                                save_npz, save_ros_map)
-from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.occupancy import PAPER_RESOLUTION, cell_bounds
 from irmap.framework.mapping.world import WorldFile
 
 #: the extent (x0, y0, x1, y1, m) without a world or an ``extent``: 50 m x 50 m around the origin,
@@ -334,7 +334,7 @@ class GridNode(Node):
             reason = f"too_many_cells: {len(patch.cells)} cells > max_cells {cfg.max_cells}"
         elif len(patch.cells):
             i0, j0, i1, j1 = self.bounds
-            lo, hi = patch.cells.min(axis=0), patch.cells.max(axis=0)
+            lo, hi = cell_bounds(patch.cells)
             if lo[0] < i0 or lo[1] < j0 or hi[0] >= i1 or hi[1] >= j1:
                 reason = (f"outside_extent: cells span rows {lo[0]}..{hi[0]}, columns {lo[1]}..{hi[1]}, beyond "
                           f"the grid's extent (rows {i0}..{i1 - 1}, columns {j0}..{j1 - 1})")

@@ -45,6 +45,12 @@ RUN_STATE_EVERY = int(round(1.0 / STEP_S))
 from irmap.framework.mapping.world import WorldFile
 
 
+def scan_batch(window: int) -> int:
+    """Scans sent in one batch with this ``window``: half of it (the other half keeps the consumers busy
+    while a batch travels), at most BATCH_MAX."""
+    return max(1, min(BATCH_MAX, window // 2))
+
+
 class IRConeConfig(BaseModel):
     """Several rays per IR sensor, weighted as Webots does (sim_pybullet.sensors.IRCone)."""
 
@@ -90,7 +96,7 @@ class Config(BaseModel):
     #: nodes that must be alive before the first scan but do not pace it (the logger)
     wait_for: list[Name] = Field(default_factory=list)
     #: at most this many scans published and not yet processed by the slowest consumer
-    window: Annotated[int, Field(ge=1, le=MAX_WINDOW)] = 16
+    window: Annotated[int, Field(ge=1, le=MAX_WINDOW)] = 32
     #: seconds to wait for the nodes to come up, and to finish the last scans
     start_timeout_s: Annotated[float, Field(gt=0)] = 60.0
     drain_timeout_s: Annotated[float, Field(gt=0)] = 60.0
@@ -143,7 +149,7 @@ class SimNode(Node):
         # that many times less often, and the other half keeps them busy while a batch travels. At live
         # pace a batch is what is due by the wall clock (one scan, or realtime_burst of them).
         self.ctx.batch_until_flush = True
-        self.ctx.batch_max = max(1, min(BATCH_MAX, cfg.window // 2))
+        self.ctx.batch_max = scan_batch(cfg.window)
         self.ctx.watch(liveliness_key(self.ctx.session), self._on_liveliness)
         # a restarted simulator publishes again from the slowest consumer's progress on (of every robot:
         # they step together)

@@ -48,6 +48,16 @@ def logodds(p):
     return np.log(p) - np.log1p(-p)
 
 
+def cell_bounds(cells: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]]:
+    """``((min row, min column), (max row, max column))`` of a non-empty ``(N, 2)`` array of cells.
+
+    Column by column: numpy reduces a two-column array along its rows about five times slower than
+    each column on its own (10 us against 2 for a patch of ~640 cells), the same numbers.
+    """
+    r, c = cells[:, 0], cells[:, 1]
+    return (int(r.min()), int(c.min())), (int(r.max()), int(c.max()))
+
+
 def add_logodds(logodds: np.ndarray, index, l, clamp: tuple[float, float] = DEFAULT_CLAMP) -> None:
     """Equation (8) with l(m_i) = 0, in place: ``logodds[index] = clamp(logodds[index] + l)``.
 
@@ -140,13 +150,21 @@ class TiledGrid:
         # floor division, so negative indices land in negative tiles
         t = np.floor_divide(cells, s)
         local = cells - t * s
-        order = np.lexsort((t[:, 1], t[:, 0]))
-        ts = t[order]
-        starts = np.flatnonzero(np.r_[True, np.any(ts[1:] != ts[:-1], axis=1)])
-        ends = np.r_[starts[1:], len(order)]
+        lo, hi = cell_bounds(t)
+        if lo == hi:  # one tile: every row, in order
+            yield lo, np.arange(len(cells)), local[:, 0], local[:, 1]
+            return
+        # by tile row, then tile column, each tile's rows in their order (a stable sort of one key:
+        # the groups and their order that np.lexsort((t[:, 1], t[:, 0])) gives)
+        key = (t[:, 0] - lo[0]) * (hi[1] - lo[1] + 1) + (t[:, 1] - lo[1])
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        starts = np.flatnonzero(np.concatenate(([True], ks[1:] != ks[:-1])))
+        ends = np.append(starts[1:], len(order))
         for a, b in zip(starts, ends):
             idx = order[a:b]
-            yield (int(ts[a, 0]), int(ts[a, 1])), idx, local[idx, 0], local[idx, 1]
+            i = idx[0]
+            yield (int(t[i, 0]), int(t[i, 1])), idx, local[idx, 0], local[idx, 1]
 
     @staticmethod
     def _check(cells, l=None):

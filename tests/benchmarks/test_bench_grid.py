@@ -28,6 +28,7 @@ def test_the_grid_node_integrates_every_patch_sent_and_each_mode_has_a_rate(caps
     assert got["nn"][0] > got["classic"][0]  # every cell in range vs the cells the beams cross
     # two kinds, each a warm-up turn of 10 and 30 measured patches: 80 sent, each integrated once
     assert "grid node: integrated 80 of the 80 patches sent (warm-up included), 0 duplicated, 0 rejected" in out
+    assert "window 4, batches of 2" in out  # as the simulator batches with that window: half of it
 
 
 def test_in_process_only_starts_no_node_and_its_json_holds_the_tables_figures(capsys):
@@ -54,7 +55,9 @@ def test_in_process_only_starts_no_node_and_its_json_holds_the_tables_figures(ca
 def test_bad_arguments_exit_2_with_the_reason_on_stderr(capsys):
     assert main(["bench", "grid", "--patches", "0", "--no-pin"]) == 2
     got = capsys.readouterr()
-    assert got.out == "" and "bench grid: --patches, --turn, --window and --duration must be > 0" in got.err
+    assert got.out == "" and "bench grid: --patches, --turn, --window, --batch and --duration must be > 0" in got.err
+    assert main(["bench", "grid", "--window", "4", "--batch", "8", "--no-pin"]) == 2
+    assert "--batch 8 does not fit in --window 4" in capsys.readouterr().err
     assert main(["bench", "grid", "--world", "no_such_world", "--no-pin", "--json"]) == 2
     got = capsys.readouterr()
     assert got.out == "" and "no world 'no_such_world'" in got.err and "test_unstructured" in got.err

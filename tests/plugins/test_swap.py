@@ -34,7 +34,7 @@ MODELS = REPO / "learners_onnx/models"
 A, B, C, D = MODELS / "nn.onnx", MODELS / "nn_plus.onnx", MODELS / "dt.onnx", MODELS / "nb.onnx"
 #: the simulator's control step (s): synthetic scans are spaced like the real ones in simulated time
 DT = 0.016
-#: scans published and not yet integrated by the grid, at most (the simulator's default window)
+#: scans published and not yet integrated by the grid, at most (a simulator's window)
 WINDOW = 16
 
 
