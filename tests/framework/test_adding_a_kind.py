@@ -85,11 +85,12 @@ def test_the_example_kind_installs_apart_runs_paced_and_writes_its_metrics_under
 
 def test_a_consumer_that_publishes_no_progress_stalls_the_simulator_before_scan_16(tmp_path):
     """The rule the doc states: ``counter`` (tests/framework/thirdparty) subscribes to Progress and publishes
-    none; as the simulator's consumer it gets scans 0 to 15, then the simulator stalls and fails."""
+    none; as the simulator's consumer with a window of 16 it gets scans 0 to 15, then the simulator stalls and fails."""
     manifest = tmp_path / "stall.yaml"
     manifest.write_text(json.dumps({"session": "stall", "nodes": {
         "sim": {"kind": "sim", "ends_session": True, "config": {
-            "world": str(REPO / "deploy" / "worlds" / "demo.yaml"), "consumers": ["mute"], "stall_timeout_s": 1}},
+            "world": str(REPO / "deploy" / "worlds" / "demo.yaml"), "consumers": ["mute"], "stall_timeout_s": 1,
+            "window": 16}},
         "mute": {"kind": "counter", "config": {"robot": "k3"}}}}))
     proc = _launch(manifest, tmp_path / "out", THIRDPARTY)
     assert proc.returncode == 1, proc.stdout + proc.stderr  # the simulator failed (code 2): so did the session
