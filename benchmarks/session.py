@@ -22,11 +22,12 @@ a shared machine falls on all alike. For each it prints:
 * the bus share of a scan's path (framework/trace.py: end-to-end minus the
   learners' and the grid's handlers, over end-to-end), from every 16th scan.
 
-``--live S`` also runs the demo at live pace (``realtime: true``) for S
-simulated seconds and prints how many cores its processes use (their run
-CPU over the run's wall time) and the logger's share; then again with the
-simulator publishing in bursts of ``--burst`` scans (``sim.realtime_burst``),
-and the ratio of the two. No test asserts these
+``--live S`` also runs the demo at live pace (``realtime: true``, the
+simulator's default ``realtime_burst``) for S simulated seconds and prints
+how many cores its processes use (their run CPU over the run's wall time)
+and the logger's share; then again with ``sim.realtime_burst`` set to
+``--burst`` (default 1: each scan as soon as it is due), and the ratio of
+the two. No test asserts these
 figures: they are measured, on whatever machine runs them.
 """
 
@@ -60,6 +61,13 @@ TRACE_EVERY = 16
 def _children_cpu() -> float:
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
     return r.ru_utime + r.ru_stime
+
+
+def default_burst() -> int:
+    """The simulator's default ``realtime_burst``: how the shipped manifests run at live pace."""
+    from irmap.sim_pybullet.node import Config  # its config only: it imports no PyBullet
+
+    return int(Config.model_fields["realtime_burst"].default)
 
 
 def manifest(name: str, world: Path, duration: float, seed: int, realtime: bool = False,
@@ -127,7 +135,7 @@ def cmd_bench_session(args: argparse.Namespace) -> Results:
     names = list(dict.fromkeys(["sim", *args.sessions]))  # the simulator alone first: ratios are to it
     specs = {n: manifest(n, world, args.duration, args.seed) for n in names}
     runs: dict[str, list[dict]] = {n: [] for n in names}
-    live, bursts = None, list(dict.fromkeys([1, args.burst]))
+    live, bursts = None, list(dict.fromkeys([default_burst(), args.burst]))
     with tempfile.TemporaryDirectory(prefix="irmap-bench-session-") as tmp, \
             progress_bar(len(names) * args.rounds + (len(bursts) if args.live else 0), "bench session", "session",
                          quiet=args.quiet) as bar:
@@ -146,8 +154,8 @@ def cmd_bench_session(args: argparse.Namespace) -> Results:
             run["burst"] = burst
             run["cores"] = sum(run["cpu_s"].values()) / run["run_wall_s"]
             run["logger_share"] = run["cpu_s"].get("rerun", 0.0) / max(1e-9, sum(run["cpu_s"].values()))
-            live = live or run  # the first: one scan at a time, as the shipped manifests run
-            if burst != 1:
+            live = live or run  # the first: as the shipped manifests run (the simulator's default burst)
+            if run is not live:
                 live["burst_run"] = run
             bar.update(1)
     base = [x["speed"] for x in runs["sim"]]
@@ -185,13 +193,14 @@ def table(f: dict) -> list[str]:
     if f["live"]:
         lv = f["live"]
         share = f"{lv['bus_share']:.2f}" if lv["bus_share"] is not None else "-"
-        lines.append(f"\nlive pace (realtime: true), demo, {lv['simulated_s']:g} simulated s in {lv['run_wall_s']:.1f} s: "
+        lines.append(f"\nlive pace (realtime: true, sim.realtime_burst={lv['burst']}, the default), demo, "
+                     f"{lv['simulated_s']:g} simulated s in {lv['run_wall_s']:.1f} s: "
                      f"{lv['cores']:.3f} cores in all, the logger {lv['logger_share']:.1%} of them; bus share {share}")
         lines.append(f"  {_cpu_line(lv)}")
         b = lv.get("burst_run")
         if b:
-            lines.append(f"  in bursts of {b['burst']} scans (sim.realtime_burst): {b['cores']:.3f} cores "
-                         f"({b['cores'] / lv['cores']:.2f} of one at a time), the logger {b['logger_share']:.1%}")
+            lines.append(f"  with sim.realtime_burst={b['burst']}: {b['cores']:.3f} cores "
+                         f"({b['cores'] / lv['cores']:.2f} of the default's), the logger {b['logger_share']:.1%}")
     lines.append("bus share: (end-to-end - learner and grid handlers) / end-to-end, over every "
                  f"{f['trace_every']}th scan (framework/trace.py)")
     return lines
@@ -204,8 +213,9 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--duration", type=float, default=60.0, help="simulated seconds per session (default 60)")
     s.add_argument("--seed", type=int, default=1, help="simulation seed (default 1)")
     s.add_argument("--rounds", type=int, default=1, help="run every session this many times, in turns (default 1)")
-    s.add_argument("--burst", type=int, default=8,
-                   help="the live run also in bursts of this many scans (sim.realtime_burst; default 8, 1: not)")
+    s.add_argument("--burst", type=int, default=1,
+                   help="the live run, at the simulator's default burst, again with sim.realtime_burst this "
+                        "(default 1: each scan as soon as it is due)")
     s.add_argument("--live", type=float, default=20.0,
                    help="also run the demo at live pace for this many simulated s and measure its cores "
                         "(default 20; 0: skip)")

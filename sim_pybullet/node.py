@@ -85,9 +85,10 @@ class Config(BaseModel):
     duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S, allow_inf_nan=False)] = 60.0
     #: pace to the wall clock instead of running as fast as the consumers allow
     realtime: bool = False
-    #: at live pace, keep the wall clock every this many steps and publish the scans between in one burst:
-    #: every consumer wakes that many times less often (docs/performance.md), for up to burst x 16 ms of delay
-    realtime_burst: Annotated[int, Field(ge=1, le=64)] = 1
+    #: at live pace, keep the wall clock every this many steps and publish the scans between in one batch:
+    #: every consumer wakes that many times less often (docs/performance.md), for up to burst x 16 ms of
+    #: delay (4: 64 ms, a viewer's 15 frames a second); 1: each scan as soon as it is due
+    realtime_burst: Annotated[int, Field(ge=1, le=64)] = 4
     seed: int = 0
     #: publish a scan every N control steps of 16 ms (1 = every step, 62.5 Hz)
     publish_every: Annotated[int, Field(ge=1)] = 1

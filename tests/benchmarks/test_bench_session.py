@@ -24,12 +24,12 @@ def test_the_demo_beside_the_simulator_alone_with_every_process_cpu_and_the_scan
     assert sim["runs"][0]["paths"] == {} and sim["runs"][0]["bus_share"] is None
     live = f["live"]
     assert live["cores"] == sum(live["cpu_s"].values()) / live["run_wall_s"] > 0
-    assert 0 < live["logger_share"] < 1 and live["burst"] == 1
-    burst = live["burst_run"]  # the same live run in bursts of 8 scans: every scan still mapped
-    assert burst["burst"] == 8 and burst["scans"] == live["scans"] and burst["cores"] > 0
+    assert 0 < live["logger_share"] < 1 and live["burst"] == session.default_burst() == 4
+    burst = live["burst_run"]  # the same live run a scan at a time: every scan still mapped
+    assert burst["burst"] == 1 and burst["scans"] == live["scans"] and burst["cores"] > 0
     text = "\n".join(session.table(f))
     assert f"{demo['ratio'][0]:.3f}" in text and f"{live['cores']:.3f} cores in all" in text
-    assert f"in bursts of 8 scans (sim.realtime_burst): {burst['cores']:.3f} cores" in text
+    assert f"with sim.realtime_burst=1: {burst['cores']:.3f} cores" in text
 
 
 def test_an_unknown_session_exits_2_naming_it(capsys):
