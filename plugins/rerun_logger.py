@@ -12,7 +12,9 @@ from its first scan: nothing waits for a viewer.
 It never slows the pipeline: it is not a flow-control consumer; when it falls
 behind it drops messages and counts them (``max_pending``); maps, the large
 messages, are logged at most ``map_hz`` times a second per learner (the latest
-one wins, and the last of the run is logged when the node closes).
+one wins, and the last of the run is logged when the node closes); the ISM
+patches, of one scan in ``patch_every`` (4: every cell in range, ~640 points
+a learner, is the heaviest thing it logs; the maps hold every patch).
 
 **A learner stream is shown serving once a grid maps it** (docs/protocol.md,
 "How a learner stream joins"): its MapSnapshot, or a grid's status counting it
@@ -125,6 +127,10 @@ class Config(BaseModel):
     #: log every Nth scan and patch (swaps are seen on every patch received; when the logger falls
     #: behind and drops patches, a swap event may name a later scan than the takeover: metrics.json has the exact one)
     scan_every: Annotated[int, Field(ge=1)] = 1
+    #: of those, log every Nth scan's patches (a patch is every cell in range, ~640 points a learner: the
+    #: heaviest thing logged; 4: 15.6 a simulated second, plenty to watch, a quarter of the logger's work
+    #: for them, docs/performance.md); the maps still hold every patch the grid integrated. 1: all of them
+    patch_every: Annotated[int, Field(ge=1)] = 4
     #: maps logged per second per learner at most (wall clock)
     map_hz: Annotated[float, Field(gt=0)] = 2.0
     #: queued messages per stream beyond which new ones are dropped and counted
@@ -357,7 +363,7 @@ class RerunLoggerNode(Node):
             else:
                 text = f"{patch.learner}: model {old} -> {patch.model_hash} at scan {patch.seq}"
             self._stream_event(patch.learner, text, patch.seq)
-        if state != "refused" and patch.seq % self.config.scan_every == 0:
+        if state != "refused" and patch.seq % (self.config.scan_every * self.config.patch_every) == 0:
             self.view.log_patch(patch)
 
     # -- how a learner stream joins (docs/protocol.md) ------------------------------------------------------------

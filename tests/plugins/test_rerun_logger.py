@@ -118,7 +118,8 @@ def test_swaps_are_events_maps_are_rate_bounded_and_the_viewer_is_served(tmp_pat
     bus = FakeBus()
     ctx = NodeContext(session="s", name="rerun", kind="rerun", bus=bus, out_dir=tmp_path,
                       log=logging.getLogger("test.rerun"))
-    node = RerunLoggerNode(ctx, Config(world=WORLD, serve=True, grpc_port=0, web_port=0, map_hz=0.01, scan_every=2))
+    node = RerunLoggerNode(ctx, Config(world=WORLD, serve=True, grpc_port=0, web_port=0, map_hz=0.01, scan_every=2,
+                                       patch_every=1))
     node.setup()
     try:
         assert node.viewer_url is not None and node.grpc_url is not None
@@ -172,7 +173,7 @@ def test_a_stream_is_shown_serving_once_a_grid_maps_it_and_refused_once_a_grid_r
     bus = FakeBus()
     ctx = NodeContext(session="s", name="rerun", kind="rerun", bus=bus, out_dir=tmp_path,
                       log=logging.getLogger("test.rerun"))
-    node = RerunLoggerNode(ctx, Config())
+    node = RerunLoggerNode(ctx, Config(patch_every=1))
     node.setup()
     status = NodeStatus(node="grid", kind="grid", pid=1, uptime_s=1.0, received=20, rejected=10, published=5,
                         extra={"classic.integrated": 10.0, "rogue.refused": 10.0})
@@ -217,8 +218,9 @@ def test_a_real_session_records_every_entity_of_the_blueprint_and_serves_it(tmp_
     missing = [entity for entity in BLUEPRINT_ENTITIES if rows[entity] == 0]
     assert not missing, f"entities of the blueprint missing from the recording: {missing}"
     scans = 750  # 12 s of 16 ms steps, every one logged unless the logger fell behind and dropped (and counted) it
-    for entity in ("/world/robot", "/world/ism/classic", "/world/ism/nn"):
-        assert scans - metrics["dropped"] <= rows[entity] <= scans, (entity, rows[entity], metrics["dropped"])
+    patches = len(range(0, scans, 4))  # patch_every 4 by default: one scan's patches in four
+    for entity, want in (("/world/robot", scans), ("/world/ism/classic", patches), ("/world/ism/nn", patches)):
+        assert want - metrics["dropped"] <= rows[entity] <= want, (entity, rows[entity], metrics["dropped"])
     events = _events(path)
     assert any(re.fullmatch(r"nn: serving model [0-9a-f]{16} from scan 0", e) for e in events), events
     assert f"run done: last scan {scans - 1} at t={scans * STEP_S:.2f} s" in events
