@@ -286,12 +286,14 @@ class NodeContext:
         return stream, ReplayRequest.key_pattern(self.session, stream=stream)
 
     def republish_progress(self) -> None:
-        """Each Progress once more (the runner's status thread calls it every second)."""
-        self.flush_progress()
-        with self._progress_lock:
-            items = list(self._progress.items())
-        for key, (payload, encoding) in items:
-            self.bus.publish(key, payload, encoding, lossless=False)
+        """Each Progress once more (the runner's status thread calls it every second). Under the send
+        lock, as the node thread sends: a Progress is never repeated ahead of the patches it covers."""
+        with self._send_lock:
+            self.flush_progress()
+            with self._progress_lock:
+                items = list(self._progress.items())
+            for key, (payload, encoding) in items:
+                self.bus.publish(key, payload, encoding, lossless=False)
 
     def _serve_replay(self, key: str) -> None:
         """Answer ReplayRequest queries for ``key`` from the ring, on the bus thread (no node-thread wait)."""
@@ -362,6 +364,8 @@ class NodeContext:
                 self.reject(sample.key, exc)
                 return
             msgs = []
+            # a batch is queued whole or dropped whole: a bound smaller than a batch still lets it through
+            full = max_pending is not None and enqueued[0] - dispatched[0] >= max_pending
             for item in items:
                 try:
                     msg = codec.decode_as(cls, item)
@@ -374,7 +378,7 @@ class NodeContext:
                 self.counters.add("received")
                 if traced is not None and self.tracer is not None and self.tracer.wants(msg.seq):
                     self.tracer.on_receive(traced, msg.seq)
-                if max_pending is not None and enqueued[0] + len(msgs) - dispatched[0] >= max_pending:
+                if max_pending is not None and full:
                     self.counters.add("dropped")
                     continue
                 msgs.append(msg)

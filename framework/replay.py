@@ -212,12 +212,15 @@ class OrderedStream:
         self._drain()
 
     def _drain(self) -> None:
+        """Deliver every message now in order; a handler's failure is raised once all of them were offered
+        (and every seq lost on the way counted), so that one failure never costs the messages after it."""
         ready: list = []
+        failed = None
         while self.next_seq in self.pending:
             msg = self.pending.pop(self.next_seq)
             self.next_seq += 1
             if msg is TOMBSTONE:
-                self._hand_over(ready)  # what came before it, first
+                failed = self._hand_over(ready) or failed  # what came before it, first
                 ready = []
                 self.lost += 1
                 if self._on_lost is not None:
@@ -225,19 +228,28 @@ class OrderedStream:
                 continue
             self.delivered += 1
             ready.append(msg)
-        self._hand_over(ready)
+        failed = self._hand_over(ready) or failed
+        if failed is not None:
+            raise failed
 
-    def _hand_over(self, ready: list) -> None:
+    def _hand_over(self, ready: list) -> Exception | None:
+        """``ready`` to the handler of many, or one by one; the first failure is returned, not raised.
+
+        If the handler of many fails, they go again one by one to the handler of one: only the message
+        that fails is lost (one that was handled before the failure is handled again: its answer is a
+        duplicate, which every consumer drops)."""
         if not ready:
-            return
+            return None
         if self._deliver_many is not None and len(ready) > 1:
-            self._deliver_many(ready)
-            return
+            try:
+                self._deliver_many(ready)
+                return None
+            except Exception:
+                pass
         failed = None
-        for msg in ready:  # a handler that fails on one still gets the others (the first failure is raised)
+        for msg in ready:
             try:
                 self._deliver(msg)
             except Exception as exc:
                 failed = failed or exc
-        if failed is not None:
-            raise failed
+        return failed

@@ -20,8 +20,9 @@ So P(occupied) is ``sigmoid(b + sum_t v_t(leaf))`` with leaf values
 ``v = s_t * 2 a w_t / W``: one ``TreeEnsembleRegressor`` (aggregate SUM, base
 value b), a Sigmoid, and ``probabilities = [1 - p, p]``. The result is the same
 function in float32 arithmetic of another order: probabilities agree to a few
-1e-7 (docs/results.md has the maps re-measured). The model's inputs, outputs,
-metadata and contract are unchanged.
+1e-7 (docs/results.md has the maps re-measured). The model's input,
+``probabilities`` output, metadata and contract are unchanged; skl2onnx's
+``label`` output, which nothing reads, is not kept.
 
 Pure ``onnx`` (no ONNX Runtime, no scikit-learn): :func:`fuse_samme` is a graph
 to graph rewrite, applied by ``irmap train`` to the graph skl2onnx and the Platt
@@ -47,6 +48,19 @@ def _attrs(node) -> dict:
     return {a.name: helper.get_attribute_value(a) for a in node.attribute}
 
 
+def _scalar(name: str, init: dict, by_out: dict) -> float | None:
+    """The one value of an initializer, or of a Constant / ConstantOfShape node's ``value``; None otherwise."""
+    from onnx import numpy_helper
+
+    if name in init:
+        value = init[name]
+    elif name in by_out and by_out[name].op_type in ("Constant", "ConstantOfShape"):
+        value = numpy_helper.to_array(_attrs(by_out[name])["value"])
+    else:
+        return None
+    return float(value.reshape(-1)[0]) if value.size == 1 else None
+
+
 def _tree_weights(graph, init: dict) -> dict[str, float]:
     """Each TreeEnsembleClassifier's weight, by the name of its probabilities output."""
     by_out = {o: n for n in graph.node for o in n.output}
@@ -57,6 +71,11 @@ def _tree_weights(graph, init: dict) -> dict[str, float]:
         where = by_out[node.input[0]]
         if where.op_type != "Where":
             continue
+        # the vote: +1 for the class the tree picks, -1 for the other (skl2onnx for scikit-learn >= 1.3;
+        # an older export votes 0, which this rewrite does not model)
+        votes = [_scalar(i, init, by_out) for i in where.input[1:]]
+        if votes != [1.0, -1.0]:
+            raise SammeError(f"a tree's vote is Where(.., {votes[0]}, {votes[1]}), not Where(.., 1, -1)")
         equal = by_out.get(where.input[0])
         argmax = next((by_out[i] for i in (equal.input if equal is not None else ()) if i in by_out), None)
         while argmax is not None and argmax.op_type in ("Reshape", "Cast"):
@@ -90,6 +109,13 @@ def fuse_samme(data: bytes) -> bytes:
         at = _attrs(tree)
         if list(at.get("classlabels_int64s", [])) != [0, 1]:
             raise SammeError(f"tree {t}: classes {at.get('classlabels_int64s')}, not the binary [0, 1]")
+        post = at.get("post_transform", b"NONE")
+        if (post.decode() if isinstance(post, bytes) else post) != "NONE" or at.get("base_values"):
+            raise SammeError(f"tree {t}: a post_transform or base_values this rewrite does not model")
+        missing = [f for f in ("nodes_nodeids", "nodes_featureids", "nodes_values", "nodes_modes",
+                               "nodes_truenodeids", "nodes_falsenodeids") if f not in at]
+        if missing:
+            raise SammeError(f"tree {t}: no {', '.join(missing)} (tensor-valued attributes are not read)")
         n = len(at["nodes_nodeids"])
         nodes["nodes_treeids"] += [t] * n
         for f in fields:

@@ -190,3 +190,15 @@ def test_an_ordered_stream_hands_a_batch_to_its_handler_of_many_in_order(tmp_pat
     cb(Received("irmap/s/k3/scan", *codec.encode(_scan(4))))
     ctx.poll()
     assert got == [[0, 1, 2, 3], [4]]
+
+
+def test_a_batch_larger_than_max_pending_is_queued_whole_when_there_is_room(tmp_path):
+    bus, seen = FakeBus(), []
+    ctx = ctx_with(bus, tmp_path)
+    ctx.subscribe(Scan, seen.append, max_pending=4)
+    cb = bus.subs[0][1]
+    batch = codec.encode_batch(Scan, [codec.encode(_scan(s))[0] for s in range(6)])
+    cb(Received("irmap/s/k3/scan", *batch))  # room: all six
+    cb(Received("irmap/s/k3/scan", *batch))  # six waiting, over the bound: all six dropped
+    ctx.poll()
+    assert [m.seq for m in seen] == list(range(6)) and ctx.counters.dropped == 6

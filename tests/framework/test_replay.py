@@ -231,3 +231,27 @@ def test_replies_cut_short_of_the_gap_are_asked_again_not_counted_lost():
         h.s.offer(scan(seq), replayed=True)
     h.s.fetched(3, 9, 7, 3, 9)
     assert h.delivered == list(range(11)) and h.s.lost == 0
+
+
+def test_a_handler_of_many_that_fails_costs_only_the_message_it_fails_on():
+    """The group goes again one by one: the failing seq is the one lost to the handler, the others are handled
+    (those handled before the failure twice: their answers are duplicates, which consumers drop), and a seq lost
+    after it is still counted."""
+    groups, singles, lost = [], [], []
+
+    def many(msgs):
+        groups.append([m.seq for m in msgs])
+        raise RuntimeError("the batch's inference failed")
+
+    def one(msg):
+        if msg.seq == 2:
+            raise ValueError("scan 2 is bad")
+        singles.append(msg.seq)
+
+    s = OrderedStream("k", 0, one, lambda a, b, delay=0.0: None, lambda first, n: lost.append((first, n)),
+                      deliver_many=many)
+    s.refused(4, replayed=True)  # a tombstone at 4: after the group 0..3, before 5
+    with pytest.raises(ValueError, match="scan 2 is bad"):
+        s.offer_many([scan(q) for q in (0, 1, 2, 3, 5)])
+    assert groups == [[0, 1, 2, 3]] and singles == [0, 1, 3, 5]
+    assert s.next_seq == 6 and s.lost == 1 and lost == [(4, 1)] and s.pending == {}

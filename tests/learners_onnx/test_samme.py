@@ -41,3 +41,11 @@ def test_a_graph_that_is_not_samme_with_platt_is_refused(unfused):
     data, _ = unfused
     with pytest.raises(SammeError, match="not a SAMME AdaBoost graph"):
         fuse_samme(fuse_samme(data))  # already fused: no tree classifiers left
+    model = onnx.load_from_string(data)  # an older skl2onnx's vote: 0 for the other class, not -1
+    (other,) = {n.input[2] for n in model.graph.node if n.op_type == "Where"}
+    for init in model.graph.initializer:
+        if init.name == other:
+            init.CopyFrom(onnx.numpy_helper.from_array(np.zeros(onnx.numpy_helper.to_array(init).shape,
+                                                                np.float32), other))
+    with pytest.raises(SammeError, match=r"not Where\(\.\., 1, -1\)"):
+        fuse_samme(model.SerializeToString())
