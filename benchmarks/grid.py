@@ -51,6 +51,7 @@ import numpy as np
 
 from irmap.framework.bench import Benchmark, BenchError, Results, pin_one_cpu, progress_bar
 from irmap.framework.errors import LaunchError
+from irmap.framework.node import BATCH_MAX
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.robot import STEP_S
 from irmap.framework.paths import shipped
@@ -61,14 +62,6 @@ DEFAULT_WORLD = "test_unstructured"
 #: the grid's one stream (the ``learner`` of every patch sent)
 STREAM = "bench"
 MODES = ("integrate", "decode + integrate", "bus")
-
-
-def sim_batch(window: int) -> int:
-    """How many scans the simulator sends in one batch with this window (and so how a learner's patches
-    travel: as the scans reached it)."""
-    from irmap.sim_pybullet.node import scan_batch
-
-    return scan_batch(window)
 
 
 def sim_default(field: str):
@@ -361,8 +354,10 @@ def cmd_bench_grid(args: argparse.Namespace) -> Results:
     from irmap.benchmarks.sim import resolve_world
     from irmap.framework.mapping.world import load_world
 
-    if args.batch is None:
-        args.batch = sim_batch(args.window)
+    from irmap.sim_pybullet.node import scan_batch  # its config only: it imports no PyBullet
+
+    if args.batch is None:  # as the simulator batches its scans with this window, and so a learner its patches
+        args.batch = scan_batch(args.window)
     if args.patches < 1 or args.turn < 1 or args.window < 1 or args.batch < 1 or not args.duration > 0:
         raise BenchError("bench grid: --patches, --turn, --window, --batch and --duration must be > 0")
     if args.batch > args.window:
@@ -418,7 +413,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the simulator's)")
     p.add_argument("--batch", type=int, default=None,
                    help=f"patches per sample on the bus (docs/protocol.md 7c; default as the simulator batches its "
-                        "scans, and so a learner its patches: half the window, at most 16; 1: one a sample)")
+                        f"scans, and so a learner its patches: half the window, at most {BATCH_MAX}; 1: one a sample)")
     p.add_argument("--learner", default="nn", metavar="MODEL",
                    help="the learner whose patches are sent: a shipped model's name or an .onnx file (default nn)")
     p.add_argument("--world", default=DEFAULT_WORLD,

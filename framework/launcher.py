@@ -41,7 +41,7 @@ from irmap.framework import codec, installed_version
 from irmap.framework.bus import Bus, Credentials, resolve_listen
 from irmap.framework.errors import BusError, DecodeError, ExitCode, LaunchError
 from irmap.framework.manifest import Manifest, NodeSpec
-from irmap.framework.messages import HostHello, Progress, liveliness_key, node_of, schema_versions
+from irmap.framework.messages import DEFAULT_ROBOT_ID, HostHello, Progress, liveliness_key, node_of, schema_versions
 from irmap.framework.metrics import merge_metrics, summary_line
 from irmap.framework.runspec import RunSpec
 from irmap.framework.sessions import SessionEntry, register
@@ -406,7 +406,7 @@ class Launcher:
 
         return access_control(m.session, {h: s.role for h, s in m.hosts.items()},
                               {h: [n for n, s in m.nodes.items() if s.host == h] for h in m.hosts},
-                              {h: [f"{s.config.get('robot') or 'k3'}/{s.config['learner']}" for s in m.nodes.values()
+                              {h: [f"{s.config.get('robot') or DEFAULT_ROBOT_ID}/{s.config['learner']}" for s in m.nodes.values()
                                    if s.host == h and isinstance(s.config.get("learner"), str)] for h in m.hosts})
 
     def _hello(self, base: bool) -> None:

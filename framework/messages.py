@@ -20,6 +20,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 #: Every key expression lives under this root: ``irmap/<session>/...``.
 ROOT = "irmap"
+#: The robot's name on the bus (``irmap/<session>/<robot>/...``) when nothing names it: every node kind's
+#: default, and the simulator's for a world that does not list its robots.
+DEFAULT_ROBOT_ID = "k3"
 #: A scan carries 1 to this many IR readings: as many as its robot has sensors
 #: (the robot's description says how many, framework/mapping/robot.py).
 MAX_IR = 64

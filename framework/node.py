@@ -220,7 +220,7 @@ class NodeContext:
                     if len(held) >= self.batch_max:
                         self._send_batch(key)
                 return
-        elif type(msg) is Progress:
+        elif cls is Progress:
             with self._progress_lock:
                 last = self._progress_seq.get(key)
                 busy = self._busy or not self._inbox.empty()
@@ -343,12 +343,7 @@ class NodeContext:
                     many(msgs)
                     return
                 for msg in msgs:  # as poll() does for one: a handler's failure drops its message only
-                    try:
-                        handler(msg)
-                    except Exception:
-                        self.counters.add_rejected("handler")
-                        self.log.exception("handler failed on %s seq=%s; message dropped", type(msg).__name__,
-                                           getattr(msg, "seq", "-"))
+                    self._handle(handler, msg)
             finally:
                 self._busy -= 1
 
@@ -378,7 +373,7 @@ class NodeContext:
                 self.counters.add("received")
                 if traced is not None and self.tracer is not None and self.tracer.wants(msg.seq):
                     self.tracer.on_receive(traced, msg.seq)
-                if max_pending is not None and full:
+                if full:
                     self.counters.add("dropped")
                     continue
                 msgs.append(msg)
@@ -615,6 +610,14 @@ class NodeContext:
         """Liveliness changes under ``pattern`` as ``handler(key, alive)``, run in the node thread."""
         self.bus.watch(pattern, lambda key, alive: self._inbox.put((lambda m: handler(*m), (key, alive))))
 
+    def _handle(self, handler: Callable[[Any], None], msg: Any) -> None:
+        """Run one handler; a failure is counted, logged and costs that message only."""
+        try:
+            handler(msg)
+        except Exception:
+            self.counters.add_rejected("handler")
+            self.log.exception("handler failed on %s seq=%s; message dropped", type(msg).__name__, getattr(msg, "seq", "-"))
+
     def poll(self, timeout: float = 0.0) -> int:
         """Run the handlers of queued messages in this thread; wait up to ``timeout`` for the first.
 
@@ -636,12 +639,7 @@ class NodeContext:
         budget = self._inbox.qsize()
         item, n = first, 0
         while True:
-            handler, msg = item
-            try:
-                handler(msg)
-            except Exception:
-                self.counters.add_rejected("handler")
-                self.log.exception("handler failed on %s seq=%s; message dropped", type(msg).__name__, getattr(msg, "seq", "-"))
+            self._handle(*item)
             self.last_dispatch = time.monotonic()
             n += 1
             if n > budget or self.stop_event.is_set():

@@ -22,7 +22,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from irmap.framework.mapping.robot import RobotDescription
-from irmap.framework.messages import IsmPatch, Name, Progress, Scan
+from irmap.framework.messages import DEFAULT_ROBOT_ID, IsmPatch, Name, Progress, Scan
 from irmap.framework.node import Node
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.range_model import RangeModelFile
@@ -31,7 +31,7 @@ from irmap.framework.mapping.range_model import RangeModelFile
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    robot: Name = "k3"
+    robot: Name = DEFAULT_ROBOT_ID
     #: the ``learner`` of its patches (key ``<robot>/ism/<learner>``); default the node's name. Nodes of
     #: different robots (a world with ``robots:``) give the same one, and a grid fuses their maps
     learner: Name | None = None

@@ -54,7 +54,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from irmap.framework import codec
 from irmap.framework.bus import Received
 from irmap.framework.errors import ManifestError
-from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, Progress, RunState
+from irmap.framework.messages import DEFAULT_ROBOT_ID, IsmPatch, MapQuality, MapSnapshot, Name, Progress, RunState
 from irmap.framework.node import Node
 from irmap.framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
 from irmap.framework.statefile import node_state_dir, write_atomic
@@ -81,7 +81,7 @@ class Config(BaseModel):
 
     #: the robot whose patches it maps; with ``robots``, the name its fused maps are published under
     #: (``irmap/<session>/<robot>/map/<learner>``)
-    robot: Name = "k3"
+    robot: Name = DEFAULT_ROBOT_ID
     #: several robots (a world with ``robots:``): each learner's patches of every one of them, fused into
     #: one map per learner (occupancy.fuse); each robot's map is also written, ``maps/<learner>.<robot>.npz``
     robots: Annotated[list[Name], Field(min_length=1)] | None = None

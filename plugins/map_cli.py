@@ -15,7 +15,7 @@ import numpy as np
 
 from irmap.framework import codec
 from irmap.framework.errors import DecodeError, ExitCode, LaunchError
-from irmap.framework.messages import MapSnapshot
+from irmap.framework.messages import DEFAULT_ROBOT_ID, MapSnapshot
 from irmap.framework.mapping.occupancy import save_npz, save_ros_map
 from irmap.plugins.swap_cli import ZENOH_TIMEOUT
 
@@ -120,7 +120,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         if name == "save":
             a.add_argument("stem", type=Path, help="path prefix, e.g. out/now")
         a.add_argument("--learner", default="*", help="one learner stream (default: all)")
-        a.add_argument("--robot", default="k3", help="the robot whose maps (default k3)")
+        a.add_argument("--robot", default=DEFAULT_ROBOT_ID, help=f"the robot whose maps (default {DEFAULT_ROBOT_ID})")
         a.add_argument("--session", help="which session, when several run")
         a.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the grid (default 5)")
         a.add_argument("--json", action="store_true", help="print JSON (the shape below) for scripts")

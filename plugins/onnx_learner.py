@@ -85,7 +85,7 @@ from typing import TYPE_CHECKING, Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FilePath, field_validator
 
-from irmap.framework.messages import IsmPatch, Name, Progress, Scan, SwapCommit, SwapRequest
+from irmap.framework.messages import DEFAULT_ROBOT_ID, IsmPatch, Name, Progress, Scan, SwapCommit, SwapRequest
 from irmap.framework.paths import InFile
 from irmap.framework.node import Node
 from irmap.learners_onnx.contract import MAX_MODEL_BYTES
@@ -126,7 +126,7 @@ class Config(BaseModel):
 
     #: the .onnx file (learners_onnx/contract.py)
     model: Annotated[FilePath, InFile]
-    robot: Name = "k3"
+    robot: Name = DEFAULT_ROBOT_ID
     #: the ``learner`` of its patches (key ``<robot>/ism/<learner>``); default the node's name. Nodes of
     #: different robots (a world with ``robots:``) give the same one, and a grid fuses their maps
     learner: Name | None = None
@@ -248,7 +248,7 @@ class OnnxLearnerNode(Node):
 
     def _on_scans(self, scans: list[Scan]) -> None:
         """Scans that arrived together (a batch, a replay), in seq order: each run of them served by one
-        model is computed in one go (one feature matrix, one inference), and each still gets its own patch."""
+        model is computed in one go (one inference for all of their cells), and each still gets its own patch."""
         run: list[Scan] = []
         serving = None
         for scan in scans:

@@ -69,7 +69,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from irmap.framework.bus import LOOPBACK, free_port
 from irmap.framework.errors import BusError
-from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Name, NodeStatus, RunState, Scan
+from irmap.framework.messages import DEFAULT_ROBOT_ID, IsmPatch, MapQuality, MapSnapshot, Name, NodeStatus, RunState, Scan
 from irmap.framework.node import Node
 from irmap.framework.statefile import node_state_dir, read_json, write_json
 from irmap.plugins import rerun_cli
@@ -100,7 +100,7 @@ class Config(BaseModel):
 
     #: the robot whose scans, patches and maps it shows; with ``robots``, the name of the maps shown
     #: (the grid's ``robot``: its fused maps)
-    robot: Name = "k3"
+    robot: Name = DEFAULT_ROBOT_ID
     #: several robots (a world with ``robots:``): the first is drawn as ``world/robot`` (beams, odometry,
     #: raw IR plot, its patches), every other as ``world/robots/<id>`` (pose, outline, beams)
     robots: Annotated[list[Name], Field(min_length=1)] | None = None

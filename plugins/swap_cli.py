@@ -32,7 +32,7 @@ import pydantic
 from irmap.framework import codec, progress
 from irmap.framework.bus import Bus, Received
 from irmap.framework.errors import DecodeError, ExitCode, LaunchError, ModelError
-from irmap.framework.messages import Message, SwapCommit, SwapPrepared, SwapReply, SwapRequest
+from irmap.framework.messages import DEFAULT_ROBOT_ID, Message, SwapCommit, SwapPrepared, SwapReply, SwapRequest
 from irmap.learners_onnx.contract import MAX_MODEL_BYTES
 
 #: How long to wait for each answer by default (s): the node answers between two scans, after checking the model.
@@ -261,7 +261,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-bytes", type=int, default=MAX_MODEL_BYTES, metavar="N",
                    help=f"refuse a file over N bytes without reading it (default {MAX_MODEL_BYTES}, 16 MiB)")
     p.add_argument("--session", help="which session, when several run")
-    p.add_argument("--robot", default="k3", help="the robot the learner maps for (default k3)")
+    p.add_argument("--robot", default=DEFAULT_ROBOT_ID, help=f"the robot the learner maps for (default {DEFAULT_ROBOT_ID})")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
                    help=f"seconds to wait for each answer of the node (default {DEFAULT_TIMEOUT_S:g})")
     p.set_defaults(func=cmd_swap)

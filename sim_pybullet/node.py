@@ -29,16 +29,13 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from irmap.framework.errors import LaunchError
-from irmap.framework.messages import Name, Progress, RunState, Scan, liveliness_key, node_of
+from irmap.framework.messages import DEFAULT_ROBOT_ID, Name, Progress, RunState, Scan, liveliness_key, node_of
 from irmap.framework.node import BATCH_MAX, Node
 from irmap.framework.replay import MAX_WINDOW
 from irmap.framework.mapping.robot import DEFAULT_ROBOT, STEP_S, RobotFile, robot_file
 
 #: the longest drive a config may ask for: a year of simulated time
 MAX_DURATION_S = 365 * 24 * 3600.0
-
-#: the robot's name on the bus when neither the config nor the world names it
-DEFAULT_ROBOT_ID = "k3"
 
 #: a "running" RunState (with the last scan's number) once per simulated second
 RUN_STATE_EVERY = int(round(1.0 / STEP_S))
