@@ -123,6 +123,11 @@ class NodeContext:
         self._progress_held: dict[str, tuple[int, bytes, str]] = {}
         #: per key: (message class, payloads) held back by publish(batch=True), sent together (flush_batches)
         self._batches: dict[str, tuple[type[Message], list[bytes]]] = {}
+        #: per key with a batch held: the seq of its first held message. The replay ring holds a message from
+        #: the moment it is published, but a replay answers only what was sent: a held message served from the
+        #: ring, then sent live, would reach the asker twice (set before the ring has it, cleared once sent;
+        #: read without a lock by the replay thread)
+        self._held_from: dict[str, int] = {}
         #: a batch's pop and send under one lock: two threads flushing never reorder a stream's batches
         self._send_lock = threading.RLock()
         #: a batch is sent once it holds this many messages
@@ -210,16 +215,20 @@ class NodeContext:
         key = msg.key(self.session)
         cls = type(msg)
         if cls.replayable:
-            self._keep(key, msg.seq, payload, encoding)
-            if self.tracer is not None and self.tracer.wants(msg.seq):
-                self.tracer.on_publish(self._replay_key(key)[0], msg.seq)
             if batch:
                 with self._send_lock:
-                    held = self._batches.setdefault(key, (cls, []))[1]
-                    held.append(payload)
-                    if len(held) >= self.batch_max:
+                    entry = self._batches.get(key)
+                    if entry is None:
+                        self._held_from[key] = msg.seq  # before the ring has it (_held_from)
+                        entry = self._batches[key] = (cls, [])
+                    self._keep(key, msg.seq, payload, encoding)
+                    self._traced(key, msg.seq)
+                    entry[1].append(payload)
+                    if len(entry[1]) >= self.batch_max:
                         self._send_batch(key)
                 return
+            self._keep(key, msg.seq, payload, encoding)
+            self._traced(key, msg.seq)
         elif cls is Progress:
             with self._progress_lock:
                 last = self._progress_seq.get(key)
@@ -243,6 +252,7 @@ class NodeContext:
             self.bus.publish(key, held[0], codec.encoding_of(cls))
         else:
             self.bus.publish(key, *codec.encode_batch(cls, held))
+        del self._held_from[key]  # sent: a replay may answer them now
         self.counters.add("published", len(held))
 
     def flush_batches(self) -> None:
@@ -275,6 +285,10 @@ class NodeContext:
         rebuilding its ring from the scans it published before)."""
         self._keep(msg.key(self.session), msg.seq, *codec.encode(msg))
 
+    def _traced(self, key: str, seq: int) -> None:
+        if self.tracer is not None and self.tracer.wants(seq):
+            self.tracer.on_publish(self._replay_key(key)[0], seq)
+
     def _keep(self, key: str, seq: int, payload: bytes, encoding: str) -> None:
         self.replay.add(key, seq, payload, encoding)
         if key not in self._replay_served:
@@ -304,7 +318,9 @@ class NodeContext:
             req = codec.decode_as(ReplayRequest, payload)  # DecodeError: the error reply says why
             if req.stream != stream:
                 raise DecodeError(f"replay query on {qkey} asks for stream {req.stream!r}")
-            return [(rkey, p, e) for _, p, e in self.replay.get(key, req.from_seq, req.to_seq)]
+            got = self.replay.get(key, req.from_seq, req.to_seq)
+            held = self._held_from.get(key)  # read after the ring: what the ring had then and is still held
+            return [(rkey, p, e) for seq, p, e in got if held is None or seq < held]
 
         self.bus.serve(rkey, on_query)
 

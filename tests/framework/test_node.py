@@ -10,7 +10,7 @@ from fakebus import FakeBus, deliver
 
 from irmap.framework import codec
 from irmap.framework.bus import Received
-from irmap.framework.messages import Progress, Scan
+from irmap.framework.messages import Progress, ReplayRequest, Scan
 from irmap.framework.node import NodeContext
 
 
@@ -136,6 +136,27 @@ def test_a_batch_is_cut_at_batch_max_and_a_lone_message_travels_as_itself(tmp_pa
     encodings = [e for _, _, e in bus.published]
     assert encodings == [codec.BATCH_ENCODING, codec.encoding_of(Scan)]
     assert [m.seq for _, p, e in bus.published for m in codec.decode_all(p, e)] == [0, 1, 2]
+
+
+def test_a_replay_answers_only_what_was_sent_never_a_message_still_held_in_a_batch(tmp_path):
+    """A held message is in the ring already; served from it and then sent live, it would reach the asker
+    twice (a grid's idle fetch during a restarted learner's catch-up counted 16 duplicates)."""
+    bus = FakeBus()
+    ctx = ctx_with(bus, tmp_path)
+    req = codec.encode(ReplayRequest(stream="k3/scan", from_seq=0))[0]
+    rkey = ReplayRequest.key_pattern("s", stream="k3/scan")
+
+    def replayed() -> list[int]:
+        return [m.seq for r in bus.query(rkey, req) for m in codec.decode_all(r.payload, r.encoding)]
+
+    ctx.publish(_scan(0))
+    for seq in (1, 2):
+        ctx.publish(_scan(seq), batch=True)
+    assert replayed() == [0]
+    ctx.flush_batches()
+    assert replayed() == [0, 1, 2]
+    ctx.publish(_scan(3), batch=True)
+    assert replayed() == [0, 1, 2]
 
 
 def test_a_reactive_node_sends_what_it_held_once_its_inbox_is_empty(tmp_path):
