@@ -97,7 +97,7 @@ def world_sha256(world: World, path: str | Path | None = None) -> str:
     """sha256 of the world file's bytes, or of the YAML ``irmap world random`` would write."""
     if path is not None:
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    from irmap.sim_pybullet.cli import dump_world
+    from irmap.framework.mapping.world import dump_world
 
     return hashlib.sha256(dump_world(world).encode()).hexdigest()
 

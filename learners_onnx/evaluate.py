@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from irmap.framework.paths import shipped
+from irmap.learners_onnx.protocol import DEFAULT_LENGTHS
 
 #: the paper's Table 2: MSE, fitness all, fitness occupied, time step (s)
 PAPER = {
@@ -238,20 +239,30 @@ def _json_report(args: argparse.Namespace, out: Path, models: list[str], rows: l
             "rows": streams}
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    import sys
+def _known_models(models: list[str]) -> None:
+    from irmap.framework.errors import ModelError
 
-    from irmap.framework.errors import ExitCode, ModelError
-    from irmap.framework.launcher import launch
-    from irmap.framework.manifest import load_manifest
-    from irmap.framework.progress import stdout_elsewhere
-
-    out: Path = args.out
-    models = list(dict.fromkeys(args.models))
     unknown = [m for m in models if m == "classic" or not (MODELS_DIR / f"{m}.onnx").exists()]
     if unknown:
         known = sorted(p.stem for p in MODELS_DIR.glob("*.onnx"))
         raise ModelError(f"no model {', '.join(unknown)} in {MODELS_DIR}", [f"the models: {' '.join(known)}"])
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import sys
+
+    from irmap.framework.errors import ExitCode
+    from irmap.framework.launcher import launch
+    from irmap.framework.manifest import load_manifest
+    from irmap.framework.progress import stdout_elsewhere
+
+    _known_models(args.models)
+    if args.worlds:
+        from irmap.learners_onnx.protocol import run_protocol
+
+        return run_protocol(args)
+    out: Path = args.out
+    models = list(dict.fromkeys(args.models))
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.yaml"
     manifest_path.write_text(yaml.safe_dump(build_manifest(args.world, args.duration, args.seed, models),
@@ -290,7 +301,16 @@ the model's metadata), equation (10) over the observed cells inside the
 world, on the probability map and on the map thresholded at 0.5, coverage
 and time per step. Writes DIR/manifest.yaml, DIR/table2.md (beside the
 paper's Table 2) and DIR/figure9.png, beside the session's metrics.json and
-maps/. The session's log goes to stderr; the table (or --json) to stdout."""
+maps/. The session's log goes to stderr; the table (or --json) to stdout.
+
+With --worlds it runs the evaluation protocol instead (learners_onnx/protocol.py):
+one drive of the longest --lengths per arena and seed, on generated arenas
+that no model was trained or tuned on (checked against each model's
+metadata), every stream scored at every length (in the world's observed
+cells and arena-wide, an unobserved cell counted as 0.5); the mean and a
+95 % confidence interval per stream and length in DIR/protocol.md and
+DIR/protocol.json, and DIR/fitness_vs_length.png. A finished run is reused
+when the same command is given again."""
 
 EVALUATE_EPILOG = """\
 --json prints one object:
@@ -303,8 +323,9 @@ EVALUATE_EPILOG = """\
                        "fitness_occupied": 0.741, "time_step_s": 1.43}}, ...]}
 (classic has no held-out MSE, step times nor paper row: null; a value that is not finite is null)
 
-example:
+examples:
   irmap evaluate --world deploy/worlds/test_unstructured.yaml --duration 120 --seed 1 --out out/evaluate
+  irmap evaluate --worlds random:20 --lengths 60 120 300 600 --seeds 3 --models nn_plus dt_plus --out out/protocol
 """
 
 
@@ -319,4 +340,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"models in learners_onnx/models (default: {' '.join(DEFAULT_MODELS)})")
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default out/evaluate)")
     p.add_argument("--json", action="store_true", help="print the results as JSON (the shape below) for scripts")
+    g = p.add_argument_group("the evaluation protocol: many unseen arenas, several drive lengths and seeds")
+    g.add_argument("--worlds", nargs="+", metavar="SPEC",
+                   help="run the protocol instead of one session: random:N (N generated arenas no model has seen) "
+                        "and/or world files; --world, --duration and --seed are then not used")
+    g.add_argument("--lengths", nargs="+", type=float, default=list(DEFAULT_LENGTHS), metavar="S",
+                   help="the drive lengths reported, simulated s: one drive of the longest per run "
+                        f"(default {' '.join(f'{t:g}' for t in DEFAULT_LENGTHS)})")
+    g.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="runs per arena, each with its own simulator seed (default 1)")
     p.set_defaults(func=cmd_evaluate)

@@ -108,6 +108,9 @@ class Config(BaseModel):
     max_ahead: Annotated[int, Field(ge=1, le=MAX_WINDOW)] = MAX_WINDOW
     #: write the state to <out>/state/<node>/checkpoint.npz every this many scans (of the slowest stream)
     checkpoint_every: Annotated[int, Field(ge=1, le=CHECKPOINT_LEAD)] = 128
+    #: also write each stream's map as it stood after the first N scans, for each N here
+    #: (``maps/after_<N>/<learner>.npz``): one run gives the maps of several drive lengths (irmap evaluate --worlds)
+    maps_after: list[Annotated[int, Field(ge=1)]] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _clamp_order(self) -> Config:
@@ -149,6 +152,8 @@ class Stream:
         self.base_duplicated = 0
         self.base_lost = 0
         self.ordered = None  # framework.replay.OrderedStream
+        #: the scan counts of ``maps_after`` whose map is still to be written, ascending
+        self.due: list[int] = []
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -196,6 +201,8 @@ class GridNode(Node):
         self.restored_from: int | None = None
         if self._ckpt_path.exists():
             self._restore()
+        for s in self.streams.values():  # after a restart, those whose scans were all in the checkpoint were written
+            s.due = sorted(n for n in set(cfg.maps_after) if n > s.last_seq)
         for r in self.robots:
             self.ctx.subscribe(RunState, self._on_run, RunState.key_pattern(self.ctx.session, robot=r))
         self._ask_run_state()
@@ -344,11 +351,23 @@ class GridNode(Node):
 
     def _on_patch(self, patch: IsmPatch) -> None:
         s = self.streams[(patch.robot, patch.learner)]
+        if s.due and patch.seq >= s.due[0]:  # every scan before it is in (or lost): the map after them
+            self._write_after(s, patch.seq)
         s.grid.integrate(patch.cells, patch.logodds)
         s.integrated += 1
         span = s.models.setdefault(patch.model_hash, [patch.seq, patch.seq])
         span[0], span[1] = min(span[0], patch.seq), max(span[1], patch.seq)
         self._progress(s, patch.seq)
+
+    def _write_after(self, s: Stream, n_scans: int) -> None:
+        """``maps/after_<N>/`` of every due N up to ``n_scans``: the stream's map holds the scans before N."""
+        while s.due and s.due[0] <= n_scans:
+            n = s.due.pop(0)
+            folder = self.ctx.out_dir / "maps" / f"after_{n}"
+            folder.mkdir(parents=True, exist_ok=True)
+            logodds, observed, origin = self._dense(s.grid)
+            name = s.name if len(self.robots) == 1 else f"{s.name}.{s.robot}"
+            save_npz(folder / f"{name}.npz", logodds, observed, self.config.resolution, origin)
 
     def _progress(self, s: Stream, seq: int) -> None:
         """Tell the simulator the last scan of the robot every stream of it has processed (at most
@@ -475,6 +494,8 @@ class GridNode(Node):
     def close(self) -> None:
         if getattr(self, "streams", None) and hasattr(self, "_ckpt_path"):
             self.checkpoint()  # a restart after a clean stop (a later crash of the session) loses nothing either
+            for s in self.streams.values():  # the lengths the run reached to its last scan
+                self._write_after(s, s.last_seq + 1)
         maps = self.ctx.out_dir / "maps"
         maps.mkdir(parents=True, exist_ok=True)
         if not getattr(self, "streams", None):

@@ -1,0 +1,391 @@
+"""``irmap evaluate --worlds``: the evaluation protocol, many unseen arenas, several drive lengths and seeds.
+
+    irmap evaluate --worlds random:20 --lengths 60 120 300 600 --seeds 3 \\
+        --models nn_plus dt_plus --out out/protocol
+
+One session per (arena, seed) drives the longest length once; the grid writes
+every stream's map as it stood after each shorter length as well
+(``plugins/grid.py`` ``maps_after``), so a length costs nothing extra and the
+map of 120 s is the first 120 s of the 600 s drive, bit for bit. Every map is
+scored three ways with the paper's equation (10):
+
+- **all** and **occupied**: over the observed cells inside the world, as
+  ``irmap evaluate`` and the paper's Table 2 do;
+- **arena-wide**: over every cell of the world, an unobserved one counted as
+  p = 0.5, so that a map cannot win by observing less.
+
+Per stream and length it reports the mean over the runs and a 95 %
+confidence interval (Student's t over the runs: arenas and seeds together),
+the classic model beside the learners, in ``DIR/protocol.md``,
+``DIR/protocol.json`` and ``DIR/fitness_vs_length.png``.
+
+**Unseen, and checked.** The generated arenas are
+``random_world(EVAL_WORLD_SEED + k)`` and the simulator seeds
+``EVAL_SIM_SEED + run``, far from every seed the shipped models were trained
+or tuned with (the Makefile's ``models`` target uses arena seeds 1 to 6 and
+simulator seeds 0 to 6; ``tests/learners_onnx/test_protocol.py`` checks it).
+Before anything runs, every arena is compared by name and by content with
+every arena each model names in its metadata (``irmap.trained_on`` and its
+ISM's ``tuned_on``): an overlap is refused.
+
+A run that finished is not run again: its scores (``runs/<arena>_s<seed>/scores.json``,
+with the manifest they came from) are reused when the same command is given
+again, so a long protocol that was interrupted goes on where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from irmap.framework.errors import ExitCode, IrmapError
+from irmap.framework.mapping.robot import STEP_S
+
+#: the generated evaluation arenas are random_world(EVAL_WORLD_SEED + k), k = 0, 1, ...
+EVAL_WORLD_SEED = 100_000
+#: the simulator seed of run r (arenas in order, each with its seeds) is EVAL_SIM_SEED + r
+EVAL_SIM_SEED = 200_000
+#: the drive lengths (simulated s) reported by default
+DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
+#: the score columns, in the order of the table
+COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
+#: the issue's goals (#13) the table is checked against: at GOAL_LENGTH_S, in-world and arena-wide
+GOAL_LENGTH_S = 300.0
+GOALS = {"fitness_all": 0.98, "fitness_occupied": 0.97, "arena_all": 0.96}
+
+
+class ProtocolError(IrmapError):
+    """The protocol cannot run as asked (an arena a model has seen, a length the drive does not reach)."""
+
+
+@dataclass(frozen=True)
+class Arena:
+    name: str
+    path: Path  # the world file the session drives (written for a generated arena)
+
+
+def scans_of(length_s: float) -> int:
+    """The scans of a drive of ``length_s`` simulated seconds (the simulator's own count)."""
+    return int(round(length_s / STEP_S))
+
+
+def parse_worlds(items: list[str], out: Path) -> list[Arena]:
+    """``random:N`` (N generated arenas, written to ``out/worlds/``) and world files, in the order given."""
+    from irmap.framework.mapping.world import dump_world, load_world, random_world
+
+    arenas: list[Arena] = []
+    for item in items:
+        if item.startswith("random:"):
+            try:
+                n = int(item.split(":", 1)[1])
+            except ValueError:
+                n = 0
+            if n < 1:
+                raise ProtocolError(f"--worlds {item}: give random:N with N >= 1 (e.g. random:20)")
+            folder = out / "worlds"
+            folder.mkdir(parents=True, exist_ok=True)
+            for k in range(n):
+                world = random_world(EVAL_WORLD_SEED + k)
+                path = folder / f"{world.name}.yaml"
+                path.write_text(dump_world(world))
+                arenas.append(Arena(world.name, path))
+        else:
+            path = Path(item)
+            if not path.exists():
+                raise ProtocolError(f"--worlds {item}: no such world file",
+                                    ["give random:N for generated arenas, or world files (docs/worlds.md)"])
+            arenas.append(Arena(load_world(path).name, path.resolve()))
+    names = [a.name for a in arenas]
+    if len(set(names)) != len(names):
+        raise ProtocolError(f"--worlds names an arena twice: {', '.join(sorted({n for n in names if names.count(n) > 1}))}")
+    return arenas
+
+
+def _content(world) -> str:
+    """A world's content, whatever its name or file: what two arenas are compared by."""
+    from irmap.framework.mapping.world import dump_world
+
+    return dump_world(world.model_copy(update={"name": "-"}))
+
+
+def seen_arenas(model) -> set[str]:
+    """The arenas a model names in its metadata: those it was trained on, and those its ISM was tuned on."""
+    names = set(filter(None, model.metadata.trained_on.split(",")))
+    tuned = json.loads(model.meta.get("irmap.ism", "{}")).get("tuned_on", "")
+    return names | set(filter(None, tuned.split(",")))
+
+
+def _world_named(name: str):
+    """The arena a model's metadata names: ``random_K`` is random_world(K); another, the shipped world file."""
+    from irmap.framework.mapping.world import load_world, random_world
+    from irmap.framework.paths import shipped
+
+    if name.startswith("random_") and name[7:].isdigit():
+        return random_world(int(name[7:]))
+    path = shipped(f"worlds/{name}.yaml")
+    return load_world(path) if Path(path).exists() else None
+
+
+def check_unseen(arenas: list[Arena], models: dict[str, object]) -> None:
+    """Refuse an evaluation arena that any model was trained or tuned on, by name or by content."""
+    from irmap.framework.mapping.world import load_world
+
+    contents = {_content(load_world(a.path)): a.name for a in arenas}
+    problems = []
+    for stream, model in models.items():
+        for name in sorted(seen_arenas(model)):
+            if name in {a.name for a in arenas}:
+                problems.append(f"{stream} was trained or tuned on {name}")
+                continue
+            world = _world_named(name)
+            if world is not None and _content(world) in contents:
+                problems.append(f"{stream} was trained or tuned on {name}, the same arena as {contents[_content(world)]}")
+    if problems:
+        raise ProtocolError("an evaluation arena is one a model has seen", problems +
+                            ["evaluate on arenas no model has seen: random:N (random_world(%d + k)) or other files"
+                             % EVAL_WORLD_SEED])
+
+
+def run_manifest(arena: Arena, duration: float, sim_seed: int, models: list[str], lengths: list[float]) -> dict:
+    from irmap.learners_onnx.evaluate import build_manifest
+
+    manifest = build_manifest(str(arena.path), duration, sim_seed, models)
+    manifest["session"] = "protocol"
+    manifest["nodes"]["grid"]["config"]["maps_after"] = [scans_of(t) for t in lengths]
+    return manifest
+
+
+def arena_scores(npz: Path, truth) -> dict[str, float]:
+    """Equation (10) over every cell of the world, an unobserved one counted as p = 0.5 (log-odds 0)."""
+    from irmap.framework.mapping.occupancy import load_npz, map_fitness
+    from irmap.learners_onnx.evaluate import on_truth_lattice
+
+    logodds, observed, res, origin = load_npz(npz)
+    l, o = on_truth_lattice(logodds, observed, origin, res, truth)
+    l = np.where(o, l, 0.0)
+    m = map_fitness(l, np.ones_like(o), truth.origin, res, truth.lookup, truth.inside)
+    return {"arena_all": m["fitness_all"], "arena_occupied": m["fitness_occupied"]}
+
+
+def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list[float]) -> dict:
+    """Every stream's scores at every length: {stream: {"<length>": {column: value}}}."""
+    from irmap.framework.mapping.world import ground_truth, load_world
+    from irmap.learners_onnx.evaluate import score_stream
+
+    world = load_world(world_path)
+    truth = None
+    out: dict = {}
+    for stream in streams:
+        out[stream] = {}
+        for t in lengths:
+            npz = run_dir / "maps" / f"after_{scans_of(t)}" / f"{stream}.npz"
+            if not npz.exists():
+                raise ProtocolError(f"{npz} is missing: the run did not reach {t:g} s", [f"see {run_dir / 'logs'}"])
+            s = score_stream(npz, world)
+            if truth is None:
+                from irmap.framework.mapping.occupancy import load_npz
+
+                truth = ground_truth(world, load_npz(npz).resolution)
+            s.update(arena_scores(npz, truth))
+            out[stream][f"{t:g}"] = {k: s[k] for k in (*COLUMNS, "cells_scored")}
+    return out
+
+
+def mean_ci(values: list[float]) -> tuple[float, float]:
+    """Mean and the half-width of its 95 % confidence interval (Student's t; nan with fewer than two values)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if not len(v):
+        return float("nan"), float("nan")
+    if len(v) < 2:
+        return float(v.mean()), float("nan")
+    from scipy.stats import t as student
+
+    return float(v.mean()), float(student.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
+
+
+def aggregate(runs: list[dict], streams: list[str], lengths: list[float]) -> dict:
+    """{stream: {"<length>": {column: {"mean", "ci95", "n"}}}} over the runs."""
+    out: dict = {}
+    for stream in streams:
+        out[stream] = {}
+        for t in lengths:
+            key = f"{t:g}"
+            cell = {}
+            for col in COLUMNS:
+                vals = [r["scores"][stream][key][col] for r in runs]
+                m, ci = mean_ci(vals)
+                # n: the runs where the score is defined (no occupied cell observed: none)
+                cell[col] = {"mean": m, "ci95": ci, "n": sum(v is not None and math.isfinite(v) for v in vals)}
+            out[stream][key] = cell
+    return out
+
+
+def _pm(c: dict, runs: int) -> str:
+    if not math.isfinite(c["mean"]):
+        return "n/a"
+    return (f"{c['mean']:.4f}" + (f" ± {c['ci95']:.4f}" if math.isfinite(c["ci95"]) else "")
+            + (f" ({c['n']} of {runs} runs)" if c["n"] < runs else ""))
+
+
+def verdicts(agg: dict, streams: list[str], lengths: list[float]) -> list[str]:
+    """The issue's goals, each said met or not, of the best learned stream (the best mean "all" at GOAL_LENGTH_S,
+    else at the longest length)."""
+    learned = [s for s in streams if s != "classic"]
+    if not learned or "classic" not in streams:
+        return []
+    at = f"{GOAL_LENGTH_S:g}" if GOAL_LENGTH_S in lengths else f"{max(lengths):g}"
+    best = max(learned, key=lambda s: agg[s][at]["fitness_all"]["mean"])
+    lines = [f"best learned stream (mean \"all\" at {at} s): `{best}`"]
+    ahead = all(agg[best][f"{t:g}"][c]["mean"] > agg["classic"][f"{t:g}"][c]["mean"]
+                for t in lengths for c in ("fitness_all", "fitness_occupied"))
+    lines.append(f"- ahead of the classic model in both columns at every length: {'yes' if ahead else 'no'}")
+    for col, goal in GOALS.items():
+        v = agg[best][at][col]["mean"]
+        lines.append(f"- {col} at {at} s >= {goal}: {'yes' if v >= goal else 'no'} ({v:.4f})")
+    for s in learned:
+        means = [agg[s][f"{t:g}"]["fitness_all"]["mean"] for t in sorted(lengths)]
+        falls = [f"{a:g} -> {b:g} s" for a, b, x, y in zip(sorted(lengths), sorted(lengths)[1:], means, means[1:])
+                 if y < x]
+        if falls:
+            lines.append(f"- `{s}`: \"all\" falls as the drive gets longer ({', '.join(falls)})")
+    return lines
+
+
+def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: str, runs: int) -> str:
+    parts = [f"# The evaluation protocol: fitness against drive length\n\n{header}\n"]
+    for t in lengths:
+        key = f"{t:g}"
+        lines = [f"## {key} simulated s\n", "| stream | all | occupied | arena-wide all | arena-wide occupied |",
+                 "|---|---|---|---|---|"]
+        for s in streams:
+            c = agg[s][key]
+            lines.append(f"| {s} | " + " | ".join(_pm(c[col], runs) for col in COLUMNS) + " |")
+        parts.append("\n".join(lines) + "\n")
+    v = verdicts(agg, streams, lengths)
+    if v:
+        parts.append("## The goals (issue #13)\n\n" + "\n".join(v) + "\n")
+    parts.append("Mean over the runs ± the half-width of a 95 % confidence interval (Student's t). \"all\" and "
+                 "\"occupied\": equation (10) over the observed cells inside the world; \"arena-wide\": over every "
+                 "cell of the world, an unobserved one counted as p = 0.5. Each length's map is the first part of "
+                 "one longer drive (learners_onnx/protocol.py). \"k of n runs\": the score is defined in k runs "
+                 "only (\"occupied\" where no occupied cell was observed is not).\n")
+    return "\n".join(parts)
+
+
+def figure(agg: dict, streams: list[str], lengths: list[float], path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (("fitness_all", "all (observed cells)"), ("fitness_occupied", "occupied (observed cells)"),
+              ("arena_all", "arena-wide (unobserved = 0.5)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 4.0), squeeze=False)
+    xs = sorted(lengths)
+    for ax, (col, label) in zip(axes[0], panels):
+        for s in streams:
+            ys = [agg[s][f"{t:g}"][col]["mean"] for t in xs]
+            es = [agg[s][f"{t:g}"][col]["ci95"] for t in xs]
+            es = [e if math.isfinite(e) else 0.0 for e in es]
+            style = {"color": "black", "linestyle": "--", "linewidth": 2} if s == "classic" else {}
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=s, **style)
+        ax.set_xscale("log")
+        ax.set_xticks(xs, [f"{t:g}" for t in xs])
+        ax.set_xlabel("drive length (simulated s)")
+        ax.set_ylabel("fitness, equation (10)")
+        ax.set_title(label, fontsize=10)
+        ax.grid(True, alpha=0.3)
+        lo = ax.get_ylim()[0]
+        ax.set_ylim(max(0.0, lo), 1.0)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _json_safe(v):
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def run_protocol(args) -> int:
+    """``irmap evaluate --worlds ...``: every run (reusing finished ones), then the table, JSON and figure."""
+    import shlex
+    import sys
+
+    from irmap.framework.launcher import launch
+    from irmap.framework.manifest import load_manifest
+    from irmap.framework.progress import bar, info, stdout_elsewhere
+    from irmap.learners_onnx.contract import load_model
+    from irmap.learners_onnx.evaluate import MODELS_DIR
+
+    out: Path = args.out
+    models = list(dict.fromkeys(args.models))
+    lengths = sorted({float(t) for t in args.lengths})
+    if not lengths or lengths[0] <= 0:
+        raise ProtocolError("--lengths: give positive simulated times, e.g. --lengths 60 120 300 600")
+    if args.seeds < 1:
+        raise ProtocolError(f"--seeds {args.seeds}: give 1 or more runs per arena")
+    out.mkdir(parents=True, exist_ok=True)
+    arenas = parse_worlds(args.worlds, out)
+    check_unseen(arenas, {m: load_model(MODELS_DIR / f"{m}.onnx") for m in models})
+    streams = ["classic", *models]
+    duration = max(lengths)
+    runs = []
+    jobs = [(a, j) for a in arenas for j in range(args.seeds)]  # each arena with its seeds, in order
+    with bar(total=len(jobs), desc="protocol runs", unit="run", quiet=args.quiet, leave=True) as progress:
+        for r, (arena, _seed_index) in enumerate(jobs):
+            sim_seed = EVAL_SIM_SEED + r
+            run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
+            manifest = run_manifest(arena, duration, sim_seed, models, lengths)
+            scores_path = run_dir / "scores.json"
+            done = json.loads(scores_path.read_text()) if scores_path.exists() else None
+            if done is None or done.get("manifest") != manifest:
+                if run_dir.exists():
+                    shutil.rmtree(run_dir)  # a run cut short: its checkpoints must not be taken up again
+                run_dir.mkdir(parents=True)
+                manifest_path = run_dir / "manifest.yaml"
+                manifest_path.write_text(yaml.safe_dump(manifest, sort_keys=False))
+                with stdout_elsewhere(quiet=True):
+                    rc = launch(load_manifest(manifest_path), run_dir)
+                if rc != ExitCode.OK:
+                    print(f"error: the run of {arena.name}, seed {sim_seed} failed (exit code {rc}); "
+                          f"see {run_dir / 'logs'}", file=sys.stderr)
+                    return rc
+                done = {"arena": arena.name, "world": str(arena.path), "sim_seed": sim_seed, "manifest": manifest,
+                        "scores": score_run(run_dir, arena.path, streams, lengths)}
+                scores_path.write_text(json.dumps(_json_safe(done), indent=1))
+            else:
+                info(f"{arena.name}, seed {sim_seed}: reused {scores_path}", quiet=args.quiet)
+            runs.append(done)
+            progress.update(1)
+    agg = aggregate(runs, streams, lengths)
+    command = "irmap evaluate " + shlex.join(["--worlds", *args.worlds, "--lengths", *[f"{t:g}" for t in lengths],
+                                              "--seeds", str(args.seeds), "--models", *models, "--out", str(out)])
+    header = (f"{len(arenas)} arenas x {args.seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s; "
+              f"command: `{command}`")
+    text = table_markdown(agg, streams, lengths, header, len(runs))
+    (out / "protocol.md").write_text(text)
+    figure(agg, streams, lengths, out / "fitness_vs_length.png",
+           f"fitness against drive length: {len(runs)} runs on {len(arenas)} unseen arenas")
+    report = {"command": command, "arenas": [a.name for a in arenas], "seeds": args.seeds, "lengths_s": lengths,
+              "streams": streams, "runs": [{k: r[k] for k in ("arena", "sim_seed", "scores")} for r in runs],
+              "summary": agg, "files": {"table": str(out / "protocol.md"), "figure": str(out / "fitness_vs_length.png")}}
+    (out / "protocol.json").write_text(json.dumps(_json_safe(report), indent=1))
+    if args.json:
+        print(json.dumps(_json_safe(report), indent=1))
+    else:
+        print(text)
+        print(f"table: {out / 'protocol.md'}\nfigure: {out / 'fitness_vs_length.png'}\njson: {out / 'protocol.json'}")
+    return 0

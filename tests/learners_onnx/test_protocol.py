@@ -1,0 +1,118 @@
+"""``irmap evaluate --worlds``: the evaluation protocol (learners_onnx/protocol.py) on a couple of small runs."""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from irmap.framework.cli import main
+from irmap.framework.launcher import launch
+from irmap.framework.manifest import load_manifest
+from irmap.framework.mapping.world import dump_world, random_world
+from irmap.learners_onnx.contract import load_model
+from irmap.learners_onnx.evaluate import MODELS_DIR
+from irmap.learners_onnx.protocol import (EVAL_SIM_SEED, EVAL_WORLD_SEED, Arena, ProtocolError, check_unseen,
+                                          mean_ci, parse_worlds, scans_of, seen_arenas)
+
+REPO = Path(__file__).resolve().parents[2]
+#: the protocol's arenas and runs this test vouches for (a protocol of 1000 arenas x 10 seeds)
+VOUCHED_ARENAS, VOUCHED_RUNS = 1000, 10_000
+
+
+def training_seeds() -> tuple[set[int], set[int]]:
+    """The arena seeds (random_world) and simulator seeds of every `irmap dataset` in the Makefile's models
+    target: world k of a dataset is driven with seed + k, its k-th generated arena is random_world(seed + k)."""
+    arenas, sims = set(), set()
+    lines = [ln for ln in (REPO / "Makefile").read_text().splitlines() if " dataset " in ln]
+    assert len(lines) >= 4, "the Makefile's models target records its datasets with `irmap dataset`"
+    for line in lines:
+        args = shlex.split(line.replace("$(IRMAP)", "irmap").replace("$(SQUARE)", "square.yaml"))
+        seed = int(args[args.index("--seed") + 1])
+        files = sum(a == "--world" for a in args)
+        generated = int(args[args.index("--random-worlds") + 1]) if "--random-worlds" in args else 0
+        arenas |= {seed + files + k for k in range(generated)}
+        sims |= set(range(seed, seed + files + generated))
+    return arenas, sims
+
+
+def test_the_evaluation_arenas_and_seeds_are_disjoint_from_every_training_and_tuning_one():
+    arenas, sims = training_seeds()
+    assert arenas and sims
+    assert not arenas & set(range(EVAL_WORLD_SEED, EVAL_WORLD_SEED + VOUCHED_ARENAS))
+    assert not sims & set(range(EVAL_SIM_SEED, EVAL_SIM_SEED + VOUCHED_RUNS))
+    # and by what the shipped models say of themselves: every arena they name is a training square or one of those
+    models = {p.stem: load_model(p) for p in sorted(MODELS_DIR.glob("*.onnx"))}
+    named = set().union(*(seen_arenas(m) for m in models.values()))
+    assert {f"random_{k}" for k in arenas} <= named
+    assert all(n in {"train_square"} or (n.startswith("random_") and int(n[7:]) in arenas) for n in named), named
+
+
+def test_an_arena_a_model_was_trained_on_is_refused_by_name_and_by_content(tmp_path):
+    nn_plus = {"nn_plus": load_model(MODELS_DIR / "nn_plus.onnx")}
+    check_unseen(parse_worlds(["random:3"], tmp_path), nn_plus)  # the protocol's own arenas: unseen
+    renamed = tmp_path / "innocent.yaml"  # random_2, a training arena of nn_plus, under another name
+    renamed.write_text(dump_world(random_world(2).model_copy(update={"name": "innocent"})))
+    with pytest.raises(ProtocolError) as err:
+        check_unseen(parse_worlds([str(renamed)], tmp_path), nn_plus)
+    assert "nn_plus was trained or tuned on random_2, the same arena as innocent" in str(err.value)
+    named = tmp_path / "random_1.yaml"
+    named.write_text(dump_world(random_world(1)))
+    with pytest.raises(ProtocolError, match="nn_plus was trained or tuned on random_1"):
+        check_unseen([Arena("random_1", named)], nn_plus)
+    with pytest.raises(ProtocolError, match="random:N with N >= 1"):
+        parse_worlds(["random:0"], tmp_path)
+
+
+def test_mean_and_confidence_interval():
+    m, ci = mean_ci([0.8, 0.9, 1.0])
+    assert m == pytest.approx(0.9) and ci == pytest.approx(4.302653 * 0.1 / np.sqrt(3), rel=1e-6)  # t(0.975, 2)
+    assert mean_ci([0.5, None, float("nan")]) == (0.5, pytest.approx(float("nan"), nan_ok=True))
+
+
+def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(tmp_path, capsys):
+    out = tmp_path / "protocol"
+    argv = ["evaluate", "--worlds", "random:2", "--lengths", "1", "2", "--models", "nn", "--out", str(out), "--json"]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["arenas"] == [f"random_{EVAL_WORLD_SEED}", f"random_{EVAL_WORLD_SEED + 1}"]
+    assert [r["sim_seed"] for r in report["runs"]] == [EVAL_SIM_SEED, EVAL_SIM_SEED + 1]
+    assert report["streams"] == ["classic", "nn"] and report["lengths_s"] == [1.0, 2.0]
+    for run in report["runs"]:
+        for stream in ("classic", "nn"):
+            for length in ("1", "2"):
+                s = run["scores"][stream][length]
+                assert 0 < s["fitness_all"] <= 1 and 0 < s["arena_all"] <= 1 and s["cells_scored"] > 0
+                # arena-wide counts the cells a map never observed as 0.5: a partial map scores lower there
+                assert s["arena_all"] < s["fitness_all"]
+    for stream in ("classic", "nn"):
+        c = report["summary"][stream]["2"]["arena_all"]
+        vals = [r["scores"][stream]["2"]["arena_all"] for r in report["runs"]]
+        assert c["n"] == 2 and c["mean"] == pytest.approx(np.mean(vals))
+    assert (out / "fitness_vs_length.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = (out / "protocol.md").read_text()
+    assert "## 2 simulated s" in table and "| nn |" in table
+
+    # the map after 1 s of the 2 s drive is, bit for bit, the map of a 1 s drive: one run gives every length
+    run = out / "runs" / f"random_{EVAL_WORLD_SEED}_s{EVAL_SIM_SEED}"
+    short = yaml.safe_load((run / "manifest.yaml").read_text())
+    short["nodes"]["sim"]["config"]["duration_s"] = 1.0
+    short["nodes"]["grid"]["config"]["maps_after"] = []
+    (tmp_path / "short").mkdir()
+    (tmp_path / "short" / "manifest.yaml").write_text(yaml.safe_dump(short))
+    assert launch(load_manifest(tmp_path / "short" / "manifest.yaml"), tmp_path / "short") == 0
+    for stream in ("classic", "nn"):
+        a, b = np.load(run / "maps" / f"after_{scans_of(1)}" / f"{stream}.npz"), np.load(tmp_path / "short" / "maps" / f"{stream}.npz")
+        assert all(np.array_equal(a[k], b[k]) for k in a.files), stream
+        assert np.load(run / "maps" / f"after_{scans_of(2)}" / f"{stream}.npz")["observed"].sum() > a["observed"].sum()
+
+    # the same command again: every run is reused, none is launched
+    logs = sorted(p.stat().st_mtime_ns for p in (out / "runs").rglob("logs/*"))
+    assert main(argv[:-1]) == 0
+    assert re.search(r"reused .*scores\.json", capsys.readouterr().err)
+    assert sorted(p.stat().st_mtime_ns for p in (out / "runs").rglob("logs/*")) == logs
