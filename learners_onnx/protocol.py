@@ -55,6 +55,10 @@ EVAL_SIM_SEED = 200_000
 DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 #: the score columns, in the order of the table
 COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
+#: where "all" loses, per map (``error_split``): 1 - fitness_all = free_error + occupied_error
+DIAGNOSTICS = ("free_error", "occupied_error", "free_called_occupied", "occupied_called_free", "coverage")
+#: the version of the scores a run's scores.json holds: a run scored by another is scored again from its maps
+SCORER_VERSION = 2
 #: the issue's goals (#13) the table is checked against: at GOAL_LENGTH_S, in-world and arena-wide
 GOAL_LENGTH_S = 300.0
 GOALS = {"fitness_all": 0.98, "fitness_occupied": 0.97, "arena_all": 0.96}
@@ -173,6 +177,29 @@ def arena_scores(npz: Path, truth) -> dict[str, float]:
     return {"arena_all": m["fitness_all"], "arena_occupied": m["fitness_occupied"]}
 
 
+def error_split(npz: Path, truth) -> dict[str, float]:
+    """Where a map's "all" loses: the error on the free and on the occupied observed cells inside the world (each
+    over every such cell, so that they add up to 1 - fitness_all), the share of free ones it calls occupied
+    (p > 0.5) and of occupied ones it calls free, and the share of the world's cells it observed."""
+    from irmap.framework.mapping.occupancy import dense_cells, load_npz, probability
+
+    logodds, observed, res, origin = load_npz(npz)
+    cells = dense_cells(observed, origin, res)
+    prob = probability(np.asarray(logodds)[observed])
+    keep = np.asarray(truth.inside(cells), dtype=bool).reshape(-1)
+    cells, prob = cells[keep], prob[keep]
+    occ = np.asarray(truth.lookup(cells), dtype=bool).reshape(-1)
+    n, world_cells = len(prob), truth.occupied.size  # the truth's lattice is the world (arena and walls)
+
+    def share(k, of):
+        return float(k / of) if of else float("nan")
+
+    return {"free_error": share(prob[~occ].sum(), n), "occupied_error": share((1.0 - prob[occ]).sum(), n),
+            "free_called_occupied": share(int((prob[~occ] > 0.5).sum()), int((~occ).sum())),
+            "occupied_called_free": share(int((prob[occ] < 0.5).sum()), int(occ.sum())),
+            "coverage": share(n, world_cells)}
+
+
 def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list[float]) -> dict:
     """Every stream's scores at every length: {stream: {"<length>": {column: value}}}."""
     from irmap.framework.mapping.world import ground_truth, load_world
@@ -193,7 +220,8 @@ def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list
 
                 truth = ground_truth(world, load_npz(npz).resolution)
             s.update(arena_scores(npz, truth))
-            out[stream][f"{t:g}"] = {k: s[k] for k in (*COLUMNS, "cells_scored")}
+            s.update(error_split(npz, truth))
+            out[stream][f"{t:g}"] = {k: s[k] for k in (*COLUMNS, *DIAGNOSTICS, "cells_scored")}
     return out
 
 
@@ -217,7 +245,7 @@ def aggregate(runs: list[dict], streams: list[str], lengths: list[float]) -> dic
         for t in lengths:
             key = f"{t:g}"
             cell = {}
-            for col in COLUMNS:
+            for col in (*COLUMNS, *DIAGNOSTICS):
                 vals = [r["scores"][stream][key][col] for r in runs]
                 m, ci = mean_ci(vals)
                 # n: the runs where the score is defined (no occupied cell observed: none)
@@ -267,6 +295,18 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
             c = agg[s][key]
             lines.append(f"| {s} | " + " | ".join(_pm(c[col], runs) for col in COLUMNS) + " |")
         parts.append("\n".join(lines) + "\n")
+    lines = ["## Where \"all\" loses (means over the runs)\n",
+             "1 - all = free error + occupied error: the error on the observed free and occupied cells, over all "
+             "observed cells. \"free called occupied\": the share of observed free cells at p > 0.5; \"occupied "
+             "called free\": of observed occupied cells at p < 0.5; coverage: the share of the world observed.\n",
+             "| stream | length s | free error | occupied error | free called occupied | occupied called free | "
+             "coverage |", "|---|---|---|---|---|---|---|"]
+    for s in streams:
+        for t in lengths:
+            c = agg[s][f"{t:g}"]
+            lines.append(f"| {s} | {t:g} | " + " | ".join(
+                f"{c[k]['mean']:.4f}" if math.isfinite(c[k]["mean"]) else "n/a" for k in DIAGNOSTICS) + " |")
+    parts.append("\n".join(lines) + "\n")
     v = verdicts(agg, streams, lengths)
     if v:
         parts.append("## The goals (issue #13)\n\n" + "\n".join(v) + "\n")
@@ -351,7 +391,12 @@ def run_protocol(args) -> int:
             manifest = run_manifest(arena, duration, sim_seed, models, lengths)
             scores_path = run_dir / "scores.json"
             done = json.loads(scores_path.read_text()) if scores_path.exists() else None
-            if done is None or done.get("manifest") != manifest:
+            if done is not None and done.get("manifest") == manifest and done.get("scorer") != SCORER_VERSION:
+                info(f"{arena.name}, seed {sim_seed}: scored again from its maps (scorer {SCORER_VERSION})",
+                     quiet=args.quiet)
+                done = {**done, "scorer": SCORER_VERSION, "scores": score_run(run_dir, arena.path, streams, lengths)}
+                scores_path.write_text(json.dumps(_json_safe(done), indent=1))
+            elif done is None or done.get("manifest") != manifest:
                 if run_dir.exists():
                     shutil.rmtree(run_dir)  # a run cut short: its checkpoints must not be taken up again
                 run_dir.mkdir(parents=True)
@@ -364,7 +409,7 @@ def run_protocol(args) -> int:
                           f"see {run_dir / 'logs'}", file=sys.stderr)
                     return rc
                 done = {"arena": arena.name, "world": str(arena.path), "sim_seed": sim_seed, "manifest": manifest,
-                        "scores": score_run(run_dir, arena.path, streams, lengths)}
+                        "scorer": SCORER_VERSION, "scores": score_run(run_dir, arena.path, streams, lengths)}
                 scores_path.write_text(json.dumps(_json_safe(done), indent=1))
             else:
                 info(f"{arena.name}, seed {sim_seed}: reused {scores_path}", quiet=args.quiet)
@@ -380,7 +425,7 @@ def run_protocol(args) -> int:
     figure(agg, streams, lengths, out / "fitness_vs_length.png",
            f"fitness against drive length: {len(runs)} runs on {len(arenas)} unseen arenas")
     report = {"command": command, "arenas": [a.name for a in arenas], "seeds": args.seeds, "lengths_s": lengths,
-              "streams": streams, "runs": [{k: r[k] for k in ("arena", "sim_seed", "scores")} for r in runs],
+              "streams": streams, "runs": [{k: r[k] for k in ("arena", "world", "sim_seed", "scores")} for r in runs],
               "summary": agg, "files": {"table": str(out / "protocol.md"), "figure": str(out / "fitness_vs_length.png")}}
     (out / "protocol.json").write_text(json.dumps(_json_safe(report), indent=1))
     if args.json:

@@ -75,6 +75,12 @@ def test_mean_and_confidence_interval():
     assert mean_ci([0.5, None, float("nan")]) == (0.5, pytest.approx(float("nan"), nan_ok=True))
 
 
+def world_cells(run: dict) -> int:
+    from irmap.framework.mapping.world import ground_truth, load_world
+
+    return ground_truth(load_world(run["world"]), 0.025).occupied.size
+
+
 def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(tmp_path, capsys):
     out = tmp_path / "protocol"
     argv = ["evaluate", "--worlds", "random:2", "--lengths", "1", "2", "--models", "nn", "--out", str(out), "--json"]
@@ -90,6 +96,8 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
                 assert 0 < s["fitness_all"] <= 1 and 0 < s["arena_all"] <= 1 and s["cells_scored"] > 0
                 # arena-wide counts the cells a map never observed as 0.5: a partial map scores lower there
                 assert s["arena_all"] < s["fitness_all"]
+                assert s["free_error"] + s["occupied_error"] == pytest.approx(1 - s["fitness_all"])
+                assert 0 < s["coverage"] < 1 and s["cells_scored"] == pytest.approx(s["coverage"] * world_cells(run))
     for stream in ("classic", "nn"):
         c = report["summary"][stream]["2"]["arena_all"]
         vals = [r["scores"][stream]["2"]["arena_all"] for r in report["runs"]]
