@@ -56,9 +56,10 @@ DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 #: the score columns, in the order of the table
 COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
 #: where "all" loses, per map (``error_split``): 1 - fitness_all = free_error + occupied_error
-DIAGNOSTICS = ("free_error", "occupied_error", "free_called_occupied", "occupied_called_free", "coverage")
+DIAGNOSTICS = ("free_error", "occupied_error", "boundary_error", "free_called_occupied", "occupied_called_free",
+               "coverage")
 #: the version of the scores a run's scores.json holds: a run scored by another is scored again from its maps
-SCORER_VERSION = 2
+SCORER_VERSION = 3
 #: the issue's goals (#13) the table is checked against: at GOAL_LENGTH_S, in-world and arena-wide
 GOAL_LENGTH_S = 300.0
 GOALS = {"fitness_all": 0.98, "fitness_occupied": 0.97, "arena_all": 0.96}
@@ -179,8 +180,12 @@ def arena_scores(npz: Path, truth) -> dict[str, float]:
 
 def error_split(npz: Path, truth) -> dict[str, float]:
     """Where a map's "all" loses: the error on the free and on the occupied observed cells inside the world (each
-    over every such cell, so that they add up to 1 - fitness_all), the share of free ones it calls occupied
-    (p > 0.5) and of occupied ones it calls free, and the share of the world's cells it observed."""
+    over every such cell, so that they add up to 1 - fitness_all), the part of it on the boundary cells (a free
+    cell next to an occupied one or the other way round, 8-neighbours: where the surface lies is ambiguous by a
+    cell), the share of free ones it calls occupied (p > 0.5) and of occupied ones it calls free, and the share
+    of the world's cells it observed."""
+    from scipy.ndimage import binary_dilation
+
     from irmap.framework.mapping.occupancy import dense_cells, load_npz, probability
 
     logodds, observed, res, origin = load_npz(npz)
@@ -190,11 +195,17 @@ def error_split(npz: Path, truth) -> dict[str, float]:
     cells, prob = cells[keep], prob[keep]
     occ = np.asarray(truth.lookup(cells), dtype=bool).reshape(-1)
     n, world_cells = len(prob), truth.occupied.size  # the truth's lattice is the world (arena and walls)
+    grid = truth.occupied
+    ring = np.ones((3, 3), bool)
+    boundary = (grid & binary_dilation(~grid, ring)) | (~grid & binary_dilation(grid, ring))
+    on_boundary = boundary[cells[:, 0] - truth.i0, cells[:, 1] - truth.j0]
+    err = np.where(occ, 1.0 - prob, prob)
 
     def share(k, of):
         return float(k / of) if of else float("nan")
 
     return {"free_error": share(prob[~occ].sum(), n), "occupied_error": share((1.0 - prob[occ]).sum(), n),
+            "boundary_error": share(err[on_boundary].sum(), n),
             "free_called_occupied": share(int((prob[~occ] > 0.5).sum()), int((~occ).sum())),
             "occupied_called_free": share(int((prob[occ] < 0.5).sum()), int(occ.sum())),
             "coverage": share(n, world_cells)}
@@ -297,10 +308,11 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
         parts.append("\n".join(lines) + "\n")
     lines = ["## Where \"all\" loses (means over the runs)\n",
              "1 - all = free error + occupied error: the error on the observed free and occupied cells, over all "
-             "observed cells. \"free called occupied\": the share of observed free cells at p > 0.5; \"occupied "
-             "called free\": of observed occupied cells at p < 0.5; coverage: the share of the world observed.\n",
-             "| stream | length s | free error | occupied error | free called occupied | occupied called free | "
-             "coverage |", "|---|---|---|---|---|---|---|"]
+             "observed cells; \"boundary\": the part of it on the cells next to a cell of the other kind. \"free "
+             "called occupied\": the share of observed free cells at p > 0.5; \"occupied called free\": of observed "
+             "occupied cells at p < 0.5; coverage: the share of the world observed.\n",
+             "| stream | length s | free error | occupied error | boundary | free called occupied | "
+             "occupied called free | coverage |", "|---|---|---|---|---|---|---|---|"]
     for s in streams:
         for t in lengths:
             c = agg[s][f"{t:g}"]
