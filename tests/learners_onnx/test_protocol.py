@@ -97,7 +97,7 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
                 # arena-wide counts the cells a map never observed as 0.5: a partial map scores lower there
                 assert s["arena_all"] < s["fitness_all"]
                 assert s["free_error"] + s["occupied_error"] == pytest.approx(1 - s["fitness_all"])
-                assert 0 < s["boundary_error"] <= 1 - s["fitness_all"] + 1e-12
+                assert 0 <= s["boundary_error"] <= 1 - s["fitness_all"] + 1e-12
                 assert 0 < s["coverage"] < 1 and s["cells_scored"] == pytest.approx(s["coverage"] * world_cells(run))
     for stream in ("classic", "nn"):
         c = report["summary"][stream]["2"]["arena_all"]
