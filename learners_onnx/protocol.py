@@ -334,10 +334,11 @@ def figure(agg: dict, streams: list[str], lengths: list[float], path: Path, titl
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     panels = (("fitness_all", "all (observed cells)"), ("fitness_occupied", "occupied (observed cells)"),
               ("arena_all", "arena-wide (unobserved = 0.5)"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 4.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.4 * len(panels), 4.0), squeeze=False)
     xs = sorted(lengths)
     for ax, (col, label) in zip(axes[0], panels):
         for s in streams:
@@ -347,6 +348,7 @@ def figure(agg: dict, streams: list[str], lengths: list[float], path: Path, titl
             style = {"color": "black", "linestyle": "--", "linewidth": 2} if s == "classic" else {}
             ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=s, **style)
         ax.set_xscale("log")
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
         ax.set_xticks(xs, [f"{t:g}" for t in xs])
         ax.set_xlabel("drive length (simulated s)")
         ax.set_ylabel("fitness, equation (10)")
@@ -354,9 +356,10 @@ def figure(agg: dict, streams: list[str], lengths: list[float], path: Path, titl
         ax.grid(True, alpha=0.3)
         lo = ax.get_ylim()[0]
         ax.set_ylim(max(0.0, lo), 1.0)
-    axes[0][0].legend(fontsize=8)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center right", fontsize=8)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.92, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
