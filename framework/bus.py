@@ -109,9 +109,13 @@ class Credentials:
         return cls(user, password)
 
 
+#: how long a client keeps trying its router before it gives up (ms)
+CONNECT_TIMEOUT_MS = 10_000
+
+
 def _config(mode: str, listen: list[str], connect: list[str], config_file: Path | None,
             auth: Credentials | None = None, dictionary: Path | None = None, tls: TlsFiles | None = None,
-            acl: dict | None = None) -> zenoh.Config:
+            acl: dict | None = None, connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Config:
     try:
         conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
@@ -122,7 +126,7 @@ def _config(mode: str, listen: list[str], connect: list[str], config_file: Path 
         if mode == "client":
             # A client keeps retrying its router instead of failing at once:
             # nodes may start a moment before the router accepts.
-            conf.insert_json5("connect/timeout_ms", "10000")
+            conf.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
         # Lossless scan streams: a slow subscriber makes the publisher wait
         # (flow control bounds how far ahead the simulator runs).
     except Exception as exc:  # zenoh raises its own ZError
@@ -194,10 +198,12 @@ class Bus:
 
     @classmethod
     def client(cls, connect: list[str], config_file: Path | None = None, auth: Credentials | None = None,
-               *, auth_from_env: bool = False, tls: TlsFiles | None = None) -> Bus:
+               *, auth_from_env: bool = False, tls: TlsFiles | None = None,
+               connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> Bus:
         """A client of ``connect``, presenting ``auth`` (or, with ``auth_from_env``, what the launcher
         put in this process's environment: see :meth:`Credentials.take_from_env`) and, on ``tls/``
-        links, ``tls``'s certificate."""
+        links, ``tls``'s certificate; it gives up (BusError) when no router has taken it within
+        ``connect_timeout_ms``."""
         if auth_from_env:
             auth = Credentials.take_from_env()
         hints = ["is the session still running? Its router accepts only clients with the session's "
@@ -205,7 +211,8 @@ class Bus:
         if any(ep.startswith("tls/") for ep in connect):
             hints.append("its tls/ links accept only a certificate of the session CA (bus.tls, irmap certs init)"
                          + ("" if tls else ": none was given"))
-        return cls(_config("client", [], list(connect), config_file, auth, tls=tls),
+        return cls(_config("client", [], list(connect), config_file, auth, tls=tls,
+                           connect_timeout_ms=connect_timeout_ms),
                    f"client of {', '.join(connect)}", hints)
 
     def _call(self, what: str, key: str, fn, *args, **kwargs):

@@ -71,6 +71,10 @@ def raw_conf(mode: str, endpoint: str, user: str | None = None, password: str | 
 # -- the bus ---------------------------------------------------------------------------------------
 
 
+#: how long a client the router refuses keeps trying (a refusal is the same at once or after 10 s)
+REFUSED_WAIT_MS = 2000
+
+
 def test_a_router_with_credentials_serves_only_clients_that_present_them(tmp_path, monkeypatch):
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the router's dictionary file goes
     creds = Credentials.fresh()
@@ -78,11 +82,11 @@ def test_a_router_with_credentials_serves_only_clients_that_present_them(tmp_pat
     with Bus.router(endpoints, auth=creds):
         assert list(tmp_path.iterdir()) == []  # the dictionary file is gone once the router is open
         with pytest.raises(BusError) as none:
-            Bus.client(endpoints)
+            Bus.client(endpoints, connect_timeout_ms=REFUSED_WAIT_MS)
         assert "accepts only clients with the session's credentials" in str(none.value)
         assert "none were given" in str(none.value)
         with pytest.raises(BusError) as wrong:
-            Bus.client(endpoints, auth=Credentials(creds.user, creds.password + "x"))
+            Bus.client(endpoints, auth=Credentials(creds.user, creds.password + "x"), connect_timeout_ms=REFUSED_WAIT_MS)
         assert creds.password not in str(wrong.value)
         with Bus.client(endpoints, auth=creds) as a, Bus.client(endpoints, auth=creds) as b:
             got: list[bytes] = []
