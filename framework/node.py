@@ -217,11 +217,15 @@ class NodeContext:
         if cls.replayable:
             if batch:
                 with self._send_lock:
-                    entry = self._batches.get(key)
-                    if entry is None:
-                        self._held_from[key] = msg.seq  # before the ring has it (_held_from)
-                        entry = self._batches[key] = (cls, [])
-                    self._keep(key, msg.seq, payload, encoding)
+                    # before the ring has it (_held_from); the lowest held, should a restarted publisher go back
+                    self._held_from[key] = min(self._held_from.get(key, msg.seq), msg.seq)
+                    try:
+                        self._keep(key, msg.seq, payload, encoding)
+                    except BaseException:
+                        if key not in self._batches:  # nothing of the key held after all
+                            self._held_from.pop(key, None)
+                        raise
+                    entry = self._batches.setdefault(key, (cls, []))
                     self._traced(key, msg.seq)
                     entry[1].append(payload)
                     if len(entry[1]) >= self.batch_max:
@@ -248,11 +252,13 @@ class NodeContext:
     def _send_batch(self, key: str) -> None:
         """Send what is held of ``key``: one message alone as itself, several as one batch (under _send_lock)."""
         cls, held = self._batches.pop(key)
-        if len(held) == 1:
-            self.bus.publish(key, held[0], codec.encoding_of(cls))
-        else:
-            self.bus.publish(key, *codec.encode_batch(cls, held))
-        del self._held_from[key]  # sent: a replay may answer them now
+        try:
+            if len(held) == 1:
+                self.bus.publish(key, held[0], codec.encoding_of(cls))
+            else:
+                self.bus.publish(key, *codec.encode_batch(cls, held))
+        finally:  # sent, or its sending failed: either way a replay may answer them now (and recover them)
+            self._held_from.pop(key, None)
         self.counters.add("published", len(held))
 
     def flush_batches(self) -> None:

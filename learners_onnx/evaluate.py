@@ -261,6 +261,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from irmap.learners_onnx.protocol import run_protocol
 
         return run_protocol(args)
+    if args.lengths is not None or args.seeds is not None:
+        from irmap.learners_onnx.protocol import ProtocolError
+
+        raise ProtocolError("--lengths and --seeds belong to the protocol: give --worlds too (e.g. --worlds random:20)",
+                            ["for one session, give --duration and --seed instead"])
     out: Path = args.out
     models = list(dict.fromkeys(args.models))
     out.mkdir(parents=True, exist_ok=True)
@@ -344,9 +349,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--worlds", nargs="+", metavar="SPEC",
                    help="run the protocol instead of one session: random:N (N generated arenas no model has seen) "
                         "and/or world files; --world, --duration and --seed are then not used")
-    g.add_argument("--lengths", nargs="+", type=float, default=list(DEFAULT_LENGTHS), metavar="S",
+    g.add_argument("--lengths", nargs="+", type=float, default=None, metavar="S",
                    help="the drive lengths reported, simulated s: one drive of the longest per run "
                         f"(default {' '.join(f'{t:g}' for t in DEFAULT_LENGTHS)})")
-    g.add_argument("--seeds", type=int, default=1, metavar="N",
+    g.add_argument("--seeds", type=int, default=None, metavar="N",
                    help="runs per arena, each with its own simulator seed (default 1)")
     p.set_defaults(func=cmd_evaluate)

@@ -21,7 +21,7 @@ the classic model beside the learners, in ``DIR/protocol.md``,
 
 **Unseen, and checked.** The generated arenas are
 ``random_world(EVAL_WORLD_SEED + k)`` and the simulator seeds
-``EVAL_SIM_SEED + run``, far from every seed the shipped models were trained
+``EVAL_SIM_SEED + j * MAX_ARENAS + k`` (arena k's j-th run), far from every seed the shipped models were trained
 or tuned with (the Makefile's ``models`` target uses arena seeds 1 to 6 and
 simulator seeds 0 to 6; ``tests/learners_onnx/test_protocol.py`` checks it).
 Before anything runs, every arena is compared by name and by content with
@@ -35,6 +35,7 @@ again, so a long protocol that was interrupted goes on where it stopped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import shutil
@@ -49,8 +50,11 @@ from irmap.framework.mapping.robot import STEP_S
 
 #: the generated evaluation arenas are random_world(EVAL_WORLD_SEED + k), k = 0, 1, ...
 EVAL_WORLD_SEED = 100_000
-#: the simulator seed of run r (arenas in order, each with its seeds) is EVAL_SIM_SEED + r
+#: the simulator seed of arena k's j-th run is EVAL_SIM_SEED + j * MAX_ARENAS + k: the same whatever --seeds
+#: and however many arenas are given
 EVAL_SIM_SEED = 200_000
+#: arenas (--worlds) and runs per arena (--seeds) at most
+MAX_ARENAS, MAX_SEEDS = 1000, 100
 #: the drive lengths (simulated s) reported by default
 DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 #: the score columns, in the order of the table
@@ -113,10 +117,10 @@ def parse_worlds(items: list[str], out: Path) -> list[Arena]:
 
 
 def _content(world) -> str:
-    """A world's content, whatever its name or file: what two arenas are compared by."""
-    from irmap.framework.mapping.world import dump_world
-
-    return dump_world(world.model_copy(update={"name": "-"}))
+    """A world's arena and obstacles, whatever its name, file or start pose: what two arenas are compared by."""
+    return json.dumps({"arena": world.arena.model_dump(mode="json"),
+                       "obstacles": [ob.model_dump(mode="json", exclude_none=True) for ob in world.obstacles]},
+                      sort_keys=True)
 
 
 def seen_arenas(model) -> set[str]:
@@ -137,19 +141,29 @@ def _world_named(name: str):
     return load_world(path) if Path(path).exists() else None
 
 
-def check_unseen(arenas: list[Arena], models: dict[str, object]) -> None:
-    """Refuse an evaluation arena that any model was trained or tuned on, by name or by content."""
+def check_unseen(arenas: list[Arena], models: dict[str, object], *, quiet: bool = False) -> None:
+    """Refuse an evaluation arena that any model was trained or tuned on, by name or by content, and an
+    arena given twice under two names (it would count twice)."""
     from irmap.framework.mapping.world import load_world
+    from irmap.framework.progress import info
 
-    contents = {_content(load_world(a.path)): a.name for a in arenas}
+    contents: dict[str, str] = {}
     problems = []
+    for a in arenas:
+        c = _content(load_world(a.path))
+        if c in contents:
+            problems.append(f"{a.name} is the same arena as {contents[c]}")
+        contents.setdefault(c, a.name)
     for stream, model in models.items():
         for name in sorted(seen_arenas(model)):
             if name in {a.name for a in arenas}:
                 problems.append(f"{stream} was trained or tuned on {name}")
                 continue
             world = _world_named(name)
-            if world is not None and _content(world) in contents:
+            if world is None:
+                info(f"warning: {stream} names its training or tuning arena {name}, which is neither random_K nor "
+                     f"a shipped world: checked by name only", quiet=quiet)
+            elif _content(world) in contents:
                 problems.append(f"{stream} was trained or tuned on {name}, the same arena as {contents[_content(world)]}")
     if problems:
         raise ProtocolError("an evaluation arena is one a model has seen", problems +
@@ -279,7 +293,12 @@ def verdicts(agg: dict, streams: list[str], lengths: list[float]) -> list[str]:
     if not learned or "classic" not in streams:
         return []
     at = f"{GOAL_LENGTH_S:g}" if GOAL_LENGTH_S in lengths else f"{max(lengths):g}"
-    best = max(learned, key=lambda s: agg[s][at]["fitness_all"]["mean"])
+
+    def all_at(s: str) -> float:
+        v = agg[s][at]["fitness_all"]["mean"]
+        return v if math.isfinite(v) else -math.inf
+
+    best = max(learned, key=all_at)
     lines = [f"best learned stream (mean \"all\" at {at} s): `{best}`"]
     ahead = all(agg[best][f"{t:g}"][c]["mean"] > agg["classic"][f"{t:g}"][c]["mean"]
                 for t in lengths for c in ("fitness_all", "fitness_occupied"))
@@ -387,23 +406,30 @@ def run_protocol(args) -> int:
 
     out: Path = args.out
     models = list(dict.fromkeys(args.models))
-    lengths = sorted({float(t) for t in args.lengths})
+    lengths = sorted({float(t) for t in (args.lengths or DEFAULT_LENGTHS)})
+    seeds = 1 if args.seeds is None else args.seeds
     if not lengths or lengths[0] <= 0:
         raise ProtocolError("--lengths: give positive simulated times, e.g. --lengths 60 120 300 600")
-    if args.seeds < 1:
-        raise ProtocolError(f"--seeds {args.seeds}: give 1 or more runs per arena")
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise ProtocolError(f"--seeds {seeds}: give 1 to {MAX_SEEDS} runs per arena")
     out.mkdir(parents=True, exist_ok=True)
     arenas = parse_worlds(args.worlds, out)
-    check_unseen(arenas, {m: load_model(MODELS_DIR / f"{m}.onnx") for m in models})
+    if len(arenas) > MAX_ARENAS:
+        raise ProtocolError(f"--worlds gives {len(arenas)} arenas: {MAX_ARENAS} at most")
+    served = {m: load_model(MODELS_DIR / f"{m}.onnx") for m in models}
+    check_unseen(arenas, served, quiet=args.quiet)
     streams = ["classic", *models]
     duration = max(lengths)
     runs = []
-    jobs = [(a, j) for a in arenas for j in range(args.seeds)]  # each arena with its seeds, in order
+    jobs = [(k, a, j) for k, a in enumerate(arenas) for j in range(seeds)]  # each arena with its seeds, in order
     with bar(total=len(jobs), desc="protocol runs", unit="run", quiet=args.quiet, leave=True) as progress:
-        for r, (arena, _seed_index) in enumerate(jobs):
-            sim_seed = EVAL_SIM_SEED + r
+        for k, arena, j in jobs:
+            sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + k
             run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
             manifest = run_manifest(arena, duration, sim_seed, models, lengths)
+            # what the run's scores depend on beyond the manifest's paths: a retrained model, an edited world
+            manifest["inputs"] = {"models": {m: served[m].hash for m in models},
+                                  "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}
             scores_path = run_dir / "scores.json"
             done = json.loads(scores_path.read_text()) if scores_path.exists() else None
             if done is not None and done.get("manifest") == manifest and done.get("scorer") != SCORER_VERSION:
@@ -416,7 +442,8 @@ def run_protocol(args) -> int:
                     shutil.rmtree(run_dir)  # a run cut short: its checkpoints must not be taken up again
                 run_dir.mkdir(parents=True)
                 manifest_path = run_dir / "manifest.yaml"
-                manifest_path.write_text(yaml.safe_dump(manifest, sort_keys=False))
+                manifest_path.write_text(yaml.safe_dump({k: v for k, v in manifest.items() if k != "inputs"},
+                                                        sort_keys=False))
                 with stdout_elsewhere(quiet=True):
                     rc = launch(load_manifest(manifest_path), run_dir)
                 if rc != ExitCode.OK:
@@ -432,14 +459,14 @@ def run_protocol(args) -> int:
             progress.update(1)
     agg = aggregate(runs, streams, lengths)
     command = "irmap evaluate " + shlex.join(["--worlds", *args.worlds, "--lengths", *[f"{t:g}" for t in lengths],
-                                              "--seeds", str(args.seeds), "--models", *models, "--out", str(out)])
-    header = (f"{len(arenas)} arenas x {args.seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s; "
+                                              "--seeds", str(seeds), "--models", *models, "--out", str(out)])
+    header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s; "
               f"command: `{command}`")
     text = table_markdown(agg, streams, lengths, header, len(runs))
     (out / "protocol.md").write_text(text)
     figure(agg, streams, lengths, out / "fitness_vs_length.png",
            f"fitness against drive length: {len(runs)} runs on {len(arenas)} unseen arenas")
-    report = {"command": command, "arenas": [a.name for a in arenas], "seeds": args.seeds, "lengths_s": lengths,
+    report = {"command": command, "arenas": [a.name for a in arenas], "seeds": seeds, "lengths_s": lengths,
               "streams": streams, "runs": [{k: r[k] for k in ("arena", "world", "sim_seed", "scores")} for r in runs],
               "summary": agg, "files": {"table": str(out / "protocol.md"), "figure": str(out / "fitness_vs_length.png")}}
     (out / "protocol.json").write_text(json.dumps(_json_safe(report), indent=1))

@@ -109,7 +109,8 @@ class Config(BaseModel):
     #: write the state to <out>/state/<node>/checkpoint.npz every this many scans (of the slowest stream)
     checkpoint_every: Annotated[int, Field(ge=1, le=CHECKPOINT_LEAD)] = 128
     #: also write each stream's map as it stood after the first N scans, for each N here
-    #: (``maps/after_<N>/<learner>.npz``): one run gives the maps of several drive lengths (irmap evaluate --worlds)
+    #: (``maps/after_<N>/<learner>.npz``; with several robots each robot's, ``<learner>.<robot>.npz``):
+    #: one run gives the maps of several drive lengths (irmap evaluate --worlds)
     maps_after: list[Annotated[int, Field(ge=1)]] = Field(default_factory=list)
 
     @model_validator(mode="after")
@@ -188,6 +189,7 @@ class GridNode(Node):
         self._refused_lock = threading.Lock()
         self.runs = {r: Run() for r in self.robots}
         self.checkpoint_errors = 0
+        self.map_write_errors = 0
         self.truth = None
         if cfg.world is not None:
             from irmap.framework.mapping.world import ground_truth, load_world
@@ -210,7 +212,7 @@ class GridNode(Node):
             s.ordered = self.ctx.subscribe_stream(
                 IsmPatch, self._on_patch, IsmPatch.key_pattern(self.ctx.session, robot=s.robot, learner=s.name),
                 start_seq=s.last_seq + 1, gate=lambda patch, replayed=False, s=s: self._gate(s, patch, replayed),
-                on_lost=lambda first, n, s=s: self._progress(s, first + n - 1),  # lost is processed too
+                on_lost=lambda first, n, s=s: self._on_lost(s, first, n),
                 declare=False)  # fed by the one subscriber below
         for r in self.robots:
             # one subscriber per robot, <robot>/ism/*: a mapped stream's patch goes to its ordered stream, any other
@@ -359,15 +361,26 @@ class GridNode(Node):
         span[0], span[1] = min(span[0], patch.seq), max(span[1], patch.seq)
         self._progress(s, patch.seq)
 
+    def _on_lost(self, s: Stream, first: int, n: int) -> None:
+        """Scans the stream will never have are processed too: a map due after them is written first (the
+        progress may take a checkpoint past it)."""
+        self._write_after(s, first + n)
+        self._progress(s, first + n - 1)
+
     def _write_after(self, s: Stream, n_scans: int) -> None:
-        """``maps/after_<N>/`` of every due N up to ``n_scans``: the stream's map holds the scans before N."""
+        """``maps/after_<N>/`` of every due N up to ``n_scans``: the stream's map holds the scans before N.
+        One that cannot be written is logged and counted (``map_write_errors``), and the run goes on."""
         while s.due and s.due[0] <= n_scans:
             n = s.due.pop(0)
             folder = self.ctx.out_dir / "maps" / f"after_{n}"
-            folder.mkdir(parents=True, exist_ok=True)
-            logodds, observed, origin = self._dense(s.grid)
             name = s.name if len(self.robots) == 1 else f"{s.name}.{s.robot}"
-            save_npz(folder / f"{name}.npz", logodds, observed, self.config.resolution, origin)
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                logodds, observed, origin = self._dense(s.grid)
+                save_npz(folder / f"{name}.npz", logodds, observed, self.config.resolution, origin)
+            except OSError as exc:
+                self.map_write_errors += 1
+                self.ctx.log.error("cannot write %s: %s", folder / f"{name}.npz", exc)
 
     def _progress(self, s: Stream, seq: int) -> None:
         """Tell the simulator the last scan of the robot every stream of it has processed (at most
@@ -568,6 +581,7 @@ class GridNode(Node):
             out[name] = m
         refused = self._refused_copy() if hasattr(self, "refused") else {}
         return {"streams": out, "grids": {self.ctx.name: {"checkpoints": getattr(self, "checkpoints", 0),
+                                                          "map_write_errors": getattr(self, "map_write_errors", 0),
                                                           "restored_from_seq": getattr(self, "restored_from", None),
                                                           "refused_streams": refused}}}
 

@@ -17,12 +17,10 @@ from irmap.framework.manifest import load_manifest
 from irmap.framework.mapping.world import dump_world, random_world
 from irmap.learners_onnx.contract import load_model
 from irmap.learners_onnx.evaluate import MODELS_DIR
-from irmap.learners_onnx.protocol import (EVAL_SIM_SEED, EVAL_WORLD_SEED, Arena, ProtocolError, check_unseen,
-                                          mean_ci, parse_worlds, scans_of, seen_arenas)
+from irmap.learners_onnx.protocol import (EVAL_SIM_SEED, EVAL_WORLD_SEED, MAX_ARENAS, MAX_SEEDS, Arena,
+                                          ProtocolError, check_unseen, mean_ci, parse_worlds, scans_of, seen_arenas)
 
 REPO = Path(__file__).resolve().parents[2]
-#: the protocol's arenas and runs this test vouches for (a protocol of 1000 arenas x 10 seeds)
-VOUCHED_ARENAS, VOUCHED_RUNS = 1000, 10_000
 
 
 def training_seeds() -> tuple[set[int], set[int]]:
@@ -44,8 +42,8 @@ def training_seeds() -> tuple[set[int], set[int]]:
 def test_the_evaluation_arenas_and_seeds_are_disjoint_from_every_training_and_tuning_one():
     arenas, sims = training_seeds()
     assert arenas and sims
-    assert not arenas & set(range(EVAL_WORLD_SEED, EVAL_WORLD_SEED + VOUCHED_ARENAS))
-    assert not sims & set(range(EVAL_SIM_SEED, EVAL_SIM_SEED + VOUCHED_RUNS))
+    assert not arenas & set(range(EVAL_WORLD_SEED, EVAL_WORLD_SEED + MAX_ARENAS))
+    assert not sims & set(range(EVAL_SIM_SEED, EVAL_SIM_SEED + MAX_SEEDS * MAX_ARENAS))
     # and by what the shipped models say of themselves: every arena they name is a training square or one of those
     models = {p.stem: load_model(p) for p in sorted(MODELS_DIR.glob("*.onnx"))}
     named = set().union(*(seen_arenas(m) for m in models.values()))
@@ -61,10 +59,18 @@ def test_an_arena_a_model_was_trained_on_is_refused_by_name_and_by_content(tmp_p
     with pytest.raises(ProtocolError) as err:
         check_unseen(parse_worlds([str(renamed)], tmp_path), nn_plus)
     assert "nn_plus was trained or tuned on random_2, the same arena as innocent" in str(err.value)
-    named = tmp_path / "random_1.yaml"
-    named.write_text(dump_world(random_world(1)))
-    with pytest.raises(ProtocolError, match="nn_plus was trained or tuned on random_1"):
+    named = tmp_path / "random_1.yaml"  # another arena under a training arena's name
+    named.write_text(dump_world(random_world(999_999).model_copy(update={"name": "random_1"})))
+    with pytest.raises(ProtocolError) as err:
         check_unseen([Arena("random_1", named)], nn_plus)
+    assert "nn_plus was trained or tuned on random_1" in str(err.value) and "the same arena" not in str(err.value)
+    moved = tmp_path / "moved.yaml"  # a training arena with another start pose is still that arena
+    moved.write_text(dump_world(random_world(3).model_copy(update={"name": "moved", "start": random_world(4).start})))
+    with pytest.raises(ProtocolError, match="random_3, the same arena as moved"):
+        check_unseen(parse_worlds([str(moved)], tmp_path), nn_plus)
+    twice = parse_worlds(["random:1"], tmp_path)
+    with pytest.raises(ProtocolError, match="is the same arena as"):
+        check_unseen(twice + [Arena("again", twice[0].path)], nn_plus)
     with pytest.raises(ProtocolError, match="random:N with N >= 1"):
         parse_worlds(["random:0"], tmp_path)
 
@@ -125,3 +131,8 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
     assert main(argv[:-1]) == 0
     assert re.search(r"reused .*scores\.json", capsys.readouterr().err)
     assert sorted(p.stat().st_mtime_ns for p in (out / "runs").rglob("logs/*")) == logs
+
+
+def test_protocol_options_without_worlds_are_refused_not_ignored(capsys):
+    assert main(["evaluate", "--lengths", "60", "120"]) == 2
+    assert "--lengths and --seeds belong to the protocol: give --worlds too" in capsys.readouterr().err
