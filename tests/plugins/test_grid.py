@@ -171,3 +171,54 @@ def test_a_learner_stream_not_in_the_grids_learners_is_refused_once_counted_and_
     assert "grid refused stream k3/ism/rogue: not in grid.learners, its patches are not mapped" in events, events
     assert any(re.fullmatch(r"classic: serving model classic-[0-9a-f]{16} from scan 0", e) for e in events), events
     assert not [e for e in events if e.startswith("rogue:")], events
+
+
+def test_maps_after_n_scans_hold_exactly_the_scans_before_n_even_when_a_loss_crosses_n(tmp_path):
+    """``maps_after`` (irmap evaluate --worlds): the map after N scans is written when the stream passes N, by a
+    patch or by scans given up as lost; a stand-in bus (the grid's arithmetic, not the transport)."""
+    import logging
+
+    from fakebus import FakeBus, deliver
+
+    from irmap.framework.mapping.occupancy import TiledGrid, load_npz
+    from irmap.framework.messages import IsmPatch
+    from irmap.framework.node import NodeContext
+    from irmap.plugins.grid import Config, GridNode
+
+    rng = np.random.default_rng(7)
+
+    def patch(seq: int) -> IsmPatch:
+        cells = rng.integers(-40, 40, size=(50, 2)).astype(np.int32)
+        return IsmPatch(robot="k3", seq=seq, learner="nn", model_hash="0" * 16, resolution=0.025, cells=cells,
+                        logodds=rng.normal(size=50).astype(np.float32))
+
+    bus = FakeBus()
+    ctx = NodeContext(session="s", name="grid", kind="grid", bus=bus, out_dir=tmp_path, log=logging.getLogger("t"))
+    node = GridNode(ctx, Config(learners=["nn"], maps_after=[3, 6, 50]))
+    node.setup()
+    patches = [patch(seq) for seq in range(4)]
+    for p in patches:
+        deliver(bus, p)
+    ctx.poll()
+    stream = node.streams[("k3", "nn")]
+    node._on_lost(stream, 4, 3)  # scans 4, 5, 6 given up (what the ordered stream does after its replay tries)
+    node.checkpoint()  # then the grid dies without closing: its restart resumes after scan 6
+    again = GridNode(NodeContext(session="s", name="grid", kind="grid", bus=FakeBus(), out_dir=tmp_path,
+                                 log=logging.getLogger("t")), Config(learners=["nn"], maps_after=[3, 6, 50]))
+    again.setup()
+    assert again.restored_from == 6 and again.streams[("k3", "nn")].due == [50]
+    again.close()
+
+    def expected(n: int):
+        g = TiledGrid(0.025)
+        for p in patches[:n]:
+            g.integrate(p.cells, p.logodds)
+        return node._dense(g)
+
+    for n, upto in ((3, 3), (6, 4)):  # after 6 scans: 0..3 integrated, 4 and 5 lost
+        got = load_npz(tmp_path / "maps" / f"after_{n}" / "nn.npz")
+        want_l, want_o, want_origin = expected(upto)
+        assert np.array_equal(got.logodds, want_l) and np.array_equal(got.observed, want_o), n
+        assert tuple(got.origin) == tuple(want_origin)
+    assert not (tmp_path / "maps" / "after_50").exists()  # the run never got there
+    assert again.metrics()["grids"]["grid"]["map_write_errors"] == 0
