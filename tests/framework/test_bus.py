@@ -48,10 +48,12 @@ def test_liveliness_tokens_appear_and_vanish(router):
         node = Bus.client(router)
         node.declare_token("irmap/s/@node/grid")
         assert wait_until(lambda: ("irmap/s/@node/grid", True) in events)
-        assert watcher.alive("irmap/s/@node/*") == ["irmap/s/@node/grid"]
+        # the liveliness query agrees with the events; on a loaded machine one query came back empty (CI, two
+        # test workers), so it is asked until it agrees
+        assert wait_until(lambda: watcher.alive("irmap/s/@node/*") == ["irmap/s/@node/grid"])
         node.close()
         assert wait_until(lambda: ("irmap/s/@node/grid", False) in events)
-        assert watcher.alive("irmap/s/@node/*") == []
+        assert wait_until(lambda: watcher.alive("irmap/s/@node/*") == [])
 
 
 def test_queries_get_answers_and_errors(router):
