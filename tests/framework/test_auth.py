@@ -213,8 +213,9 @@ def test_an_intruder_without_the_credentials_gets_nothing_and_injects_nothing(tm
                 # (a session hears its own puts: those 20, and nothing else)
                 assert [k for k in heard if not k.endswith("/intruder")] == [] and len(heard) == 20
                 assert len(heard_inside) > 0  # the session was ticking meanwhile
-                alive = [node_of(k) for k in insider.alive(liveliness_key("auth1"))]
-                assert alive == ["counter", "ticker"]  # no grid2
+                # no grid2 (a liveliness query is asked until it answers: one may come back empty on a loaded machine)
+                wait_until(lambda: [node_of(k) for k in insider.alive(liveliness_key("auth1"))] == ["counter", "ticker"],
+                           what="the session's two nodes, and no grid2")
                 token.undeclare()
             # the same intruder, given the registry's credentials, is a client like the nodes (the control)
             with zenoh.open(raw_conf("client", endpoint, user, password)) as member:
@@ -226,7 +227,8 @@ def test_an_intruder_without_the_credentials_gets_nothing_and_injects_nothing(tm
                     mine, _ = codec.encode(Progress(robot="t", node="member", seq=i))
                     member.put("irmap/auth1/t/progress/member", mine, encoding=encoding)
                 wait_until(lambda: len(got) >= 10, what="samples for a client with credentials")
-                assert [node_of(k) for k in insider.alive(liveliness_key("auth1"))] == ["counter", "member", "ticker"]
+                wait_until(lambda: [node_of(k) for k in insider.alive(liveliness_key("auth1"))]
+                           == ["counter", "member", "ticker"], what="the member's token")
                 member_token.undeclare()
             assert seen_inside == []
             # `irmap nodes` finds the session and its credentials in the registry

@@ -251,7 +251,7 @@ def test_bad_payloads_are_counted_and_dropped_while_the_node_goes_on(tmp_path):
                         w.status["counter"].received + w.status["counter"].rejected >= 60 else None,
                         what="counter status")
         assert st.rejected == 50 and st.received == 10 and st.extra["counted"] == 10
-        assert "counter" in w.alive()
+        wait_until(lambda: "counter" in w.alive(), what="counter alive")
     finally:
         w.close()
         rc = stop(proc)
