@@ -217,14 +217,10 @@ class NodeContext:
         if cls.replayable:
             if batch:
                 with self._send_lock:
-                    # before the ring has it (_held_from); the lowest held, should a restarted publisher go back
+                    # before the ring has it (_held_from); the lowest held, should a restarted publisher go back.
+                    # Should _keep fail, the mark stays until this key's next batch is sent, which clears it
                     self._held_from[key] = min(self._held_from.get(key, msg.seq), msg.seq)
-                    try:
-                        self._keep(key, msg.seq, payload, encoding)
-                    except BaseException:
-                        if key not in self._batches:  # nothing of the key held after all
-                            self._held_from.pop(key, None)
-                        raise
+                    self._keep(key, msg.seq, payload, encoding)
                     entry = self._batches.setdefault(key, (cls, []))
                     self._traced(key, msg.seq)
                     entry[1].append(payload)

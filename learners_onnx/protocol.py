@@ -154,17 +154,19 @@ def check_unseen(arenas: list[Arena], models: dict[str, object], *, quiet: bool 
         if c in contents:
             problems.append(f"{a.name} is the same arena as {contents[c]}")
         contents.setdefault(c, a.name)
+    names = {a.name for a in arenas}
     for stream, model in models.items():
         for name in sorted(seen_arenas(model)):
-            if name in {a.name for a in arenas}:
+            if name in names:
                 problems.append(f"{stream} was trained or tuned on {name}")
                 continue
             world = _world_named(name)
+            same = None if world is None else contents.get(_content(world))
             if world is None:
                 info(f"warning: {stream} names its training or tuning arena {name}, which is neither random_K nor "
                      f"a shipped world: checked by name only", quiet=quiet)
-            elif _content(world) in contents:
-                problems.append(f"{stream} was trained or tuned on {name}, the same arena as {contents[_content(world)]}")
+            elif same is not None:
+                problems.append(f"{stream} was trained or tuned on {name}, the same arena as {same}")
     if problems:
         raise ProtocolError("an evaluation arena is one a model has seen", problems +
                             ["evaluate on arenas no model has seen: random:N (random_world(%d + k)) or other files"
@@ -180,19 +182,20 @@ def run_manifest(arena: Arena, duration: float, sim_seed: int, models: list[str]
     return manifest
 
 
-def arena_scores(npz: Path, truth) -> dict[str, float]:
-    """Equation (10) over every cell of the world, an unobserved one counted as p = 0.5 (log-odds 0)."""
-    from irmap.framework.mapping.occupancy import load_npz, map_fitness
+def arena_scores(dense, truth) -> dict[str, float]:
+    """Equation (10) over every cell of the world, an unobserved one counted as p = 0.5 (log-odds 0);
+    ``dense``: a map as :func:`~framework.mapping.occupancy.load_npz` reads it."""
+    from irmap.framework.mapping.occupancy import map_fitness
     from irmap.learners_onnx.evaluate import on_truth_lattice
 
-    logodds, observed, res, origin = load_npz(npz)
+    logodds, observed, res, origin = dense
     l, o = on_truth_lattice(logodds, observed, origin, res, truth)
     l = np.where(o, l, 0.0)
     m = map_fitness(l, np.ones_like(o), truth.origin, res, truth.lookup, truth.inside)
     return {"arena_all": m["fitness_all"], "arena_occupied": m["fitness_occupied"]}
 
 
-def error_split(npz: Path, truth) -> dict[str, float]:
+def error_split(dense, truth) -> dict[str, float]:
     """Where a map's "all" loses: the error on the free and on the occupied observed cells inside the world (each
     over every such cell, so that they add up to 1 - fitness_all), the part of it on the boundary cells (a free
     cell next to an occupied one or the other way round, 8-neighbours: where the surface lies is ambiguous by a
@@ -200,9 +203,9 @@ def error_split(npz: Path, truth) -> dict[str, float]:
     of the world's cells it observed."""
     from scipy.ndimage import binary_dilation
 
-    from irmap.framework.mapping.occupancy import dense_cells, load_npz, probability
+    from irmap.framework.mapping.occupancy import dense_cells, probability
 
-    logodds, observed, res, origin = load_npz(npz)
+    logodds, observed, res, origin = dense
     cells = dense_cells(observed, origin, res)
     prob = probability(np.asarray(logodds)[observed])
     keep = np.asarray(truth.inside(cells), dtype=bool).reshape(-1)
@@ -226,9 +229,10 @@ def error_split(npz: Path, truth) -> dict[str, float]:
 
 
 def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list[float]) -> dict:
-    """Every stream's scores at every length: {stream: {"<length>": {column: value}}}."""
+    """Every stream's scores at every length: {stream: {"<length>": {column: value}}}. Each map is read once,
+    the world's ground truth made once."""
+    from irmap.framework.mapping.occupancy import load_npz, map_fitness
     from irmap.framework.mapping.world import ground_truth, load_world
-    from irmap.learners_onnx.evaluate import score_stream
 
     world = load_world(world_path)
     truth = None
@@ -239,13 +243,12 @@ def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list
             npz = run_dir / "maps" / f"after_{scans_of(t)}" / f"{stream}.npz"
             if not npz.exists():
                 raise ProtocolError(f"{npz} is missing: the run did not reach {t:g} s", [f"see {run_dir / 'logs'}"])
-            s = score_stream(npz, world)
+            dense = load_npz(npz)
             if truth is None:
-                from irmap.framework.mapping.occupancy import load_npz
-
-                truth = ground_truth(world, load_npz(npz).resolution)
-            s.update(arena_scores(npz, truth))
-            s.update(error_split(npz, truth))
+                truth = ground_truth(world, dense.resolution)
+            s = map_fitness(dense.logodds, dense.observed, dense.origin, dense.resolution, truth.lookup, truth.inside)
+            s.update(arena_scores(dense, truth))
+            s.update(error_split(dense, truth))
             out[stream][f"{t:g}"] = {k: s[k] for k in (*COLUMNS, *DIAGNOSTICS, "cells_scored")}
     return out
 
@@ -427,23 +430,17 @@ def run_protocol(args) -> int:
             sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + k
             run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
             manifest = run_manifest(arena, duration, sim_seed, models, lengths)
-            # what the run's scores depend on beyond the manifest's paths: a retrained model, an edited world
-            manifest["inputs"] = {"models": {m: served[m].hash for m in models},
-                                  "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}
+            # what the run's maps depend on beyond the manifest's paths: a retrained model, an edited world
+            inputs = {"models": {m: served[m].hash for m in models},
+                      "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}
             scores_path = run_dir / "scores.json"
             done = json.loads(scores_path.read_text()) if scores_path.exists() else None
-            if done is not None and done.get("manifest") == manifest and done.get("scorer") != SCORER_VERSION:
-                info(f"{arena.name}, seed {sim_seed}: scored again from its maps (scorer {SCORER_VERSION})",
-                     quiet=args.quiet)
-                done = {**done, "scorer": SCORER_VERSION, "scores": score_run(run_dir, arena.path, streams, lengths)}
-                scores_path.write_text(json.dumps(_json_safe(done), indent=1))
-            elif done is None or done.get("manifest") != manifest:
+            if done is None or (done.get("manifest"), done.get("inputs")) != (manifest, inputs):
                 if run_dir.exists():
                     shutil.rmtree(run_dir)  # a run cut short: its checkpoints must not be taken up again
                 run_dir.mkdir(parents=True)
                 manifest_path = run_dir / "manifest.yaml"
-                manifest_path.write_text(yaml.safe_dump({k: v for k, v in manifest.items() if k != "inputs"},
-                                                        sort_keys=False))
+                manifest_path.write_text(yaml.safe_dump(manifest, sort_keys=False))
                 with stdout_elsewhere(quiet=True):
                     rc = launch(load_manifest(manifest_path), run_dir)
                 if rc != ExitCode.OK:
@@ -451,10 +448,15 @@ def run_protocol(args) -> int:
                           f"see {run_dir / 'logs'}", file=sys.stderr)
                     return rc
                 done = {"arena": arena.name, "world": str(arena.path), "sim_seed": sim_seed, "manifest": manifest,
-                        "scorer": SCORER_VERSION, "scores": score_run(run_dir, arena.path, streams, lengths)}
-                scores_path.write_text(json.dumps(_json_safe(done), indent=1))
-            else:
+                        "inputs": inputs}
+            elif done.get("scorer") == SCORER_VERSION:
                 info(f"{arena.name}, seed {sim_seed}: reused {scores_path}", quiet=args.quiet)
+            else:
+                info(f"{arena.name}, seed {sim_seed}: scored again from its maps (scorer {SCORER_VERSION})",
+                     quiet=args.quiet)
+            if done.get("scorer") != SCORER_VERSION:
+                done = {**done, "scorer": SCORER_VERSION, "scores": score_run(run_dir, arena.path, streams, lengths)}
+                scores_path.write_text(json.dumps(_json_safe(done), indent=1))
             runs.append(done)
             progress.update(1)
     agg = aggregate(runs, streams, lengths)
