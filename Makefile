@@ -63,9 +63,12 @@ $(BROWSER)/node_modules/.installed: $(BROWSER)/package.json $(BROWSER)/package-l
 
 browser: $(CHROMIUM) $(BROWSER)/node_modules/.installed
 
+# Two workers (pytest-xdist), each test file whole on one of them: the sessions of a file share its
+# module fixtures, and most tests wait on simulated or wall-clock time more than they compute.
+TEST_WORKERS ?= 2
 test: install-test browser
 	@$(NO_ANALYTICS)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # Rebuild the shipped learned models from scratch (datasets in out/models/,
 # models in learners_onnx/models/); deterministic: same bytes every time.

@@ -128,6 +128,8 @@ class DenialAudit:
 
     #: where zenoh-python writes its log
     FD = 1
+    #: how long :meth:`stop` waits for the pump to read what was written before it (it lags under load)
+    STOP_TIMEOUT_S = 60.0
 
     def __init__(self, first: Callable[[str, str, str], str] | None = None):
         self.first = first
@@ -194,7 +196,13 @@ class DenialAudit:
         with self._lock:
             return {h: dict(c) for h, c in self._counts.items()}
 
-    def stop(self) -> None:
+    def stop(self, timeout: float | None = None) -> None:
+        """Gives file descriptor 1 back once the pump has read, counted and passed on all written before.
+
+        The pump may lag behind the writers on a loaded machine; what it has not read yet when the
+        process ends is lost, counts and passed-on lines alike. So this waits for it, up to ``timeout``
+        seconds, and says on standard error when that was not enough.
+        """
         if self._saved is None:
             return
         sys.stdout.flush()
@@ -202,4 +210,8 @@ class DenialAudit:
         os.close(self._saved)
         self._saved = None
         if self._thread is not None:
-            self._thread.join(timeout=5.0)
+            timeout = self.STOP_TIMEOUT_S if timeout is None else timeout
+            self._thread.join(timeout=timeout)
+            if self._thread.is_alive():
+                print(f"irmap: the access-control audit had not read all of Zenoh's log after {timeout:g} s; "
+                      "its counts of refused messages may be short", file=sys.stderr, flush=True)
