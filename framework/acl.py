@@ -105,6 +105,8 @@ def access_control(session: str, hosts: dict[str, str], nodes_of: dict[str, list
 #: ``zenoh/src/net/routing/interceptor/access_control.rs``); nothing else is turned on
 ACL_LOG_FILTER = "zenoh::net::routing::interceptor::access_control=trace"
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")  # the log's colours
+#: where a Zenoh log record starts: its (coloured) timestamp, "2026-12-21T14:34:36.670322Z"
+_RECORD = re.compile(rb"(?:\x1b\[[0-9;]*m)*\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d")
 #: "<zid> on Interface(lo)+CertCommonName(robot)+... is ..." (the decisions made when a key is first seen)
 _SUBJECT = re.compile(r"([0-9a-f]{6,}) on \S*CertCommonName\(([^)]*)\)")
 #: one message refused: "Using cached result: <zid> is unauthorized to Put (ingress) on <key>"
@@ -138,11 +140,18 @@ class DenialAudit:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._saved: int | None = None
+        self._stdout_mode: dict | None = None
 
     def start(self) -> DenialAudit:
         import zenoh
 
         read, write = os.pipe()
+        # one write a line from Python too (PYTHONUNBUFFERED makes print write its newline apart), so that a
+        # Zenoh record does not land inside one of them
+        self._stdout_mode = None
+        if hasattr(sys.stdout, "reconfigure"):
+            self._stdout_mode = {"line_buffering": sys.stdout.line_buffering, "write_through": sys.stdout.write_through}
+            sys.stdout.reconfigure(line_buffering=True, write_through=False)
         self._saved = os.dup(self.FD)
         out = os.dup(self._saved)  # the pump's own: stop() closes _saved
         sys.stdout.flush()
@@ -167,10 +176,19 @@ class DenialAudit:
                     except OSError:
                         alive = False
 
+            carry = b""  # another writer's text that a Zenoh record cut into, waiting for the rest of its line
             for raw in pipe:
-                if b"interceptor::access_control" not in raw:
-                    write(raw)
+                at = raw.find(b"interceptor::access_control")
+                if at < 0:
+                    write(carry + raw)
+                    carry = b""
                     continue
+                # a record can land inside another writer's line (an unbuffered print writes its newline apart):
+                # the text before the record's start is that writer's, passed on with the rest of its line
+                starts = [m.start() for m in _RECORD.finditer(raw, 0, at)]
+                if starts and starts[-1] > 0:
+                    carry += raw[:starts[-1]]
+                    raw = raw[starts[-1]:]
                 said = self._note(_ANSI.sub(b"", raw).decode("utf-8", "replace"))
                 if said:  # to the real standard output: a write into the pipe could wait for this very thread
                     write(said.encode() + b"\n")
@@ -209,6 +227,8 @@ class DenialAudit:
         os.dup2(self._saved, self.FD)  # the pipe's last write end closes: the pump reads to its end
         os.close(self._saved)
         self._saved = None
+        if self._stdout_mode is not None and hasattr(sys.stdout, "reconfigure"):
+            sys.stdout.reconfigure(**self._stdout_mode)
         if self._thread is not None:
             timeout = self.STOP_TIMEOUT_S if timeout is None else timeout
             self._thread.join(timeout=timeout)

@@ -227,14 +227,16 @@ LAGGING_AUDIT_SCRIPT = r'''
 import os, sys, time
 from irmap.framework.acl import DenialAudit
 
-DECISION = b"zenoh::net::routing::interceptor::access_control: Using cached result: 0a1b2c3d is unauthorized to Put (ingress) on irmap/s/k3/ism/nn\n"
+DECISION = b"\x1b[2m2026-12-21T14:34:36.670322Z\x1b[0m TRACE zenoh::net::routing::interceptor::access_control: Using cached result: 0a1b2c3d is unauthorized to Put (ingress) on irmap/s/k3/ism/nn\n"
 
 def slow(host, message, key):  # a pump that lags behind the log, as on a loaded machine
     time.sleep(float(sys.argv[1]))
     return f"REFUSED {host} {message} {key}"
 
 audit = DenialAudit(slow).start()
+os.write(1, b"a line Zenoh cuts into")  # as an unbuffered print writes: its text, then its newline apart
 os.write(1, DECISION)
+os.write(1, b"\n")
 os.write(1, b"written before stop\n")
 audit.stop(timeout=None if sys.argv[2] == "None" else float(sys.argv[2]))
 print("COUNTS", audit.counts(), flush=True)
@@ -244,16 +246,18 @@ print("COUNTS", audit.counts(), flush=True)
 @pytest.mark.parametrize("lag, timeout, passed", [(6.0, None, True), (1.5, 0.2, False)])
 def test_the_audit_stops_after_its_pump_has_read_what_was_written_before(lag, timeout, passed):
     """Zenoh's log reaches the audit's pump through a pipe; a pump that lags (6 s here, longer than the 5 s
-    it was once given) still counts and passes on every line written before stop(); one that outlasts the
-    wait is said on standard error, not silently cut short."""
+    it was once given) still counts and passes on every line written before stop(), a line a Zenoh record cut
+    into included (whole, after the refusal); one that outlasts the wait is said on standard error, not
+    silently cut short."""
     args = [str(lag), "None" if timeout is None else str(timeout)]
     done = subprocess.run([sys.executable, "-c", LAGGING_AUDIT_SCRIPT, *args], capture_output=True, text=True, timeout=60,
                           env={k: v for k, v in os.environ.items() if k != "RUST_LOG"})
     assert done.returncode == 0, done.stderr
     if passed:
         lines = done.stdout.splitlines()
-        assert lines[:2] == ["REFUSED 0a1b2c3d Put irmap/s/k3/ism/nn", "written before stop"], done.stdout
-        assert lines[2] == "COUNTS {'0a1b2c3d': {'put irmap/s/k3/ism/nn': 1}}"
+        assert lines[:3] == ["REFUSED 0a1b2c3d Put irmap/s/k3/ism/nn", "a line Zenoh cuts into",
+                             "written before stop"], done.stdout
+        assert lines[3] == "COUNTS {'0a1b2c3d': {'put irmap/s/k3/ism/nn': 1}}"
         assert "audit had not read" not in done.stderr
     else:
         assert "the access-control audit had not read all of Zenoh's log after 0.2 s" in done.stderr
