@@ -80,6 +80,8 @@ test: install-test browser
 # nearest beam only, as its inputs must be near-independent), the square and six
 # generated arenas. Each model is then tuned (`irmap tune`: gain and dead zone of its
 # inverse sensor model) on the arenas it was trained in, never on the test arena.
+# Last, the map stage refined_plus (`irmap train-stage`): a learned model over nn_plus's
+# and classic's maps, trained on maps of the same arenas (learners_onnx/stage.py).
 IRMAP := $(BIN)/irmap
 SQUARE := deploy/worlds/train_square.yaml
 NN_PLUS_ARGS ?=
@@ -100,6 +102,8 @@ models: install-test
 	    $$([ $$l = nn ] && echo "$(NN_PLUS_ARGS)") --quiet --out learners_onnx/models/$${l}_plus.onnx && \
 	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx --data out/models/tune_plus.npz --quiet || exit 1; \
 	done
+	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 6 --seed 0 \
+	  --lengths 60 120 300 --runs out/models/stage --quiet --out learners_onnx/stages/refined_plus.onnx
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -53,6 +53,9 @@ def paper_row(stream: str):
 
 DEFAULT_MODELS = ["nb", "dt", "ada", "nn", "nb_plus", "dt_plus", "ada_plus", "nn_plus"]
 MODELS_DIR = Path(__file__).resolve().parent / "models"  # the shipped models, in the source tree or the wheel
+#: the shipped map stages (learners_onnx/stage.py), served by default where their inputs are in the session
+STAGES_DIR = Path(__file__).resolve().parent / "stages"
+DEFAULT_STAGES = ["refined_plus"]
 RANGE_MODEL = str(shipped("range_model.json"))
 #: Figure 9 panels per row.
 FIGURE_COLUMNS = 5
@@ -60,7 +63,31 @@ FIGURE_COLUMNS = 5
 _HARD = 100.0
 
 
-def build_manifest(world: str, duration: float, seed: int, models: list[str]) -> dict:
+def session_stages(given: list[str] | None, models: list[str]):
+    """The stages to serve, loaded: those given (each must find its inputs among the streams), or by default the
+    shipped ones whose inputs are all there."""
+    from irmap.framework.errors import ModelError
+    from irmap.learners_onnx.stage import load_stage
+
+    names = [n for n in DEFAULT_STAGES if (STAGES_DIR / f"{n}.onnx").exists()] if given is None else given
+    streams = {"classic", *models}
+    out = {}
+    for name in dict.fromkeys(names):
+        path = STAGES_DIR / f"{name}.onnx"
+        if not path.exists():
+            raise ModelError(f"no map stage {name} in {STAGES_DIR}", ["make it with `irmap train-stage` or "
+                                                                     "`make models`"])
+        stage = load_stage(path)
+        missing = [i for i in stage.inputs if i not in streams]
+        if missing and given is not None:
+            raise ModelError(f"the map stage {name} reads {', '.join(missing)}, not in the session",
+                             [f"add {' '.join(m for m in missing if m != 'classic')} to --models"])
+        if not missing:
+            out[name] = stage
+    return out
+
+
+def build_manifest(world: str, duration: float, seed: int, models: list[str], stages: list[str] = ()) -> dict:
     world = str(Path(world).resolve())  # the manifest lives in the output folder: its paths must not be relative
     learners = ["classic", *models]
     nodes: dict = {
@@ -72,6 +99,8 @@ def build_manifest(world: str, duration: float, seed: int, models: list[str]) ->
     for m in models:
         nodes[m] = {"kind": "onnx_learner", "config": {"model": str((MODELS_DIR / f"{m}.onnx").resolve())}}
     nodes["grid"] = {"kind": "grid", "config": {"learners": learners, "world": world}}
+    if stages:
+        nodes["grid"]["config"]["stages"] = [{"model": str((STAGES_DIR / f"{s}.onnx").resolve())} for s in stages]
     return {"session": "evaluate", "nodes": nodes}
 
 
@@ -97,7 +126,7 @@ def score_stream(npz: Path, world) -> dict:
             "cells_scored": soft["cells_scored"]}
 
 
-def evaluate_rows(out: Path, world_path: str, models: list[str]) -> list[dict]:
+def evaluate_rows(out: Path, world_path: str, models: list[str], stages: dict = {}) -> list[dict]:  # noqa: B006
     from irmap.learners_onnx.contract import load_model
     from irmap.framework.mapping.world import load_world
 
@@ -122,6 +151,13 @@ def evaluate_rows(out: Path, world_path: str, models: list[str]) -> list[dict]:
             row["ism"] = (f"gain {lm['gain']:g}" + (f", zone {zone[0]:.3f}..{zone[1]:g}" if zone else "")
                           + ("" if lm.get("ism_tuned") else " (untuned)")) if "gain" in lm else None
             row["step_median"], row["step_p99"] = lm.get("step_ms_median"), lm.get("step_ms_p99")
+        rows.append(row)
+    for name, stage in stages.items():  # a map stage: no per-scan step, no held-out MSE of cells in range
+        row = {"stream": name, "mse": None, "step_median": None, "step_p99": None,
+               "ism": f"map stage over {', '.join(stage.inputs)}"}
+        npz = out / "maps" / f"{name}.npz"
+        row.update(score_stream(npz, world) if npz.exists() else {})
+        row["coverage"] = (metrics.get("stages") or {}).get(name, {}).get("coverage")
         rows.append(row)
     return rows
 
@@ -268,9 +304,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                             ["for one session, give --duration and --seed instead"])
     out: Path = args.out
     models = list(dict.fromkeys(args.models))
+    stages = session_stages(args.stages, models)
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.yaml"
-    manifest_path.write_text(yaml.safe_dump(build_manifest(args.world, args.duration, args.seed, models),
+    manifest_path.write_text(yaml.safe_dump(build_manifest(args.world, args.duration, args.seed, models, list(stages)),
                                             sort_keys=False))
     # the session's log is how far it is, not the result: stderr (nowhere with --quiet); DIR/logs keeps it
     with stdout_elsewhere(quiet=args.quiet):
@@ -281,15 +318,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return rc
 
-    rows = evaluate_rows(out, args.world, models)
+    rows = evaluate_rows(out, args.world, models, stages)
     command = "irmap evaluate " + shlex.join(
         ["--world", args.world, "--duration", f"{args.duration:g}", "--seed", str(args.seed),
-         "--models", *models, "--out", str(out)])
+         "--models", *models, "--stages", *stages, "--out", str(out)])
     header = (f"World `{args.world}`, {args.duration:g} simulated s, seed {args.seed}; "
               f"command: `{command}`")
     text = table_markdown(rows, header)
     (out / "table2.md").write_text(text)
-    figure9(out, args.world, ["classic", *models], out / "figure9.png")
+    figure9(out, args.world, ["classic", *models, *stages], out / "figure9.png")
     if args.json:
         print(json.dumps(_json_report(args, out, models, rows, manifest_path, command), indent=2, allow_nan=False))
         return 0
@@ -343,6 +380,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
     p.add_argument("--models", nargs="+", default=DEFAULT_MODELS, metavar="NAME",
                    help=f"models in learners_onnx/models (default: {' '.join(DEFAULT_MODELS)})")
+    p.add_argument("--stages", nargs="*", default=None, metavar="NAME",
+                   help="map stages in learners_onnx/stages served by the grid beside the streams (default: the "
+                        f"shipped {' '.join(DEFAULT_STAGES)}, where its inputs are among the streams; --stages alone: "
+                        "none)")
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default out/evaluate)")
     p.add_argument("--json", action="store_true", help="print the results as JSON (the shape below) for scripts")
     g = p.add_argument_group("the evaluation protocol: many unseen arenas, several drive lengths and seeds")

@@ -125,7 +125,7 @@ def _content(world) -> str:
 
 def seen_arenas(model) -> set[str]:
     """The arenas a model names in its metadata: those it was trained on, and those its ISM was tuned on."""
-    names = set(filter(None, model.metadata.trained_on.split(",")))
+    names = set(filter(None, model.meta.get("irmap.trained_on", "").split(",")))
     tuned = json.loads(model.meta.get("irmap.ism", "{}")).get("tuned_on", "")
     return names | set(filter(None, tuned.split(",")))
 
@@ -173,10 +173,11 @@ def check_unseen(arenas: list[Arena], models: dict[str, object], *, quiet: bool 
                              % EVAL_WORLD_SEED])
 
 
-def run_manifest(arena: Arena, duration: float, sim_seed: int, models: list[str], lengths: list[float]) -> dict:
+def run_manifest(arena: Arena, duration: float, sim_seed: int, models: list[str], lengths: list[float],
+                 stages: list[str] = ()) -> dict:
     from irmap.learners_onnx.evaluate import build_manifest
 
-    manifest = build_manifest(str(arena.path), duration, sim_seed, models)
+    manifest = build_manifest(str(arena.path), duration, sim_seed, models, stages)
     manifest["session"] = "protocol"
     manifest["nodes"]["grid"]["config"]["maps_after"] = [scans_of(t) for t in lengths]
     return manifest
@@ -396,16 +397,50 @@ def _json_safe(v):
     return v
 
 
-def run_protocol(args) -> int:
-    """``irmap evaluate --worlds ...``: every run (reusing finished ones), then the table, JSON and figure."""
-    import shlex
+def ensure_run(arena: Arena, sim_seed: int, run_dir: Path, manifest: dict, inputs: dict, streams: list[str],
+               lengths: list[float], *, quiet: bool = False) -> dict | int:
+    """The scored run of ``manifest`` in ``run_dir`` (its ``scores.json``): reused when it is there with the same
+    manifest and inputs, scored again from its maps when an older scorer scored it, else launched afresh. A
+    failed launch is said on stderr and its exit code returned."""
     import sys
 
     from irmap.framework.launcher import launch
     from irmap.framework.manifest import load_manifest
-    from irmap.framework.progress import bar, info, stdout_elsewhere
+    from irmap.framework.progress import info, stdout_elsewhere
+
+    scores_path = run_dir / "scores.json"
+    done = json.loads(scores_path.read_text()) if scores_path.exists() else None
+    if done is None or (done.get("manifest"), done.get("inputs")) != (manifest, inputs):
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # a run cut short: its checkpoints must not be taken up again
+        run_dir.mkdir(parents=True)
+        manifest_path = run_dir / "manifest.yaml"
+        manifest_path.write_text(yaml.safe_dump(manifest, sort_keys=False))
+        with stdout_elsewhere(quiet=True):
+            rc = launch(load_manifest(manifest_path), run_dir)
+        if rc != ExitCode.OK:
+            print(f"error: the run of {arena.name}, seed {sim_seed} failed (exit code {rc}); "
+                  f"see {run_dir / 'logs'}", file=sys.stderr)
+            return int(rc)
+        done = {"arena": arena.name, "world": str(arena.path), "sim_seed": sim_seed, "manifest": manifest,
+                "inputs": inputs}
+    elif done.get("scorer") == SCORER_VERSION:
+        info(f"{arena.name}, seed {sim_seed}: reused {scores_path}", quiet=quiet)
+    else:
+        info(f"{arena.name}, seed {sim_seed}: scored again from its maps (scorer {SCORER_VERSION})", quiet=quiet)
+    if done.get("scorer") != SCORER_VERSION:
+        done = {**done, "scorer": SCORER_VERSION, "scores": score_run(run_dir, arena.path, streams, lengths)}
+        scores_path.write_text(json.dumps(_json_safe(done), indent=1))
+    return done
+
+
+def run_protocol(args) -> int:
+    """``irmap evaluate --worlds ...``: every run (reusing finished ones), then the table, JSON and figure."""
+    import shlex
+
+    from irmap.framework.progress import bar
     from irmap.learners_onnx.contract import load_model
-    from irmap.learners_onnx.evaluate import MODELS_DIR
+    from irmap.learners_onnx.evaluate import MODELS_DIR, session_stages
 
     out: Path = args.out
     models = list(dict.fromkeys(args.models))
@@ -420,8 +455,10 @@ def run_protocol(args) -> int:
     if len(arenas) > MAX_ARENAS:
         raise ProtocolError(f"--worlds gives {len(arenas)} arenas: {MAX_ARENAS} at most")
     served = {m: load_model(MODELS_DIR / f"{m}.onnx") for m in models}
+    stages = session_stages(args.stages, models)
+    served.update(stages)  # a stage names its training arenas as a model does
     check_unseen(arenas, served, quiet=args.quiet)
-    streams = ["classic", *models]
+    streams = ["classic", *models, *stages]
     duration = max(lengths)
     runs = []
     jobs = [(k, a, j) for k, a in enumerate(arenas) for j in range(seeds)]  # each arena with its seeds, in order
@@ -429,39 +466,19 @@ def run_protocol(args) -> int:
         for k, arena, j in jobs:
             sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + k
             run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
-            manifest = run_manifest(arena, duration, sim_seed, models, lengths)
+            manifest = run_manifest(arena, duration, sim_seed, models, lengths, list(stages))
             # what the run's maps depend on beyond the manifest's paths: a retrained model, an edited world
-            inputs = {"models": {m: served[m].hash for m in models},
+            inputs = {"models": {m: served[m].hash for m in served},
                       "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}
-            scores_path = run_dir / "scores.json"
-            done = json.loads(scores_path.read_text()) if scores_path.exists() else None
-            if done is None or (done.get("manifest"), done.get("inputs")) != (manifest, inputs):
-                if run_dir.exists():
-                    shutil.rmtree(run_dir)  # a run cut short: its checkpoints must not be taken up again
-                run_dir.mkdir(parents=True)
-                manifest_path = run_dir / "manifest.yaml"
-                manifest_path.write_text(yaml.safe_dump(manifest, sort_keys=False))
-                with stdout_elsewhere(quiet=True):
-                    rc = launch(load_manifest(manifest_path), run_dir)
-                if rc != ExitCode.OK:
-                    print(f"error: the run of {arena.name}, seed {sim_seed} failed (exit code {rc}); "
-                          f"see {run_dir / 'logs'}", file=sys.stderr)
-                    return rc
-                done = {"arena": arena.name, "world": str(arena.path), "sim_seed": sim_seed, "manifest": manifest,
-                        "inputs": inputs}
-            elif done.get("scorer") == SCORER_VERSION:
-                info(f"{arena.name}, seed {sim_seed}: reused {scores_path}", quiet=args.quiet)
-            else:
-                info(f"{arena.name}, seed {sim_seed}: scored again from its maps (scorer {SCORER_VERSION})",
-                     quiet=args.quiet)
-            if done.get("scorer") != SCORER_VERSION:
-                done = {**done, "scorer": SCORER_VERSION, "scores": score_run(run_dir, arena.path, streams, lengths)}
-                scores_path.write_text(json.dumps(_json_safe(done), indent=1))
+            done = ensure_run(arena, sim_seed, run_dir, manifest, inputs, streams, lengths, quiet=args.quiet)
+            if isinstance(done, int):
+                return done
             runs.append(done)
             progress.update(1)
     agg = aggregate(runs, streams, lengths)
     command = "irmap evaluate " + shlex.join(["--worlds", *args.worlds, "--lengths", *[f"{t:g}" for t in lengths],
-                                              "--seeds", str(seeds), "--models", *models, "--out", str(out)])
+                                              "--seeds", str(seeds), "--models", *models, "--stages", *stages,
+                                              "--out", str(out)])
     header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s; "
               f"command: `{command}`")
     text = table_markdown(agg, streams, lengths, header, len(runs))

@@ -296,14 +296,15 @@ def onnx_proba(session, x: np.ndarray, batch: int = 1 << 16) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
 
 
-def _with_metadata(data: bytes, props: dict[str, str], name: str) -> bytes:
+def _with_metadata(data: bytes, props: dict[str, str], name: str,
+                   doc: str = "irmap learned inverse sensor model (learners_onnx.train)") -> bytes:
     import onnx
 
     model = onnx.load_from_string(data)
     model.graph.name = f"irmap_{name}"  # skl2onnx names the graph with a random uuid
     del model.metadata_props[:]
     onnx.helper.set_model_props(model, props)
-    model.doc_string = "irmap learned inverse sensor model (learners_onnx.train)"
+    model.doc_string = doc
     return model.SerializeToString()
 
 

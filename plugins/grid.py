@@ -46,6 +46,7 @@ from __future__ import annotations
 import io
 import json
 import threading
+import time
 from typing import Annotated
 
 import numpy as np
@@ -60,10 +61,12 @@ from irmap.framework.replay import CHECKPOINT_LEAD, MAX_WINDOW
 from irmap.framework.statefile import node_state_dir, write_atomic
 from irmap.framework.png import write_png
 from irmap.plugins.map_image import map_rgb, side_by_side, truth_on
-from irmap.framework.mapping.occupancy import (DEFAULT_CLAMP, DEFAULT_TILE, TiledGrid, dense_cells, fuse, map_fitness,
-                                               save_npz, save_ros_map)
+from irmap.framework.mapping.occupancy import (DEFAULT_CLAMP, DEFAULT_TILE, DenseMap, TiledGrid, dense_cells, fuse,
+                                               load_npz, map_fitness, save_npz, save_ros_map)
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION, cell_bounds
 from irmap.framework.mapping.world import WorldFile
+from irmap.framework.paths import ValidFile
+from irmap.learners_onnx.stage import ServedStage, load_stage
 
 #: the extent (x0, y0, x1, y1, m) without a world or an ``extent``: 50 m x 50 m around the origin,
 #: 2000 x 2000 cells at 2.5 cm, a 20 MB snapshot at most
@@ -74,6 +77,25 @@ SNAPSHOT_BYTES_PER_CELL = 5
 CHECKPOINT_VERSION = 2
 #: the rejection reason of a patch of a learner stream the grid does not map
 UNKNOWN_LEARNER = "unknown_learner"
+
+
+def _check_stage(path) -> ServedStage:
+    from irmap.framework.errors import ModelError
+
+    try:
+        return load_stage(path)
+    except ModelError as exc:
+        raise ManifestError(exc.headline, exc.problems) from None
+
+
+class StageConfig(BaseModel):
+    """A map stage the grid serves (learners_onnx/stage.py): a learned model over its learners' maps."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: the stage file (``irmap train-stage``); its inputs must be among the grid's ``learners``
+    model: ValidFile(_check_stage, "map stage")
+    #: seconds between its live snapshots (it reads every input's whole map: dearer than a learner's)
+    every_s: Annotated[float, Field(gt=0, le=3600)] = 5.0
 
 
 class Config(BaseModel):
@@ -112,6 +134,27 @@ class Config(BaseModel):
     #: (``maps/after_<N>/<learner>.npz``; with several robots each robot's, ``<learner>.<robot>.npz``):
     #: one run gives the maps of several drive lengths (irmap evaluate --worlds)
     maps_after: list[Annotated[int, Field(ge=1)]] = Field(default_factory=list)
+    #: map stages, each written, published and scored as a stream of its own named by its model's
+    #: ``irmap.learner`` (``maps/<name>.npz``, ``maps/after_<N>/<name>.npz``, ``<robot>/map/<name>``)
+    stages: list[StageConfig] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _stages_read_learners(self) -> Config:
+        names = set(self.learners)
+        for k, st in enumerate(self.stages):
+            stage = _check_stage(st.model)
+            missing = [i for i in stage.inputs if i not in self.learners]
+            if missing:
+                raise ValueError(f"stages[{k}] ({stage.name}) reads the maps of {missing}, not in learners "
+                                 f"{self.learners}: add them to learners (and their nodes to the session)")
+            if stage.name in names:
+                raise ValueError(f"stages[{k}] is named {stage.name!r}, as a learner or another stage: a stream "
+                                 f"name is one map")
+            if abs(stage.params.resolution - self.resolution) > 1e-12:
+                raise ValueError(f"stages[{k}] ({stage.name}) was trained at {stage.params.resolution} m cells, "
+                                 f"the grid's resolution is {self.resolution}: give the stage's resolution")
+            names.add(stage.name)
+        return self
 
     @model_validator(mode="after")
     def _clamp_order(self) -> Config:
@@ -190,6 +233,8 @@ class GridNode(Node):
         self.runs = {r: Run() for r in self.robots}
         self.checkpoint_errors = 0
         self.map_write_errors = 0
+        self.stages = [load_stage(st.model, resolution=cfg.resolution) for st in cfg.stages]
+        self._stage_due = [0.0] * len(self.stages)  # monotonic time of each stage's next live snapshot
         self.truth = None
         if cfg.world is not None:
             from irmap.framework.mapping.world import ground_truth, load_world
@@ -381,6 +426,42 @@ class GridNode(Node):
             except OSError as exc:
                 self.map_write_errors += 1
                 self.ctx.log.error("cannot write %s: %s", folder / f"{name}.npz", exc)
+                continue
+            self._stages_after(folder, "" if len(self.robots) == 1 else f".{s.robot}")
+
+    def _stages_after(self, folder, suffix: str) -> None:
+        """Each stage's ``after_<N>`` map, from its inputs' files in ``folder``, once every input has written
+        its own (the files, not the live maps: those have moved on, and a restarted grid finds them there)."""
+        for stage in self.stages:
+            files = [folder / f"{i}{suffix}.npz" for i in stage.inputs]
+            if not all(f.exists() for f in files):
+                continue
+            target = folder / f"{stage.name}{suffix}.npz"
+            try:
+                m = stage.apply([load_npz(f) for f in files], tuple(self.config.clamp))
+                save_npz(target, m.logodds, m.observed, self.config.resolution, m.origin)
+            except OSError as exc:
+                self.map_write_errors += 1
+                self.ctx.log.error("cannot write %s: %s", target, exc)
+
+    def _stage_dense(self, stage: ServedStage, robot: str | None = None):
+        """A stage's current map, as :meth:`_dense` gives a learner's: over the fused maps, or one robot's."""
+        grids = [self._map(i) if robot is None else self.streams[(robot, i)].grid for i in stage.inputs]
+        res = self.config.resolution
+        maps = [DenseMap(l, o, res, np.asarray(origin)) for l, o, origin in map(self._dense, grids)]
+        m = stage.apply(maps, tuple(self.config.clamp))
+        return m.logodds, m.observed, tuple(float(v) for v in m.origin)
+
+    def _stage_views(self, robot: str | None = None,
+                     stages: list[ServedStage] | None = None) -> list[tuple[str, ServedStage, list[Stream], object]]:
+        """(bus robot, stage, its input streams, its dense map) per stage (of ``stages``, default all): over the
+        fused maps, or one robot's."""
+        out = []
+        for stage in self.stages if stages is None else stages:
+            streams = [st for i in stage.inputs
+                       for st in (self._of_learner(i) if robot is None else [self.streams[(robot, i)]])]
+            out.append((robot or self.config.robot, stage, streams, self._stage_dense(stage, robot)))
+        return out
 
     def _progress(self, s: Stream, seq: int) -> None:
         """Tell the simulator the last scan of the robot every stream of it has processed (at most
@@ -472,13 +553,24 @@ class GridNode(Node):
 
     def _on_map_query(self, key: str, _payload: bytes, robot: str | None = None) -> list[MapSnapshot]:
         learner = key.rsplit("/", 1)[-1]
-        return [self.snapshot(r, name, streams, self._dense(grid)) for r, name, streams, grid in self._maps(robot)
-                if learner in ("*", "**", name)]
+        out = [self.snapshot(r, name, streams, self._dense(grid)) for r, name, streams, grid in self._maps(robot)
+               if learner in ("*", "**", name)]
+        if any(learner in ("*", "**", st.name) for st in self.stages):
+            out += [self.snapshot(r, st.name, streams, dense) for r, st, streams, dense in self._stage_views(robot)
+                    if learner in ("*", "**", st.name)]
+        return out
 
     def _publish_snapshots(self) -> None:
-        views = self._maps() + [m for r in (self.robots if self._per_robot else ()) for m in self._maps(r)]
-        for robot, learner, streams, grid in views:
-            dense = self._dense(grid)  # once per map and tick: the snapshot and its score share it
+        views = [(robot, learner, streams, self._dense(grid)) for robot, learner, streams, grid in
+                 self._maps() + [m for r in (self.robots if self._per_robot else ()) for m in self._maps(r)]]
+        now = time.monotonic()
+        due = [st for k, st in enumerate(self.stages) if now >= self._stage_due[k]]  # each at its own pace
+        for k, st in enumerate(self.stages):
+            if st in due:
+                self._stage_due[k] = now + self.config.stages[k].every_s
+        for robot in [None, *(self.robots if self._per_robot else ())] if due else ():
+            views += [(r, st.name, streams, dense) for r, st, streams, dense in self._stage_views(robot, due)]
+        for robot, learner, streams, dense in views:  # the dense map once per map and tick: snapshot and score
             self.ctx.publish(self.snapshot(robot, learner, streams, dense), lossless=False)
             q = self._fitness(dense)
             if q and np.isfinite(q["fitness_all"]) and np.isfinite(q["fitness_occupied"]):
@@ -514,18 +606,20 @@ class GridNode(Node):
         if not getattr(self, "streams", None):
             return
         for name in self.config.learners:
-            self._save(maps / name, self._map(name), ros=True)
+            self._save(maps / name, self._dense(self._map(name)), ros=True)
             if len(self.robots) > 1:
                 for r in self.robots:  # each robot's own map beside the fused one
-                    self._save(maps / f"{name}.{r}", self.streams[(r, name)].grid, ros=False)
+                    self._save(maps / f"{name}.{r}", self._dense(self.streams[(r, name)].grid), ros=False)
+        for _, stage, _, dense in self._stage_views():
+            self._save(maps / stage.name, dense, ros=True)
         self.ctx.log.info("maps written to %s", maps)
         for learner, n in sorted(self._refused_copy().items()):
             self.ctx.log.warning("refused stream %s: %d patches dropped, not in %s.learners",
                                  learner, n, self.ctx.name)
 
-    def _save(self, stem, grid: TiledGrid, ros: bool) -> None:
+    def _save(self, stem, dense, ros: bool) -> None:
         """``stem.npz``, ``stem.png`` (the map beside the ground truth) and, with ``ros``, the ROS map_server pair."""
-        logodds, observed, origin = self._dense(grid)
+        logodds, observed, origin = dense
         res = self.config.resolution
         save_npz(stem.with_name(stem.name + ".npz"), logodds, observed, res, origin)
         if not observed.any():
@@ -579,8 +673,12 @@ class GridNode(Node):
                     part.update(self._fitness(self._dense(s.grid)))
                     m["robots"][s.robot] = part
             out[name] = m
+        stages = {}
+        for _, stage, streams, dense in (self._stage_views() if getattr(self, "streams", None) else ()):
+            stages[stage.name] = {"inputs": stage.inputs, "model_hash": stage.hash,
+                                  "cells_observed": int(np.count_nonzero(dense[1])), **self._fitness(dense)}
         refused = self._refused_copy() if hasattr(self, "refused") else {}
-        return {"streams": out, "grids": {self.ctx.name: {"checkpoints": getattr(self, "checkpoints", 0),
+        return {**({"stages": stages} if stages else {}), "streams": out, "grids": {self.ctx.name: {"checkpoints": getattr(self, "checkpoints", 0),
                                                           "map_write_errors": getattr(self, "map_write_errors", 0),
                                                           "restored_from_seq": getattr(self, "restored_from", None),
                                                           "refused_streams": refused}}}

@@ -1,0 +1,207 @@
+"""``irmap train-stage``: train a map stage (learners_onnx/stage.py) on maps of training arenas.
+
+1. **Drives.** The stage's input learners map each training arena (the square and
+   ``random_world(seed + k)``, k = 1..N, as ``irmap dataset`` numbers them) in one
+   session of the longest ``--lengths``, simulator seed ``STAGE_SIM_SEED + k``
+   (disjoint from the datasets' and the evaluation protocol's); the grid writes
+   every input's map after each length (``maps_after``). Finished drives in
+   ``--runs`` are reused.
+2. **Rows.** Every observed cell of every (arena, length) map inside the world,
+   its features as the contract says, its label the ground truth.
+3. **Fit.** A ``HistGradientBoostingClassifier`` (seeded, one thread), first on
+   all arenas but the last ``HOLDOUT``; on those, the ``threshold`` and ``gain``
+   that give the best mean all + occupied (equation 10, as ``irmap tune``
+   chooses); then again on every arena, exported with them to ONNX.
+
+The training arenas are the ones the learners were trained on: no evaluation
+arena is seen (``irmap evaluate --worlds`` refuses arenas any model, a stage
+included, names in ``irmap.trained_on``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from irmap.framework.errors import ExitCode
+
+#: simulator seed of training arena k's drive: beyond the protocol's (EVAL_SIM_SEED + 1000 j + k < 300000)
+STAGE_SIM_SEED = 300_000
+DEFAULT_LENGTHS = (60.0, 120.0, 300.0)
+DEFAULT_INPUTS = ("nn_plus", "classic")
+DEFAULT_NAME = "refined_plus"
+#: the last this many training arenas choose the threshold and gain
+HOLDOUT = 2
+THRESHOLDS = tuple(round(0.2 + 0.05 * k, 2) for k in range(11))  # 0.2 .. 0.7
+GAINS = (0.5, 1.0, 2.0, 4.0, 8.0)
+#: the boosted trees: a few hundred shallow trees (HistGradientBoostingClassifier's defaults otherwise)
+HGB = {"max_iter": 200, "learning_rate": 0.1, "early_stopping": False}
+SCALE = 10.0  # log-odds are read up to the grid's clamp
+
+
+def training_arenas(world: Path, n_random: int, seed: int, folder: Path):
+    """The square (``world``) and ``random_world(seed + k)``, k = 1..n, written to ``folder``."""
+    from irmap.framework.mapping.world import dump_world, load_world, random_world
+    from irmap.learners_onnx.protocol import Arena
+
+    arenas = [Arena(load_world(world).name, Path(world).resolve())]
+    folder.mkdir(parents=True, exist_ok=True)
+    for k in range(1, n_random + 1):
+        w = random_world(seed + k)
+        path = folder / f"{w.name}.yaml"
+        path.write_text(dump_world(w))
+        arenas.append(Arena(w.name, path.resolve()))
+    return arenas
+
+
+def map_rows(maps, params, truth) -> tuple[np.ndarray, np.ndarray]:
+    """The contract's rows of one (arena, length) and their labels, for the observed cells inside the world."""
+    from irmap.framework.mapping.occupancy import origin_cell
+    from irmap.learners_onnx.stage import common_lattice, window_features
+
+    L, O, origin = common_lattice(maps, params.resolution)
+    X, rc = window_features(L, O, params)
+    i0, j0 = origin_cell(origin, params.resolution)
+    cells = rc + np.array([i0, j0])
+    keep = np.asarray(truth.inside(cells), dtype=bool).reshape(-1)
+    return X[keep], np.asarray(truth.lookup(cells[keep]), dtype=bool).reshape(-1)
+
+
+def choose(p_maps: list[tuple[np.ndarray, np.ndarray]]) -> tuple[float, float, float]:
+    """The (threshold, gain) of the best mean all + occupied over the held-out maps, and that score."""
+    from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, fitness, probability
+
+    best = (-math.inf, THRESHOLDS[0], GAINS[0])
+    for t in THRESHOLDS:
+        for g in GAINS:
+            score = 0.0
+            for p, y in p_maps:
+                q = np.clip(p, 1e-6, 1 - 1e-6)
+                l = np.clip(g * (np.log(q / (1 - q)) - math.log(t / (1 - t))), *DEFAULT_CLAMP)
+                prob = probability(l)
+                score += fitness(prob, y) + fitness(prob[y], y[y])
+            score /= len(p_maps)
+            if score > best[0] + 1e-12:
+                best = (score, t, g)
+    return best[1], best[2], best[0]
+
+
+def fit(X: np.ndarray, y: np.ndarray, seed: int):
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # the same trees on any machine: one thread
+        return HistGradientBoostingClassifier(random_state=seed, **HGB).fit(X, y)
+
+
+def export(clf, params, meta: dict[str, str], path: Path) -> None:
+    from skl2onnx import convert_sklearn
+    from skl2onnx.common.data_types import FloatTensorType
+
+    from irmap.learners_onnx.stage import INPUT_NAME, STAGE_KEY
+    from irmap.learners_onnx.train import OPSET, _with_metadata
+
+    onx = convert_sklearn(clf, initial_types=[(INPUT_NAME, FloatTensorType([None, params.n_features]))],
+                          options={id(clf): {"zipmap": False}}, target_opset=OPSET)
+    data = _with_metadata(onx.SerializeToString(), {**meta, STAGE_KEY: params.model_dump_json()}, meta["irmap.learner"],
+                          doc="irmap map stage (learners_onnx.train_stage)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+
+
+def cmd_train_stage(args) -> int:
+    from irmap.framework.mapping.occupancy import PAPER_RESOLUTION, load_npz
+    from irmap.framework.mapping.robot import DEFAULT_ROBOT
+    from irmap.framework.mapping.world import ground_truth, load_world
+    from irmap.framework.progress import bar, info
+    from irmap.learners_onnx.contract import load_model
+    from irmap.learners_onnx.evaluate import MODELS_DIR
+    from irmap.learners_onnx.protocol import ProtocolError, ensure_run, run_manifest, scans_of
+    from irmap.learners_onnx.stage import StageParams, load_stage
+
+    inputs = list(dict.fromkeys(args.inputs))
+    models = [m for m in inputs if m != "classic"]
+    served = {m: load_model(MODELS_DIR / f"{m}.onnx") for m in models}
+    lengths = sorted({float(t) for t in args.lengths})
+    if not lengths or lengths[0] <= 0:
+        raise ProtocolError("--lengths: give positive simulated times, e.g. --lengths 60 120 300")
+    if args.random_worlds < HOLDOUT:
+        raise ProtocolError(f"--random-worlds {args.random_worlds}: give at least {HOLDOUT} (the last "
+                            f"{HOLDOUT} arenas choose the threshold and gain)")
+    arenas = training_arenas(args.world, args.random_worlds, args.seed, args.runs / "worlds")
+    params = StageParams(inputs=inputs, radius=args.radius, scale=SCALE, threshold=0.5, gain=1.0,
+                         resolution=PAPER_RESOLUTION)
+    rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
+    with bar(total=len(arenas), desc="stage drives", unit="arena", quiet=args.quiet, leave=True) as progress:
+        for k, arena in enumerate(arenas):
+            sim_seed = STAGE_SIM_SEED + k
+            run_dir = args.runs / "runs" / f"{arena.name}_s{sim_seed}"
+            manifest = run_manifest(arena, max(lengths), sim_seed, models, lengths)
+            manifest["session"] = "train-stage"
+            run_inputs = {"models": {m: served[m].hash for m in models}}
+            done = ensure_run(arena, sim_seed, run_dir, manifest, run_inputs, inputs, lengths, quiet=args.quiet)
+            if isinstance(done, int):
+                return done
+            truth = ground_truth(load_world(arena.path), params.resolution)
+            rows.append([map_rows([load_npz(run_dir / "maps" / f"after_{scans_of(t)}" / f"{i}.npz") for i in inputs],
+                                  params, truth) for t in lengths])
+            progress.update(1)
+    fit_part = [r for per in rows[:-HOLDOUT] for r in per]
+    X, y = np.concatenate([r[0] for r in fit_part]), np.concatenate([r[1] for r in fit_part])
+    info(f"fitting on {len(y)} cells of {len(arenas) - HOLDOUT} arenas ({y.mean():.3f} occupied)", quiet=args.quiet)
+    clf = fit(X, y, args.seed)
+    held = [(clf.predict_proba(Xh)[:, 1], yh) for per in rows[-HOLDOUT:] for Xh, yh in per]
+    threshold, gain, score = choose(held)
+    info(f"chosen on {', '.join(a.name for a in arenas[-HOLDOUT:])}: threshold {threshold}, gain {gain} "
+         f"(all + occupied {score:.4f})", quiet=args.quiet)
+    X, y = np.concatenate([r[0] for per in rows for r in per]), np.concatenate([r[1] for per in rows for r in per])
+    clf = fit(X, y, args.seed)
+    params = params.model_copy(update={"threshold": threshold, "gain": gain})
+    fit_report = {"cells": int(len(y)), "occupied": round(float(y.mean()), 6), "lengths_s": lengths,
+                  "sim_seeds": [STAGE_SIM_SEED + k for k in range(len(arenas))],
+                  "chosen_on": [a.name for a in arenas[-HOLDOUT:]], "chosen_score": round(score, 6),
+                  "input_models": {m: served[m].hash for m in models}, "hgb": HGB, "seed": args.seed}
+    meta = {"irmap.version": "1", "irmap.learner": args.name, "irmap.robot": DEFAULT_ROBOT,
+            "irmap.trained_on": ",".join(a.name for a in arenas), "irmap.stage_fit": json.dumps(fit_report)}
+    export(clf, params, meta, args.out)
+    stage = load_stage(args.out)  # what a grid will load: refused here, not in a session
+    info(f"wrote {args.out} (stage {stage.name}, hash {stage.hash})", quiet=args.quiet)
+    if args.json:
+        print(json.dumps({"out": str(args.out), "hash": stage.hash, "params": params.model_dump(), **fit_report}))
+    return ExitCode.OK
+
+
+TRAIN_STAGE_DESCRIPTION = __doc__.split("\n\n", 1)[0].split(": ", 1)[1] + """
+
+The stage reads the grid's maps of --inputs (learner streams; classic is the
+hand-written model) in a window of 2R + 1 cells around each observed cell and
+decides the cell again. Its file follows learners_onnx/stage.py's contract; a
+grid serves it with `stages: [{model: FILE}]` (docs/architecture.md)."""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from irmap.framework.paths import shipped
+
+    p = sub.add_parser("train-stage", help="train a map stage (a learned model over the maps) and export it as ONNX",
+                       description=TRAIN_STAGE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--name", default=DEFAULT_NAME, help=f"the stage's stream name (default {DEFAULT_NAME})")
+    p.add_argument("--inputs", nargs="+", default=list(DEFAULT_INPUTS), metavar="STREAM",
+                   help=f"the learner streams it reads: shipped models' names and classic "
+                        f"(default {' '.join(DEFAULT_INPUTS)})")
+    p.add_argument("--world", type=Path, default=shipped("worlds/train_square.yaml"),
+                   help="the first training arena (default the shipped train_square)")
+    p.add_argument("--random-worlds", type=int, default=6, metavar="N",
+                   help="and random_world(seed + k), k = 1..N (default 6: the learners' own)")
+    p.add_argument("--seed", type=int, default=0, help="arena and training seed (default 0)")
+    p.add_argument("--lengths", nargs="+", type=float, default=list(DEFAULT_LENGTHS), metavar="S",
+                   help="simulated seconds: one drive of the longest, a map after each (default 60 120 300)")
+    p.add_argument("--radius", type=int, default=2, help="the window's half width in cells (default 2: 5 x 5)")
+    p.add_argument("--runs", type=Path, default=Path("out/models/stage"),
+                   help="where the drives go; finished ones are reused (default out/models/stage)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    p.set_defaults(func=cmd_train_stage)
