@@ -81,7 +81,7 @@ test: install-test browser
 # generated arenas. Each model is then tuned (`irmap tune`: gain and dead zone of its
 # inverse sensor model) on the arenas it was trained in, never on the test arena.
 # Last, the map stage refined_plus (`irmap train-stage`): a learned model over nn_plus's
-# and classic's maps, trained on maps of the same arenas (learners_onnx/stage.py).
+# and classic's maps, trained on maps of the square and 24 generated arenas (learners_onnx/stage.py).
 IRMAP := $(BIN)/irmap
 SQUARE := deploy/worlds/train_square.yaml
 NN_PLUS_ARGS ?=
@@ -102,7 +102,7 @@ models: install-test
 	    $$([ $$l = nn ] && echo "$(NN_PLUS_ARGS)") --quiet --out learners_onnx/models/$${l}_plus.onnx && \
 	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx --data out/models/tune_plus.npz --quiet || exit 1; \
 	done
-	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 6 --seed 0 \
+	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 24 --seed 0 \
 	  --lengths 60 120 300 --runs out/models/stage --quiet --out learners_onnx/stages/refined_plus.onnx
 
 clean:

@@ -92,6 +92,11 @@ def summary_line(metrics: dict[str, Any]) -> str:
         if m.get("coverage") is not None:
             s += f", coverage {m['coverage']:.2f}"
         parts.append(s)
+    for stage, m in sorted((metrics.get("stages") or {}).items()):  # a map stage: scores, no scans
+        if m.get("fitness_all") is not None:
+            occ = m.get("fitness_occupied")
+            parts.append(f"{stage} (map stage): fitness all {m['fitness_all']:.4f} occupied "
+                         + (f"{occ:.4f}" if occ is not None else "n/a"))
     for grid, g in sorted((metrics.get("grids") or {}).items()):
         for learner, n in sorted((g.get("refused_streams") or {}).items()):
             parts.append(f"{learner}: refused by {grid}, not in its learners ({n} patches dropped)")

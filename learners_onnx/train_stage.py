@@ -9,7 +9,7 @@
 2. **Rows.** Every observed cell of every (arena, length) map inside the world,
    its features as the contract says, its label the ground truth.
 3. **Fit.** A ``HistGradientBoostingClassifier`` (seeded, one thread), first on
-   all arenas but the last ``HOLDOUT``; on those, the ``threshold`` and ``gain``
+   all arenas but the last fifth (``HOLDOUT`` at least); on those, the ``threshold`` and ``gain``
    that give the best mean all + occupied (equation 10, as ``irmap tune``
    chooses); then again on every arena, exported with them to ONNX.
 
@@ -34,9 +34,9 @@ STAGE_SIM_SEED = 300_000
 DEFAULT_LENGTHS = (60.0, 120.0, 300.0)
 DEFAULT_INPUTS = ("nn_plus", "classic")
 DEFAULT_NAME = "refined_plus"
-#: the last this many training arenas choose the threshold and gain
+#: the last fifth of the training arenas, and at least this many, choose the threshold and gain
 HOLDOUT = 2
-THRESHOLDS = tuple(round(0.2 + 0.05 * k, 2) for k in range(11))  # 0.2 .. 0.7
+THRESHOLDS = tuple(round(0.05 + 0.05 * k, 2) for k in range(14))  # 0.05 .. 0.7
 GAINS = (0.5, 1.0, 2.0, 4.0, 8.0)
 #: the boosted trees: a few hundred shallow trees (HistGradientBoostingClassifier's defaults otherwise)
 HGB = {"max_iter": 200, "learning_rate": 0.1, "early_stopping": False}
@@ -133,6 +133,7 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError(f"--random-worlds {args.random_worlds}: give at least {HOLDOUT} (the last "
                             f"{HOLDOUT} arenas choose the threshold and gain)")
     arenas = training_arenas(args.world, args.random_worlds, args.seed, args.runs / "worlds")
+    held_n = max(HOLDOUT, math.ceil(len(arenas) / 5))
     params = StageParams(inputs=inputs, radius=args.radius, scale=SCALE, threshold=0.5, gain=1.0,
                          resolution=PAPER_RESOLUTION)
     rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
@@ -150,20 +151,20 @@ def cmd_train_stage(args) -> int:
             rows.append([map_rows([load_npz(run_dir / "maps" / f"after_{scans_of(t)}" / f"{i}.npz") for i in inputs],
                                   params, truth) for t in lengths])
             progress.update(1)
-    fit_part = [r for per in rows[:-HOLDOUT] for r in per]
+    fit_part = [r for per in rows[:-held_n] for r in per]
     X, y = np.concatenate([r[0] for r in fit_part]), np.concatenate([r[1] for r in fit_part])
-    info(f"fitting on {len(y)} cells of {len(arenas) - HOLDOUT} arenas ({y.mean():.3f} occupied)", quiet=args.quiet)
+    info(f"fitting on {len(y)} cells of {len(arenas) - held_n} arenas ({y.mean():.3f} occupied)", quiet=args.quiet)
     clf = fit(X, y, args.seed)
-    held = [(clf.predict_proba(Xh)[:, 1], yh) for per in rows[-HOLDOUT:] for Xh, yh in per]
+    held = [(clf.predict_proba(Xh)[:, 1], yh) for per in rows[-held_n:] for Xh, yh in per]
     threshold, gain, score = choose(held)
-    info(f"chosen on {', '.join(a.name for a in arenas[-HOLDOUT:])}: threshold {threshold}, gain {gain} "
+    info(f"chosen on {', '.join(a.name for a in arenas[-held_n:])}: threshold {threshold}, gain {gain} "
          f"(all + occupied {score:.4f})", quiet=args.quiet)
     X, y = np.concatenate([r[0] for per in rows for r in per]), np.concatenate([r[1] for per in rows for r in per])
     clf = fit(X, y, args.seed)
     params = params.model_copy(update={"threshold": threshold, "gain": gain})
     fit_report = {"cells": int(len(y)), "occupied": round(float(y.mean()), 6), "lengths_s": lengths,
                   "sim_seeds": [STAGE_SIM_SEED + k for k in range(len(arenas))],
-                  "chosen_on": [a.name for a in arenas[-HOLDOUT:]], "chosen_score": round(score, 6),
+                  "chosen_on": [a.name for a in arenas[-held_n:]], "chosen_score": round(score, 6),
                   "input_models": {m: served[m].hash for m in models}, "hgb": HGB, "seed": args.seed}
     meta = {"irmap.version": "1", "irmap.learner": args.name, "irmap.robot": DEFAULT_ROBOT,
             "irmap.trained_on": ",".join(a.name for a in arenas), "irmap.stage_fit": json.dumps(fit_report)}
