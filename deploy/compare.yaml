@@ -68,9 +68,11 @@ nodes:
     config:
       learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
       world: worlds/test_unstructured.yaml
+      stages:                   # a learned model over nn_plus's and classic's maps: its own map, refined_plus
+        - model: ../learners_onnx/stages/refined_plus.onnx   # learners_onnx/stages/README.md
   rerun:
     kind: rerun
     restart: {policy: on-failure}
     config:
-      learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
+      learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus, refined_plus]
       world: worlds/test_unstructured.yaml

@@ -41,9 +41,11 @@ nodes:
     config:
       learners: [classic, nn, nn_plus]
       world: worlds/demo.yaml
+      stages:                   # a learned model over nn_plus's and classic's maps: its own map, refined_plus
+        - model: ../learners_onnx/stages/refined_plus.onnx   # learners_onnx/stages/README.md
   rerun:
     kind: rerun
     restart: {policy: on-failure}
     config:
-      learners: [classic, nn, nn_plus]
+      learners: [classic, nn, nn_plus, refined_plus]
       world: worlds/demo.yaml

@@ -140,7 +140,7 @@ class DenialAudit:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._saved: int | None = None
-        self._stdout_mode: dict | None = None
+        self._stdout_mode: tuple | None = None
 
     def start(self) -> DenialAudit:
         import zenoh
@@ -150,7 +150,8 @@ class DenialAudit:
         # Zenoh record does not land inside one of them
         self._stdout_mode = None
         if hasattr(sys.stdout, "reconfigure"):
-            self._stdout_mode = {"line_buffering": sys.stdout.line_buffering, "write_through": sys.stdout.write_through}
+            self._stdout_mode = (sys.stdout, {"line_buffering": sys.stdout.line_buffering,
+                                              "write_through": sys.stdout.write_through})
             sys.stdout.reconfigure(line_buffering=True, write_through=False)
         self._saved = os.dup(self.FD)
         out = os.dup(self._saved)  # the pump's own: stop() closes _saved
@@ -192,6 +193,7 @@ class DenialAudit:
                 said = self._note(_ANSI.sub(b"", raw).decode("utf-8", "replace"))
                 if said:  # to the real standard output: a write into the pipe could wait for this very thread
                     write(said.encode() + b"\n")
+            write(carry)  # a cut-into line whose rest never came
 
     def _note(self, line: str) -> str | None:
         subject = _SUBJECT.search(line)
@@ -227,8 +229,10 @@ class DenialAudit:
         os.dup2(self._saved, self.FD)  # the pipe's last write end closes: the pump reads to its end
         os.close(self._saved)
         self._saved = None
-        if self._stdout_mode is not None and hasattr(sys.stdout, "reconfigure"):
-            sys.stdout.reconfigure(**self._stdout_mode)
+        if self._stdout_mode is not None:  # the stream it reconfigured, whatever sys.stdout is now
+            stream, mode = self._stdout_mode
+            stream.reconfigure(**mode)
+            self._stdout_mode = None
         if self._thread is not None:
             timeout = self.STOP_TIMEOUT_S if timeout is None else timeout
             self._thread.join(timeout=timeout)

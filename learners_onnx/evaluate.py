@@ -78,6 +78,9 @@ def session_stages(given: list[str] | None, models: list[str]):
             raise ModelError(f"no map stage {name} in {STAGES_DIR}", ["make it with `irmap train-stage` or "
                                                                      "`make models`"])
         stage = load_stage(path)
+        if stage.name != name:
+            raise ModelError(f"{path} is the map stage {stage.name!r}, not {name!r}",
+                             [f"a shipped stage's file is named after its stream: rename it {stage.name}.onnx"])
         missing = [i for i in stage.inputs if i not in streams]
         if missing and given is not None:
             raise ModelError(f"the map stage {name} reads {', '.join(missing)}, not in the session",

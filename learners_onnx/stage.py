@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from irmap.framework.errors import ModelError
 from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, DenseMap, origin_cell
@@ -63,6 +63,9 @@ STAGE_VERSION = 1
 INPUT_NAME = "windows"
 OUTPUT_NAME = "probabilities"
 _P_EPS = 1e-6  # p is kept in [eps, 1 - eps] before its logit: a tree ensemble says 0 and 1
+#: cells decided per inference: bounds the feature matrix (about 6 MB at F = 100)
+CHUNK_ROWS = 16384
+_NAME = TypeAdapter(Name)
 
 
 class StageParams(BaseModel):
@@ -114,20 +117,28 @@ def common_lattice(maps: list[DenseMap], resolution: float) -> tuple[np.ndarray,
     return L, O, (J0 * resolution, I0 * resolution)
 
 
-def window_features(L: np.ndarray, O: np.ndarray, params: StageParams) -> tuple[np.ndarray, np.ndarray]:
-    """The contract's rows, float32[N, F], for the cells any input observed, and the (row, col) of each."""
+def _padded_planes(L: np.ndarray, O: np.ndarray, params: StageParams) -> np.ndarray:
     planes = np.empty((2 * len(L),) + L.shape[1:], np.float32)
     planes[0::2] = np.where(O, np.clip(L, -params.scale, params.scale) / params.scale, 0.0)
     planes[1::2] = O
-    r, c = np.nonzero(O.any(axis=0))
-    R, W = params.radius, params.width
-    pad = np.pad(planes, ((0, 0), (R, R), (R, R)))
-    X = np.empty((len(r), len(planes) * W * W), np.float32)
-    for p in range(len(planes)):
+    R = params.radius
+    return np.pad(planes, ((0, 0), (R, R), (R, R)))
+
+
+def _rows(pad: np.ndarray, r: np.ndarray, c: np.ndarray, params: StageParams) -> np.ndarray:
+    W = params.width
+    X = np.empty((len(r), len(pad) * W * W), np.float32)
+    for p in range(len(pad)):
         for a in range(W):
             for b in range(W):
                 X[:, p * W * W + a * W + b] = pad[p, r + a, c + b]
-    return X, np.stack([r, c], axis=1)
+    return X
+
+
+def window_features(L: np.ndarray, O: np.ndarray, params: StageParams) -> tuple[np.ndarray, np.ndarray]:
+    """The contract's rows, float32[N, F], for the cells any input observed, and the (row, col) of each."""
+    r, c = np.nonzero(O.any(axis=0))
+    return _rows(_padded_planes(L, O, params), r, c, params), np.stack([r, c], axis=1)
 
 
 @dataclass
@@ -154,13 +165,16 @@ class ServedStage:
         """The stage's map of ``maps`` (one per input, in ``inputs`` order, at the stage's resolution)."""
         res = self.params.resolution
         L, O, origin = common_lattice(maps, res)
-        X, rc = window_features(L, O, self.params)
-        p = np.clip(self.probabilities(X).astype(np.float64), _P_EPS, 1 - _P_EPS)
+        seen = O.any(axis=0)
+        r, c = np.nonzero(seen)
+        pad = _padded_planes(L, O, self.params)
         t = self.params.threshold
-        l = np.clip(self.params.gain * (np.log(p / (1 - p)) - np.log(t / (1 - t))), *clamp)
         out = np.zeros(L.shape[1:], np.float32)
-        out[rc[:, 0], rc[:, 1]] = l
-        return DenseMap(out, O.any(axis=0), res, origin)
+        for k in range(0, len(r), CHUNK_ROWS):  # a bounded feature matrix, however large the map
+            rr, cc = r[k:k + CHUNK_ROWS], c[k:k + CHUNK_ROWS]
+            p = np.clip(self.probabilities(_rows(pad, rr, cc, self.params)).astype(np.float64), _P_EPS, 1 - _P_EPS)
+            out[rr, cc] = np.clip(self.params.gain * (np.log(p / (1 - p)) - np.log(t / (1 - t))), *clamp)
+        return DenseMap(out, seen, res, origin)
 
 
 def load_stage(path: str | Path, *, resolution: float | None = None) -> ServedStage:
@@ -196,6 +210,12 @@ def load_stage(path: str | Path, *, resolution: float | None = None) -> ServedSt
     for key in ("irmap.learner", "irmap.trained_on", "irmap.robot"):
         if not meta.get(key):
             problems.append(f"metadata {key} missing or empty; {fix}")
+    if meta.get("irmap.learner"):
+        try:
+            _NAME.validate_python(meta["irmap.learner"])
+        except ValidationError:
+            problems.append(f"irmap.learner {meta['irmap.learner']!r} is not a stream name (lower-case letters, "
+                            f"digits, _ and -, 64 at most): it names the stage's maps and key; {fix}")
     ins, outs = session.get_inputs(), session.get_outputs()
     if [i.name for i in ins] != [INPUT_NAME]:
         problems.append(f"inputs are {[i.name for i in ins]}: the contract has one, {INPUT_NAME!r} float32 [N, F]")

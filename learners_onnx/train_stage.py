@@ -13,9 +13,11 @@
    that give the best mean all + occupied (equation 10, as ``irmap tune``
    chooses); then again on every arena, exported with them to ONNX.
 
-The training arenas are the ones the learners were trained on: no evaluation
-arena is seen (``irmap evaluate --worlds`` refuses arenas any model, a stage
-included, names in ``irmap.trained_on``).
+The training arenas are the square and ``random_1`` .. ``random_24`` by default:
+the six the ``_plus`` learners were trained on and 18 they have not seen (so the
+stage also learns from maps as a learner makes them on a new arena). No
+evaluation arena is among them: ``irmap evaluate --worlds`` refuses arenas any
+model, a stage included, names in ``irmap.trained_on``.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ STAGE_SIM_SEED = 300_000
 DEFAULT_LENGTHS = (60.0, 120.0, 300.0)
 DEFAULT_INPUTS = ("nn_plus", "classic")
 DEFAULT_NAME = "refined_plus"
+DEFAULT_RANDOM_WORLDS = 24
 #: the last fifth of the training arenas, and at least this many, choose the threshold and gain
 HOLDOUT = 2
 THRESHOLDS = tuple(round(0.05 + 0.05 * k, 2) for k in range(14))  # 0.05 .. 0.7
@@ -74,7 +77,12 @@ def map_rows(maps, params, truth) -> tuple[np.ndarray, np.ndarray]:
 def choose(p_maps: list[tuple[np.ndarray, np.ndarray]]) -> tuple[float, float, float]:
     """The (threshold, gain) of the best mean all + occupied over the held-out maps, and that score."""
     from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, fitness, probability
+    from irmap.learners_onnx.protocol import ProtocolError
 
+    p_maps = [(p, y) for p, y in p_maps if y.any()]  # a map with no occupied cell has no "occupied" score
+    if not p_maps:
+        raise ProtocolError("the held-out arenas' maps have no occupied cell observed: nothing to choose the "
+                            "threshold and gain on", ["give longer --lengths or more --random-worlds"])
     best = (-math.inf, THRESHOLDS[0], GAINS[0])
     for t in THRESHOLDS:
         for g in GAINS:
@@ -123,6 +131,23 @@ def cmd_train_stage(args) -> int:
     from irmap.learners_onnx.protocol import ProtocolError, ensure_run, run_manifest, scans_of
     from irmap.learners_onnx.stage import StageParams, load_stage
 
+    import hashlib
+
+    from pydantic import TypeAdapter, ValidationError
+
+    from irmap.framework.messages import Name
+
+    try:  # the training stack now, not after a quarter of an hour of drives
+        import skl2onnx  # noqa: F401
+        import sklearn  # noqa: F401
+    except ImportError as exc:
+        raise ProtocolError(f"irmap train-stage needs the training stack ({exc.name} is missing)",
+                            ['install it: .venv/bin/pip install -e ".[train]"']) from None
+    try:
+        TypeAdapter(Name).validate_python(args.name)
+    except ValidationError:
+        raise ProtocolError(f"--name {args.name!r}: a stream name is lower-case letters, digits, _ and - "
+                            "(64 at most), e.g. refined_plus") from None
     inputs = list(dict.fromkeys(args.inputs))
     models = [m for m in inputs if m != "classic"]
     served = {m: load_model(MODELS_DIR / f"{m}.onnx") for m in models}
@@ -134,8 +159,13 @@ def cmd_train_stage(args) -> int:
                             f"{HOLDOUT} arenas choose the threshold and gain)")
     arenas = training_arenas(args.world, args.random_worlds, args.seed, args.runs / "worlds")
     held_n = max(HOLDOUT, math.ceil(len(arenas) / 5))
-    params = StageParams(inputs=inputs, radius=args.radius, scale=SCALE, threshold=0.5, gain=1.0,
-                         resolution=PAPER_RESOLUTION)
+    try:
+        params = StageParams(inputs=inputs, radius=args.radius, scale=SCALE, threshold=0.5, gain=1.0,
+                             resolution=PAPER_RESOLUTION)
+    except ValidationError as exc:
+        raise ProtocolError("--inputs or --radius cannot make a stage",
+                            [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()] +
+                            ["give 1 to 8 stream names and a radius of 0 to 8"]) from None
     rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
     with bar(total=len(arenas), desc="stage drives", unit="arena", quiet=args.quiet, leave=True) as progress:
         for k, arena in enumerate(arenas):
@@ -143,7 +173,9 @@ def cmd_train_stage(args) -> int:
             run_dir = args.runs / "runs" / f"{arena.name}_s{sim_seed}"
             manifest = run_manifest(arena, max(lengths), sim_seed, models, lengths)
             manifest["session"] = "train-stage"
-            run_inputs = {"models": {m: served[m].hash for m in models}}
+            # what the drive's maps depend on beyond its manifest's paths: a retrained model, an edited world
+            run_inputs = {"models": {m: served[m].hash for m in models},
+                          "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}
             done = ensure_run(arena, sim_seed, run_dir, manifest, run_inputs, inputs, lengths, quiet=args.quiet)
             if isinstance(done, int):
                 return done
@@ -180,8 +212,9 @@ TRAIN_STAGE_DESCRIPTION = __doc__.split("\n\n", 1)[0].split(": ", 1)[1] + """
 
 The stage reads the grid's maps of --inputs (learner streams; classic is the
 hand-written model) in a window of 2R + 1 cells around each observed cell and
-decides the cell again. Its file follows learners_onnx/stage.py's contract; a
-grid serves it with `stages: [{model: FILE}]` (docs/architecture.md)."""
+decides the cell again. Its file follows the contract of
+learners_onnx/stages/README.md; a grid serves it with `stages: [{model: FILE}]`
+(docs/architecture.md). About 15 minutes for the default 25 arenas on 2 cores."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -195,8 +228,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"(default {' '.join(DEFAULT_INPUTS)})")
     p.add_argument("--world", type=Path, default=shipped("worlds/train_square.yaml"),
                    help="the first training arena (default the shipped train_square)")
-    p.add_argument("--random-worlds", type=int, default=6, metavar="N",
-                   help="and random_world(seed + k), k = 1..N (default 6: the learners' own)")
+    p.add_argument("--random-worlds", type=int, default=DEFAULT_RANDOM_WORLDS, metavar="N",
+                   help=f"and random_world(seed + k), k = 1..N (default {DEFAULT_RANDOM_WORLDS}: the _plus "
+                        "learners' six and more they have not seen)")
     p.add_argument("--seed", type=int, default=0, help="arena and training seed (default 0)")
     p.add_argument("--lengths", nargs="+", type=float, default=list(DEFAULT_LENGTHS), metavar="S",
                    help="simulated seconds: one drive of the longest, a map after each (default 60 120 300)")

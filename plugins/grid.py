@@ -444,23 +444,29 @@ class GridNode(Node):
                 self.map_write_errors += 1
                 self.ctx.log.error("cannot write %s: %s", target, exc)
 
-    def _stage_dense(self, stage: ServedStage, robot: str | None = None):
-        """A stage's current map, as :meth:`_dense` gives a learner's: over the fused maps, or one robot's."""
-        grids = [self._map(i) if robot is None else self.streams[(robot, i)].grid for i in stage.inputs]
+    def _stage_dense(self, stage: ServedStage, robot: str | None = None, dense_of: dict | None = None):
+        """A stage's current map, as :meth:`_dense` gives a learner's: over the fused maps, or one robot's
+        (``dense_of``: the inputs' dense maps where they are made already, by learner)."""
+        dense_of = dense_of or {}
         res = self.config.resolution
-        maps = [DenseMap(l, o, res, np.asarray(origin)) for l, o, origin in map(self._dense, grids)]
+        maps = []
+        for i in stage.inputs:
+            if i not in dense_of:
+                dense_of[i] = self._dense(self._map(i) if robot is None else self.streams[(robot, i)].grid)
+            l, o, origin = dense_of[i]
+            maps.append(DenseMap(l, o, res, np.asarray(origin)))
         m = stage.apply(maps, tuple(self.config.clamp))
         return m.logodds, m.observed, tuple(float(v) for v in m.origin)
 
-    def _stage_views(self, robot: str | None = None,
-                     stages: list[ServedStage] | None = None) -> list[tuple[str, ServedStage, list[Stream], object]]:
+    def _stage_views(self, robot: str | None = None, stages: list[ServedStage] | None = None,
+                     dense_of: dict | None = None) -> list[tuple[str, ServedStage, list[Stream], object]]:
         """(bus robot, stage, its input streams, its dense map) per stage (of ``stages``, default all): over the
         fused maps, or one robot's."""
         out = []
         for stage in self.stages if stages is None else stages:
             streams = [st for i in stage.inputs
                        for st in (self._of_learner(i) if robot is None else [self.streams[(robot, i)]])]
-            out.append((robot or self.config.robot, stage, streams, self._stage_dense(stage, robot)))
+            out.append((robot or self.config.robot, stage, streams, self._stage_dense(stage, robot, dense_of)))
         return out
 
     def _progress(self, s: Stream, seq: int) -> None:
@@ -563,19 +569,25 @@ class GridNode(Node):
     def _publish_snapshots(self) -> None:
         views = [(robot, learner, streams, self._dense(grid)) for robot, learner, streams, grid in
                  self._maps() + [m for r in (self.robots if self._per_robot else ()) for m in self._maps(r)]]
+        stage_names = {st.name: st.inputs for st in self.stages}
         now = time.monotonic()
         due = [st for k, st in enumerate(self.stages) if now >= self._stage_due[k]]  # each at its own pace
         for k, st in enumerate(self.stages):
             if st in due:
                 self._stage_due[k] = now + self.config.stages[k].every_s
         for robot in [None, *(self.robots if self._per_robot else ())] if due else ():
-            views += [(r, st.name, streams, dense) for r, st, streams, dense in self._stage_views(robot, due)]
+            bus_robot = robot or self.config.robot
+            made = {learner: dense for r, learner, _, dense in views if r == bus_robot}  # not densified twice
+            views += [(r, st.name, streams, dense) for r, st, streams, dense in self._stage_views(robot, due, made)]
         for robot, learner, streams, dense in views:  # the dense map once per map and tick: snapshot and score
             self.ctx.publish(self.snapshot(robot, learner, streams, dense), lossless=False)
             q = self._fitness(dense)
             if q and np.isfinite(q["fitness_all"]) and np.isfinite(q["fitness_occupied"]):
+                # a stage's scans are its inputs' (each robot's once): the fewest any input integrated
+                integrated = (sum(s.integrated for s in streams) if learner not in stage_names else
+                              min(sum(s.integrated for s in streams if s.name == i) for i in stage_names[learner]))
                 self.ctx.publish(MapQuality(robot=robot, learner=learner, seq=min(s.last_seq for s in streams),
-                                            scans_integrated=sum(s.integrated for s in streams),
+                                            scans_integrated=integrated,
                                             fitness_all=q["fitness_all"], fitness_occupied=q["fitness_occupied"],
                                             coverage=q["coverage"]),
                                  lossless=False)
@@ -612,6 +624,9 @@ class GridNode(Node):
                     self._save(maps / f"{name}.{r}", self._dense(self.streams[(r, name)].grid), ros=False)
         for _, stage, _, dense in self._stage_views():
             self._save(maps / stage.name, dense, ros=True)
+        for r in self.robots if len(self.robots) > 1 else ():  # each robot's own, as a learner's
+            for _, stage, _, dense in self._stage_views(r):
+                self._save(maps / f"{stage.name}.{r}", dense, ros=False)
         self.ctx.log.info("maps written to %s", maps)
         for learner, n in sorted(self._refused_copy().items()):
             self.ctx.log.warning("refused stream %s: %d patches dropped, not in %s.learners",

@@ -100,7 +100,7 @@ def test_the_wheel_alone_runs_the_demo_from_an_empty_folder(tmp_path):
                          capture_output=True, text=True, cwd=empty, env=env, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
     assert "scans published 188; classic: integrated 188, lost 0" in run.stdout
-    assert {p.name for p in (empty / "out" / "maps").glob("*.npz")} == {"classic.npz", "nn.npz", "nn_plus.npz"}
+    assert {p.name for p in (empty / "out" / "maps").glob("*.npz")} == {"classic.npz", "nn.npz", "nn_plus.npz", "refined_plus.npz"}
 
 
 #: Which group each module belongs to: the core, the shared mapping core, the node kinds (each with its helper

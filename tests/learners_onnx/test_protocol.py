@@ -16,7 +16,9 @@ from irmap.framework.launcher import launch
 from irmap.framework.manifest import load_manifest
 from irmap.framework.mapping.world import dump_world, random_world
 from irmap.learners_onnx.contract import load_model
-from irmap.learners_onnx.evaluate import MODELS_DIR
+from irmap.learners_onnx.evaluate import MODELS_DIR, STAGES_DIR
+from irmap.learners_onnx.stage import load_stage
+from irmap.learners_onnx.train_stage import STAGE_SIM_SEED
 from irmap.learners_onnx.protocol import (EVAL_SIM_SEED, EVAL_WORLD_SEED, MAX_ARENAS, MAX_SEEDS, Arena,
                                           ProtocolError, check_unseen, mean_ci, parse_worlds, scans_of, seen_arenas)
 
@@ -36,6 +38,13 @@ def training_seeds() -> tuple[set[int], set[int]]:
         generated = int(args[args.index("--random-worlds") + 1]) if "--random-worlds" in args else 0
         arenas |= {seed + files + k for k in range(generated)}
         sims |= set(range(seed, seed + files + generated))
+    stage = [ln for ln in (REPO / "Makefile").read_text().splitlines() if " train-stage " in ln]
+    assert stage, "the Makefile's models target trains the map stage with `irmap train-stage`"
+    for line in stage:  # the square and random_world(seed + k), k = 1..N, driven with STAGE_SIM_SEED + k
+        args = shlex.split(line.rstrip("\\").replace("$(IRMAP)", "irmap").replace("$(SQUARE)", "square.yaml"))
+        seed, n = int(args[args.index("--seed") + 1]), int(args[args.index("--random-worlds") + 1])
+        arenas |= {seed + k for k in range(1, n + 1)}
+        sims |= {STAGE_SIM_SEED + k for k in range(n + 1)}
     return arenas, sims
 
 
@@ -46,6 +55,8 @@ def test_the_evaluation_arenas_and_seeds_are_disjoint_from_every_training_and_tu
     assert not sims & set(range(EVAL_SIM_SEED, EVAL_SIM_SEED + MAX_SEEDS * MAX_ARENAS))
     # and by what the shipped models say of themselves: every arena they name is a training square or one of those
     models = {p.stem: load_model(p) for p in sorted(MODELS_DIR.glob("*.onnx"))}
+    models.update({p.stem: load_stage(p) for p in sorted(STAGES_DIR.glob("*.onnx"))})  # a stage names its arenas too
+    assert "refined_plus" in models
     named = set().union(*(seen_arenas(m) for m in models.values()))
     assert {f"random_{k}" for k in arenas} <= named
     assert all(n in {"train_square"} or (n.startswith("random_") and int(n[7:]) in arenas) for n in named), named

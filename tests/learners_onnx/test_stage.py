@@ -98,6 +98,25 @@ def test_a_stage_of_the_wrong_width_is_refused(trained, tmp_path):
     onnx.save(m, bad)
     with pytest.raises(ModelError, match="test inference of 36 features failed"):
         load_stage(bad)
+    m = onnx.load(trained / "tiny.onnx")
+    for p in m.metadata_props:
+        if p.key == "irmap.learner":
+            p.value = "Bad/Name"  # it names the stage's map files and key
+    onnx.save(m, bad)
+    with pytest.raises(ModelError, match="'Bad/Name' is not a stream name"):
+        load_stage(bad)
+
+
+def test_a_large_map_is_decided_in_chunks_with_the_same_result(trained, monkeypatch):
+    import irmap.learners_onnx.stage as stage_module
+
+    stage = load_stage(trained / "tiny.onnx")
+    run = next((trained / "runs" / "runs").glob("random_2_*"))
+    maps = [load_npz(run / "maps" / f"after_{scans_of(6.0)}" / f"{i}.npz") for i in stage.inputs]
+    whole = stage.apply(maps)
+    monkeypatch.setattr(stage_module, "CHUNK_ROWS", 7)
+    chunked = stage.apply(maps)
+    assert whole.observed.sum() > 7 and np.array_equal(whole.logodds, chunked.logodds)
 
 
 def test_the_grid_serves_a_stage_as_a_stream_of_its_own(trained, tmp_path):
