@@ -296,12 +296,22 @@ def onnx_proba(session, x: np.ndarray, batch: int = 1 << 16) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
 
 
+def canonical_opsets(model) -> None:
+    """The operator sets a model imports, in domain order. skl2onnx lists them in the order of a set of
+    strings, which Python's per-process string hashing shuffles: the same model came out in two byte
+    orders from two ``make models`` runs (issue #13)."""
+    ops = sorted(model.opset_import, key=lambda o: (o.domain, o.version))
+    del model.opset_import[:]
+    model.opset_import.extend(ops)
+
+
 def _with_metadata(data: bytes, props: dict[str, str], name: str,
                    doc: str = "irmap learned inverse sensor model (learners_onnx.train)") -> bytes:
     import onnx
 
     model = onnx.load_from_string(data)
     model.graph.name = f"irmap_{name}"  # skl2onnx names the graph with a random uuid
+    canonical_opsets(model)
     del model.metadata_props[:]
     onnx.helper.set_model_props(model, props)
     model.doc_string = doc

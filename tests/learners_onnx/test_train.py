@@ -115,3 +115,27 @@ def test_nn_hidden_widths_shape_the_exported_network(tiny):
     widths = sorted(int(t.dims[0]) for t in m.graph.initializer if len(t.dims) == 1 and t.name.endswith("bias"))
     assert widths == [2, 4, 6, 8]  # three hidden layers and the two-class output
     _check_file(data, rep, "nn", "beams")
+
+
+def test_the_same_bytes_from_two_processes_whatever_their_string_hashing(tiny, tmp_path):
+    """Two `make models` runs once wrote nb.onnx with its operator sets in two orders: skl2onnx lists them
+    from a set of strings, and each Python process hashes strings with its own seed. Two processes with
+    other PYTHONHASHSEEDs now write the same bytes (train.canonical_opsets)."""
+    import os
+    import subprocess
+    import sys
+
+    npz = tmp_path / "d.npz"
+    tiny.save(npz)
+    outs = []
+    for hash_seed in ("1", "2", "3"):
+        out = tmp_path / f"dt_{hash_seed}.onnx"
+        done = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "train", "--learner", "dt", "--data",
+                               str(npz), "--seed", "0", "--out", str(out), "--quiet"],
+                              env={**os.environ, "PYTHONHASHSEED": hash_seed}, capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] == outs[2]
+    assert [o.domain for o in onnx.load_from_string(outs[0]).opset_import] == sorted(
+        o.domain for o in onnx.load_from_string(outs[0]).opset_import)
