@@ -17,6 +17,7 @@ wheels lie inside the body's footprint, so nothing but the floor touches them.
 
 from __future__ import annotations
 
+import atexit
 import math
 import os
 import tempfile
@@ -79,13 +80,23 @@ def _urdf(robot: RobotDescription) -> str:
 _URDF_PATHS: dict[str, str] = {}
 
 
+def _remove(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
 def _urdf_path(robot: RobotDescription) -> str:
+    """The robot's URDF in a temporary file (PyBullet loads robots from files), one per description and
+    process, removed when the process exits (each simulator process used to leave one in /tmp)."""
     path = _URDF_PATHS.get(robot.content_hash)
     if path is None or not os.path.exists(path):
         fd, path = tempfile.mkstemp(prefix=f"{robot.name}_", suffix=".urdf")
         with os.fdopen(fd, "w") as f:
             f.write(_urdf(robot))
         _URDF_PATHS[robot.content_hash] = path
+        atexit.register(_remove, path)
     return path
 
 
