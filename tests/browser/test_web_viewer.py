@@ -121,9 +121,9 @@ def _near(img: np.ndarray, rgb: tuple[int, int, int], tol: int = 12) -> np.ndarr
 #: the demo less nn_plus, in the blueprint's order.
 LEARNERS = ["classic", "nn"]
 NODES = ["sim", *LEARNERS, "grid", "rerun"]
-#: --set values that take nn_plus out of the demo
+#: --set values that take nn_plus out of the demo, and the map stage over it
 WITHOUT_NN_PLUS = (f"sim.consumers=[{', '.join([*LEARNERS, 'grid'])}]", f"grid.learners=[{', '.join(LEARNERS)}]",
-                   f"rerun.learners=[{', '.join(LEARNERS)}]")
+                   "grid.stages=[]", f"rerun.learners=[{', '.join(LEARNERS)}]")
 
 
 def _map_panels(png: Path, n: int) -> list[np.ndarray]:
