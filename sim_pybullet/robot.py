@@ -17,7 +17,7 @@ wheels lie inside the body's footprint, so nothing but the floor touches them.
 
 from __future__ import annotations
 
-import atexit
+import contextlib
 import math
 import os
 import tempfile
@@ -77,27 +77,20 @@ def _urdf(robot: RobotDescription) -> str:
 """
 
 
-_URDF_PATHS: dict[str, str] = {}
-
-
-def _remove(path: str) -> None:
+@contextlib.contextmanager
+def _urdf_file(robot: RobotDescription):
+    """The robot's URDF in a temporary file while PyBullet loads it (it loads robots from files only), removed
+    once loaded: a node leaves with os._exit, past atexit, and every simulator process left one in /tmp."""
+    fd, path = tempfile.mkstemp(prefix=f"{robot.name}_", suffix=".urdf")
     try:
-        os.unlink(path)
-    except OSError:
-        pass
-
-
-def _urdf_path(robot: RobotDescription) -> str:
-    """The robot's URDF in a temporary file (PyBullet loads robots from files), one per description and
-    process, removed when the process exits (each simulator process used to leave one in /tmp)."""
-    path = _URDF_PATHS.get(robot.content_hash)
-    if path is None or not os.path.exists(path):
-        fd, path = tempfile.mkstemp(prefix=f"{robot.name}_", suffix=".urdf")
         with os.fdopen(fd, "w") as f:
             f.write(_urdf(robot))
-        _URDF_PATHS[robot.content_hash] = path
-        atexit.register(_remove, path)
-    return path
+        yield path
+    finally:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
 
 
 def sensor_poses(robot: RobotDescription, pose) -> tuple[np.ndarray, np.ndarray]:
@@ -149,7 +142,8 @@ class Robot:
         #: height of the robot frame's origin above the floor: negative for the Khepera III (khepera3.md, "Frame")
         self.frame_z = -robot.floor_z
         self._centre_rays = RayFan(robot)
-        self.id = p.loadURDF(_urdf_path(robot), flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        with _urdf_file(robot) as urdf:
+            self.id = p.loadURDF(urdf, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
         self.wheels = (0, 1)
         self._wheel_list = list(self.wheels)
         self._forces = [robot.wheels.max_torque] * 2

@@ -327,22 +327,24 @@ def test_bench_sim_prints_each_worlds_rtf_and_ratios(capsys):
     assert main(["bench", "sim", "--worlds", "no_such_world", "--no-pin"]) == 2
 
 
-def test_the_robots_urdf_file_is_removed_when_the_process_exits(tmp_path):
-    """PyBullet loads a robot from a file: the simulator writes it to a temporary file, which used to stay in
-    /tmp after every simulator process (hundreds of them after a test suite)."""
+def test_the_robots_urdf_file_is_removed_once_loaded(tmp_path):
+    """PyBullet loads a robot from a file: the simulator writes it to a temporary file and removes it once
+    loaded. It used to stay in /tmp after every simulator process (a node leaves with os._exit, past atexit:
+    hundreds of files after a test suite)."""
     import os
     import subprocess
     import sys
 
     script = ("from irmap.framework.mapping.world import load_world\n"
               "from irmap.sim_pybullet.simulation import Simulation\n"
-              "import glob, sys\n"
+              "import glob, os, sys\n"
               f"with Simulation(load_world({str(Path(__file__).resolve().parents[2] / 'deploy/worlds/demo.yaml')!r}), "
               "seed=0) as sim:\n"
               "    sim.step()\n"
-              "print(len(glob.glob(sys.argv[1] + '/*.urdf')))\n")
+              "    print(len(glob.glob(sys.argv[1] + '/*.urdf')), flush=True)\n"
+              "os._exit(0)  # as the node runner leaves\n")
     done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, timeout=120,
                           env={**os.environ, "TMPDIR": str(tmp_path)})
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split()[-1] == "1"  # it was there while the process ran
-    assert list(tmp_path.glob("*.urdf")) == []
+    assert done.stdout.split()[-1] == "0"  # gone while the simulation runs
+    assert list(tmp_path.glob("*")) == []
