@@ -43,10 +43,13 @@ counted as a rejection (``unknown_learner``) and per stream
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+import os
 import threading
 import time
+from pathlib import Path
 from typing import Annotated
 
 import numpy as np
@@ -80,6 +83,14 @@ UNKNOWN_LEARNER = "unknown_learner"
 
 
 def _check_stage(path) -> ServedStage:
+    """The stage file loaded once per process and file version: the field's check, the config's and the node
+    share it."""
+    st = os.stat(path)
+    return _load_stage(str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=16)
+def _load_stage(path: str, _mtime_ns: int, _size: int) -> ServedStage:
     from irmap.framework.errors import ModelError
 
     try:
@@ -233,8 +244,9 @@ class GridNode(Node):
         self.runs = {r: Run() for r in self.robots}
         self.checkpoint_errors = 0
         self.map_write_errors = 0
-        self.stages = [load_stage(st.model, resolution=cfg.resolution) for st in cfg.stages]
+        self.stages = [_check_stage(st.model) for st in cfg.stages]  # its resolution checked with the config
         self._stage_due = [0.0] * len(self.stages)  # monotonic time of each stage's next live snapshot
+        self._stage_made: dict = {}  # (stage, robot) -> (its inputs' state, its map): made once per state
         self.truth = None
         if cfg.world is not None:
             from irmap.framework.mapping.world import ground_truth, load_world
@@ -447,6 +459,11 @@ class GridNode(Node):
     def _stage_dense(self, stage: ServedStage, robot: str | None = None, dense_of: dict | None = None):
         """A stage's current map, as :meth:`_dense` gives a learner's: over the fused maps, or one robot's
         (``dense_of``: the inputs' dense maps where they are made already, by learner)."""
+        state = tuple((st.integrated, st.last_seq) for i in stage.inputs
+                      for st in (self._of_learner(i) if robot is None else [self.streams[(robot, i)]]))
+        made = self._stage_made.get((stage.name, robot))
+        if made is not None and made[0] == state:  # nothing new since (close() then metrics(), a query)
+            return made[1]
         dense_of = dense_of or {}
         res = self.config.resolution
         maps = []
@@ -456,7 +473,9 @@ class GridNode(Node):
             l, o, origin = dense_of[i]
             maps.append(DenseMap(l, o, res, np.asarray(origin)))
         m = stage.apply(maps, tuple(self.config.clamp))
-        return m.logodds, m.observed, tuple(float(v) for v in m.origin)
+        dense = m.logodds, m.observed, tuple(float(v) for v in m.origin)
+        self._stage_made[(stage.name, robot)] = (state, dense)
+        return dense
 
     def _stage_views(self, robot: str | None = None, stages: list[ServedStage] | None = None,
                      dense_of: dict | None = None) -> list[tuple[str, ServedStage, list[Stream], object]]:
@@ -693,10 +712,9 @@ class GridNode(Node):
             stages[stage.name] = {"inputs": stage.inputs, "model_hash": stage.hash,
                                   "cells_observed": int(np.count_nonzero(dense[1])), **self._fitness(dense)}
         refused = self._refused_copy() if hasattr(self, "refused") else {}
-        return {**({"stages": stages} if stages else {}), "streams": out, "grids": {self.ctx.name: {"checkpoints": getattr(self, "checkpoints", 0),
-                                                          "map_write_errors": getattr(self, "map_write_errors", 0),
-                                                          "restored_from_seq": getattr(self, "restored_from", None),
-                                                          "refused_streams": refused}}}
+        grid = {"checkpoints": getattr(self, "checkpoints", 0), "map_write_errors": getattr(self, "map_write_errors", 0),
+                "restored_from_seq": getattr(self, "restored_from", None), "refused_streams": refused}
+        return {**({"stages": stages} if stages else {}), "streams": out, "grids": {self.ctx.name: grid}}
 
     def _refused_copy(self) -> dict[str, int]:
         with self._refused_lock:
