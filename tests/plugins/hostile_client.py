@@ -44,6 +44,9 @@ def main(entry_path: str) -> int:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(entry["endpoints"]))
+    # keep trying the router, as irmap's own clients do (framework/bus.py): on a loaded machine it may not
+    # accept yet when the session's entry is written (a clean-clone run once failed to connect at once)
+    conf.insert_json5("connect/timeout_ms", "10000")
     conf.insert_json5("transport/auth/usrpwd/user", json.dumps(entry["auth"]["user"]))
     conf.insert_json5("transport/auth/usrpwd/password", json.dumps(entry["auth"]["password"]))
     seen, got = [], threading.Event()
