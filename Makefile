@@ -81,7 +81,8 @@ test: install-test browser
 # generated arenas. Each model is then tuned (`irmap tune`: gain and dead zone of its
 # inverse sensor model) on the arenas it was trained in, never on the test arena.
 # Last, the map stage refined_plus (`irmap train-stage`): a learned model over nn_plus's
-# and classic's maps, trained on maps of the square and 24 generated arenas (learners_onnx/stage.py).
+# and classic's maps, trained on maps of the square and 24 generated arenas (learners_onnx/stage.py), its
+# threshold chosen for the largest lead over classic in both columns at every length (--objective lead).
 IRMAP := $(BIN)/irmap
 SQUARE := deploy/worlds/train_square.yaml
 NN_PLUS_ARGS ?=

@@ -391,8 +391,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the results as JSON (the shape below) for scripts")
     g = p.add_argument_group("the evaluation protocol: many unseen arenas, several drive lengths and seeds")
     g.add_argument("--worlds", nargs="+", metavar="SPEC",
-                   help="run the protocol instead of one session: random:N (N generated arenas no model has seen) "
-                        "and/or world files; --world, --duration and --seed are then not used")
+                   help="run the protocol instead of one session: random:N (the first N generated arenas no model "
+                        "has seen), random:A-B (arenas A to B: random:10-19 is ten others) and/or world files; --world, --duration and --seed are then not used")
     g.add_argument("--lengths", nargs="+", type=float, default=None, metavar="S",
                    help="the drive lengths reported, simulated s: one drive of the longest per run "
                         f"(default {' '.join(f'{t:g}' for t in DEFAULT_LENGTHS)})")

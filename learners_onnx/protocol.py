@@ -21,7 +21,8 @@ the classic model beside the learners, in ``DIR/protocol.md``,
 
 **Unseen, and checked.** The generated arenas are
 ``random_world(EVAL_WORLD_SEED + k)`` and the simulator seeds
-``EVAL_SIM_SEED + j * MAX_ARENAS + k`` (arena k's j-th run), far from every seed the shipped models were trained
+``EVAL_SIM_SEED + j * MAX_ARENAS + k`` (arena k's j-th run; ``random:A-B`` gives arenas A to B, and a world
+file's k is its place in ``--worlds``), far from every seed the shipped models were trained
 or tuned with (the Makefile's ``models`` target uses arena seeds 1 to 6 and
 simulator seeds 0 to 6; ``tests/learners_onnx/test_protocol.py`` checks it).
 Before anything runs, every arena is compared by name and by content with
@@ -77,6 +78,26 @@ class ProtocolError(IrmapError):
 class Arena:
     name: str
     path: Path  # the world file the session drives (written for a generated arena)
+    #: a generated arena's k (random_world(EVAL_WORLD_SEED + k)): its runs' simulator seeds follow it, so that
+    #: random:20 and random:10-19 drive random_100010 alike; None for a world file (its place in --worlds counts)
+    index: int | None = None
+
+
+def _random_range(item: str) -> range:
+    """``random:N`` is k = 0 .. N-1, ``random:A-B`` is k = A .. B (inclusive): arenas random_world(EVAL_WORLD_SEED + k)."""
+    spec = item.split(":", 1)[1]
+    try:
+        if "-" in spec:
+            a, b = (int(x) for x in spec.split("-", 1))
+        else:
+            a, b = 0, int(spec) - 1
+    except ValueError:
+        a, b = 0, -1
+    if a < 0 or b < a or b >= MAX_ARENAS:
+        raise ProtocolError(f"--worlds {item}: give random:N (the first N generated arenas, N >= 1, e.g. random:20) "
+                            f"or random:A-B (arenas A to B, 0 <= A <= B < {MAX_ARENAS}, e.g. random:10-19 for "
+                            "ten others)")
+    return range(a, b + 1)
 
 
 def scans_of(length_s: float) -> int:
@@ -91,19 +112,14 @@ def parse_worlds(items: list[str], out: Path) -> list[Arena]:
     arenas: list[Arena] = []
     for item in items:
         if item.startswith("random:"):
-            try:
-                n = int(item.split(":", 1)[1])
-            except ValueError:
-                n = 0
-            if n < 1:
-                raise ProtocolError(f"--worlds {item}: give random:N with N >= 1 (e.g. random:20)")
+            ks = _random_range(item)
             folder = out / "worlds"
             folder.mkdir(parents=True, exist_ok=True)
-            for k in range(n):
+            for k in ks:
                 world = random_world(EVAL_WORLD_SEED + k)
                 path = folder / f"{world.name}.yaml"
                 path.write_text(dump_world(world))
-                arenas.append(Arena(world.name, path))
+                arenas.append(Arena(world.name, path, k))
         else:
             path = Path(item)
             if not path.exists():
@@ -464,7 +480,7 @@ def run_protocol(args) -> int:
     jobs = [(k, a, j) for k, a in enumerate(arenas) for j in range(seeds)]  # each arena with its seeds, in order
     with bar(total=len(jobs), desc="protocol runs", unit="run", quiet=args.quiet, leave=True) as progress:
         for k, arena, j in jobs:
-            sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + k
+            sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + (k if arena.index is None else arena.index)
             run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
             manifest = run_manifest(arena, duration, sim_seed, models, lengths, list(stages))
             # what the run's maps depend on beyond the manifest's paths: a retrained model, an edited world

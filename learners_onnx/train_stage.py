@@ -10,8 +10,11 @@
    its features as the contract says, its label the ground truth.
 3. **Fit.** A ``HistGradientBoostingClassifier`` (seeded, one thread), first on
    all arenas but the last fifth (``HOLDOUT`` at least); on those, the ``threshold`` and ``gain``
-   that give the best mean all + occupied (equation 10, as ``irmap tune``
-   chooses); then again on every arena, exported with them to ONNX.
+   that give the best ``--objective`` (equation 10): by default, with classic among the inputs,
+   ``lead``: the largest smallest lead over the classic model's maps of the same drives, in
+   "all" and "occupied", at every length (issue #13's goal, ahead of it in both columns at
+   every length); ``sum`` is the best mean all + occupied, as ``irmap tune`` chooses. Then
+   again on every arena, exported with them to ONNX.
 
 The training arenas are the square and ``random_1`` .. ``random_24`` by default:
 the six the ``_plus`` learners were trained on and 18 they have not seen (so the
@@ -42,6 +45,9 @@ HOLDOUT = 2
 THRESHOLDS = tuple(round(0.05 + 0.05 * k, 2) for k in range(14))  # 0.05 .. 0.7
 GAINS = (0.5, 1.0, 2.0, 4.0, 8.0)
 #: the boosted trees: a few hundred shallow trees (HistGradientBoostingClassifier's defaults otherwise)
+#: how the threshold and gain are chosen on the held-out arenas (--objective)
+OBJECTIVES = {"lead": "the smallest lead over the classic model, in all or occupied, at any length",
+              "sum": "the mean of all + occupied over the lengths"}
 HGB = {"max_iter": 200, "learning_rate": 0.1, "early_stopping": False}
 SCALE = 10.0  # log-odds are read up to the grid's clamp
 
@@ -74,28 +80,61 @@ def map_rows(maps, params, truth) -> tuple[np.ndarray, np.ndarray]:
     return X[keep], np.asarray(truth.lookup(cells[keep]), dtype=bool).reshape(-1)
 
 
-def choose(p_maps: list[tuple[np.ndarray, np.ndarray]]) -> tuple[float, float, float]:
-    """The (threshold, gain) of the best mean all + occupied over the held-out maps, and that score."""
+def held_scores(p_maps: list[tuple[float, np.ndarray, np.ndarray]], threshold: float, gain: float) -> dict:
+    """Per length, the mean all and occupied (equation 10) of the stage's maps at (threshold, gain):
+    {length: (all, occupied)}; ``p_maps`` are (length, P(occupied), truth) of the held-out maps."""
     from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, fitness, probability
+
+    per: dict[float, list[tuple[float, float]]] = {}
+    for t, p, y in p_maps:
+        q = np.clip(p, 1e-6, 1 - 1e-6)
+        prob = probability(np.clip(gain * (np.log(q / (1 - q)) - math.log(threshold / (1 - threshold))),
+                                   *DEFAULT_CLAMP))
+        per.setdefault(t, []).append((fitness(prob, y), fitness(prob[y], y[y])))
+    return {t: tuple(float(v) for v in np.mean(s, axis=0)) for t, s in sorted(per.items())}
+
+
+def objective_score(scores: dict, objective: str, reference: dict | None) -> float:
+    """``sum``: the mean of all + occupied over the lengths (as ``irmap tune`` scores). ``lead``: the smallest
+    lead over ``reference`` (the classic model's {length: (all, occupied)}), in either column, at any length."""
+    if objective == "sum":
+        return float(np.mean([a + o for a, o in scores.values()]))
+    assert reference is not None
+    return min(min(a - reference[t][0], o - reference[t][1]) for t, (a, o) in scores.items() if t in reference)
+
+
+def choose(p_maps: list[tuple[float, np.ndarray, np.ndarray]], objective: str = "sum",
+           reference: dict | None = None) -> tuple[float, float, float]:
+    """The (threshold, gain) of the best ``objective`` over the held-out maps (ties: the first in search order),
+    and that score."""
     from irmap.learners_onnx.protocol import ProtocolError
 
-    p_maps = [(p, y) for p, y in p_maps if y.any()]  # a map with no occupied cell has no "occupied" score
+    p_maps = [(t, p, y) for t, p, y in p_maps if y.any()]  # a map with no occupied cell has no "occupied" score
     if not p_maps:
         raise ProtocolError("the held-out arenas' maps have no occupied cell observed: nothing to choose the "
                             "threshold and gain on", ["give longer --lengths or more --random-worlds"])
     best = (-math.inf, THRESHOLDS[0], GAINS[0])
     for t in THRESHOLDS:
         for g in GAINS:
-            score = 0.0
-            for p, y in p_maps:
-                q = np.clip(p, 1e-6, 1 - 1e-6)
-                l = np.clip(g * (np.log(q / (1 - q)) - math.log(t / (1 - t))), *DEFAULT_CLAMP)
-                prob = probability(l)
-                score += fitness(prob, y) + fitness(prob[y], y[y])
-            score /= len(p_maps)
+            score = objective_score(held_scores(p_maps, t, g), objective, reference)
             if score > best[0] + 1e-12:
                 best = (score, t, g)
     return best[1], best[2], best[0]
+
+
+def classic_scores(maps: list[tuple[float, object]], truth_of) -> dict:
+    """The classic model's mean all and occupied per length over the held-out maps, each over its own observed
+    cells inside the world, as the protocol scores it: {length: (all, occupied)}; ``maps`` are (length, DenseMap,
+    arena index), ``truth_of`` the arena's ground truth."""
+    from irmap.framework.mapping.occupancy import map_fitness
+
+    per: dict[float, list[tuple[float, float]]] = {}
+    for t, m, k in maps:
+        truth = truth_of(k)
+        s = map_fitness(m.logodds, m.observed, m.origin, m.resolution, truth.lookup, truth.inside)
+        if math.isfinite(s["fitness_occupied"]):
+            per.setdefault(t, []).append((s["fitness_all"], s["fitness_occupied"]))
+    return {t: tuple(float(v) for v in np.mean(s, axis=0)) for t, s in sorted(per.items())}
 
 
 def fit(X: np.ndarray, y: np.ndarray, seed: int):
@@ -166,7 +205,13 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError("--inputs or --radius cannot make a stage",
                             [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()] +
                             ["give 1 to 8 stream names and a radius of 0 to 8"]) from None
+    objective = args.objective or ("lead" if "classic" in inputs else "sum")
+    if objective == "lead" and "classic" not in inputs:
+        raise ProtocolError("--objective lead: the lead is over the classic model's maps, and classic is not "
+                            "among --inputs", ["add classic to --inputs, or give --objective sum"])
     rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
+    classic_maps: list[tuple[float, object, int]] = []  # the held-out arenas' classic maps: the lead's reference
+    truths = []
     with bar(total=len(arenas), desc="stage drives", unit="arena", quiet=args.quiet, leave=True) as progress:
         for k, arena in enumerate(arenas):
             sim_seed = STAGE_SIM_SEED + k
@@ -180,23 +225,42 @@ def cmd_train_stage(args) -> int:
             if isinstance(done, int):
                 return done
             truth = ground_truth(load_world(arena.path), params.resolution)
-            rows.append([map_rows([load_npz(run_dir / "maps" / f"after_{scans_of(t)}" / f"{i}.npz") for i in inputs],
-                                  params, truth) for t in lengths])
+            truths.append(truth)
+            per_length = []
+            for t in lengths:
+                maps = [load_npz(run_dir / "maps" / f"after_{scans_of(t)}" / f"{i}.npz") for i in inputs]
+                per_length.append(map_rows(maps, params, truth))
+                if "classic" in inputs and k >= len(arenas) - held_n:
+                    classic_maps.append((t, maps[inputs.index("classic")], k))
+            rows.append(per_length)
             progress.update(1)
     fit_part = [r for per in rows[:-held_n] for r in per]
     X, y = np.concatenate([r[0] for r in fit_part]), np.concatenate([r[1] for r in fit_part])
     info(f"fitting on {len(y)} cells of {len(arenas) - held_n} arenas ({y.mean():.3f} occupied)", quiet=args.quiet)
     clf = fit(X, y, args.seed)
-    held = [(clf.predict_proba(Xh)[:, 1], yh) for per in rows[-held_n:] for Xh, yh in per]
-    threshold, gain, score = choose(held)
+    held = [(t, clf.predict_proba(Xh)[:, 1], yh) for per in rows[-held_n:] for t, (Xh, yh) in zip(lengths, per)]
+    reference = classic_scores(classic_maps, truths.__getitem__) if classic_maps else None
+    if objective == "lead" and not set(reference or ()) & {t for t, _, y in held if y.any()}:
+        raise ProtocolError("--objective lead: the classic model observed no occupied cell of the held-out arenas "
+                            "at a length where the stage did, so there is no lead to measure",
+                            ["give longer --lengths, or --objective sum"])
+    threshold, gain, score = choose(held, objective, reference)
+    held_fit = held_scores([h for h in held if h[2].any()], threshold, gain)
     info(f"chosen on {', '.join(a.name for a in arenas[-held_n:])}: threshold {threshold}, gain {gain} "
-         f"(all + occupied {score:.4f})", quiet=args.quiet)
+         f"({OBJECTIVES[objective]} {score:.4f})", quiet=args.quiet)
+    for t, (a, o) in held_fit.items():
+        ref = f"; classic {reference[t][0]:.4f} / {reference[t][1]:.4f}" if reference and t in reference else ""
+        info(f"  held out, {t:g} s: all {a:.4f} / occupied {o:.4f}{ref}", quiet=args.quiet)
     X, y = np.concatenate([r[0] for per in rows for r in per]), np.concatenate([r[1] for per in rows for r in per])
     clf = fit(X, y, args.seed)
     params = params.model_copy(update={"threshold": threshold, "gain": gain})
     fit_report = {"cells": int(len(y)), "occupied": round(float(y.mean()), 6), "lengths_s": lengths,
                   "sim_seeds": [STAGE_SIM_SEED + k for k in range(len(arenas))],
-                  "chosen_on": [a.name for a in arenas[-held_n:]], "chosen_score": round(score, 6),
+                  "chosen_on": [a.name for a in arenas[-held_n:]], "objective": objective,
+                  "chosen_score": round(score, 6),
+                  "held_out": {f"{t:g}": {"all": round(a, 6), "occupied": round(o, 6)} for t, (a, o) in held_fit.items()},
+                  "held_out_classic": ({f"{t:g}": {"all": round(a, 6), "occupied": round(o, 6)}
+                                        for t, (a, o) in reference.items()} if reference else None),
                   "input_models": {m: served[m].hash for m in models}, "hgb": HGB, "seed": args.seed}
     meta = {"irmap.version": "1", "irmap.learner": args.name, "irmap.robot": DEFAULT_ROBOT,
             "irmap.trained_on": ",".join(a.name for a in arenas), "irmap.stage_fit": json.dumps(fit_report)}
@@ -237,6 +301,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--radius", type=int, default=2, help="the window's half width in cells (default 2: 5 x 5)")
     p.add_argument("--runs", type=Path, default=Path("out/models/stage"),
                    help="where the drives go; finished ones are reused (default out/models/stage)")
+    p.add_argument("--objective", choices=sorted(OBJECTIVES), default=None,
+                   help="how the held-out arenas choose the threshold and gain: lead (the default when classic is "
+                        "an input: the largest smallest lead over the classic model's maps of those arenas, in "
+                        "all and occupied, at every length) or sum (the default otherwise: the best mean "
+                        "all + occupied, as irmap tune chooses)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     p.set_defaults(func=cmd_train_stage)

@@ -82,8 +82,16 @@ def test_an_arena_a_model_was_trained_on_is_refused_by_name_and_by_content(tmp_p
     twice = parse_worlds(["random:1"], tmp_path)
     with pytest.raises(ProtocolError, match="is the same arena as"):
         check_unseen(twice + [Arena("again", twice[0].path)], nn_plus)
-    with pytest.raises(ProtocolError, match="random:N with N >= 1"):
-        parse_worlds(["random:0"], tmp_path)
+    for bad in ("random:0", "random:x", "random:5-3", f"random:0-{MAX_ARENAS}"):
+        with pytest.raises(ProtocolError, match="random:N .* or random:A-B"):
+            parse_worlds([bad], tmp_path)
+
+
+def test_a_range_of_generated_arenas_keeps_each_arenas_number_and_so_its_seeds(tmp_path):
+    first, later = parse_worlds(["random:12"], tmp_path), parse_worlds(["random:10-11"], tmp_path)
+    assert [a.name for a in later] == [f"random_{EVAL_WORLD_SEED + 10}", f"random_{EVAL_WORLD_SEED + 11}"]
+    assert [(a.name, a.index) for a in later] == [(a.name, a.index) for a in first[10:]]
+    assert later[0].path.read_text() == first[10].path.read_text()
 
 
 def test_mean_and_confidence_interval():

@@ -72,6 +72,35 @@ def test_training_is_deterministic_and_the_file_fits_the_contract(trained, tmp_p
     assert rc == 0 and (tmp_path / "again.onnx").read_bytes() == (trained / "tiny.onnx").read_bytes()
 
 
+def test_the_lead_objective_chooses_the_threshold_ahead_of_the_reference_in_both_columns():
+    """Held-out maps where a low threshold buys "occupied" with "all": the sum objective takes it, the lead one
+    the threshold whose worse column is furthest ahead of the reference, and the choice is the grid's best."""
+    from irmap.learners_onnx.train_stage import GAINS, THRESHOLDS, choose, held_scores, objective_score
+
+    rng = np.random.default_rng(0)
+    maps = []
+    for t in (60.0, 300.0):
+        y = rng.random(4000) < 0.15
+        p = np.where(y, rng.beta(3, 2, y.size), rng.beta(1, 6, y.size))  # occupied cells sure, free ones less so
+        maps.append((t, p, y))
+    reference = {60.0: (0.95, 0.80), 300.0: (0.96, 0.82)}
+    t_sum, g_sum, _ = choose(maps, "sum")
+    t_lead, g_lead, lead = choose(maps, "lead", reference)
+    at = {(t, g): objective_score(held_scores(maps, t, g), "lead", reference) for t in THRESHOLDS for g in GAINS}
+    assert lead == pytest.approx(max(at.values())) and at[(t_lead, g_lead)] == pytest.approx(lead)
+    assert t_lead > t_sum and lead > at[(t_sum, g_sum)]
+    scores = held_scores(maps, t_lead, g_lead)
+    assert all(scores[t][0] - reference[t][0] >= lead - 1e-12 and scores[t][1] - reference[t][1] >= lead - 1e-12
+               for t in scores)
+
+
+def test_the_lead_objective_without_classic_is_refused_before_any_drive(tmp_path, capsys):
+    rc = main(["train-stage", "--inputs", "nn_plus", "--objective", "lead", "--random-worlds", "2",
+               "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "x.onnx"), "--quiet"])
+    assert rc == 2 and not (tmp_path / "runs" / "runs").exists()
+    assert "classic is not among --inputs" in capsys.readouterr().err
+
+
 def test_the_drives_seeds_are_disjoint_from_the_protocols():
     assert STAGE_SIM_SEED >= EVAL_SIM_SEED + MAX_SEEDS * MAX_ARENAS
 
