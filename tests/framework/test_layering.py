@@ -113,6 +113,7 @@ GROUPS = {
     "irmap.plugins.onnx_learner": "kind onnx_learner", "irmap.plugins.onnx_swap": "kind onnx_learner",
     "irmap.plugins.rerun_logger": "kind rerun", "irmap.plugins.rerun_view": "kind rerun",
     "irmap.plugins.rerun_cli": "kind rerun",
+    "irmap.plugins.ros2_bridge": "kind ros2_bridge", "irmap.plugins.ros2_wire": "kind ros2_bridge",
     "irmap.sim_pybullet.node": "kind sim", "irmap.sim_pybullet.simulation": "kind sim",
     "irmap.sim_pybullet.robot": "kind sim", "irmap.sim_pybullet.sensors": "kind sim",
     "irmap.sim_pybullet.controller": "kind sim",

@@ -1,0 +1,237 @@
+"""``ros2_bridge``: the grid's maps as ROS 2 ``nav_msgs/msg/OccupancyGrid`` topics, on rmw_zenoh's Zenoh (issue #14).
+
+A ROS 2 system running ``rmw_zenoh_cpp`` talks through its own Zenoh router
+(``ros2 run rmw_zenoh_cpp rmw_zenohd``, on ``tcp/localhost:7447``). This node opens a
+second Zenoh session, to that router, beside its irmap one, and there it is a ROS 2
+node as rmw_zenoh describes one (plugins/ros2_wire.py): a node token, and per map a
+publisher token, samples on the topic's key with rmw_zenoh's attachment, and CDR
+payloads. ``ros2 node list`` shows it, ``ros2 topic echo /map`` prints the map, and
+nav2 or RViz subscribe to it like map_server's ``/map``.
+
+- **What it publishes.** ``maps: {stream: topic}``: every ``MapSnapshot`` the grid sends of
+  those streams (``snapshot_hz``, and a stage's ``every_s``), as an OccupancyGrid: trinary
+  (``mode: trinary``, map_server's, at irmap's map-file thresholds 0.65 / 0.25) or ``scale``
+  (0..100), unobserved cells -1, ``frame_id`` ``map`` by default, the stamp the simulated time
+  of the last scan in it. When the session ends it asks the grid for each map once more and
+  publishes that, the map the session's files hold.
+- **Durability.** Reliable, transient local, depth 1, as map_server's ``/map``: a subscriber
+  that joins late gets the newest map at once (zenoh-ext's advanced publisher with a cache of
+  one sample, as rmw_zenoh's transient-local publishers are).
+- **Security.** It listens on nothing; it connects to ``ros.connect`` (loopback by default).
+  ``ros.config_file`` is a Zenoh configuration for that side (TLS, user and password of the
+  ROS system's router): no secret goes into the manifest.
+
+The ROS side is only written to: nothing it sends reaches irmap's bus.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+from irmap.framework import codec
+from irmap.framework.bus import CONNECT_TIMEOUT_MS
+from irmap.framework.errors import BusError, DecodeError
+from irmap.framework.mapping.robot import STEP_S
+from irmap.framework.messages import DEFAULT_ROBOT_ID, MapSnapshot, Name
+from irmap.framework.node import Node
+from irmap.plugins import ros2_wire as wire
+
+#: rmw_zenohd's default endpoint (rmw_zenoh's DEFAULT_RMW_ZENOH_ROUTER_CONFIG.json5)
+ROS_ROUTER = "tcp/127.0.0.1:7447"
+#: ROS_DOMAIN_ID's range (ROS 2's documentation on domain ids: 0 .. 232 on Linux)
+MAX_DOMAIN_ID = 232
+#: the sporadic heartbeat of a reliable transient-local publisher, s (rmw_zenoh: 500 ms)
+HEARTBEAT_S = 0.5
+#: how long the end-of-session map request waits for the grid, s
+FINAL_QUERY_TIMEOUT_S = 10.0
+OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
+
+
+def _namespace(v: str) -> str:
+    try:
+        return wire.check_namespace(v)
+    except wire.RosNameError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _node_name(v: str) -> str:
+    try:
+        return wire.check_name(v)
+    except wire.RosNameError as exc:
+        raise ValueError(str(exc)) from None
+
+
+class RosSide(BaseModel):
+    """The ROS 2 system's Zenoh: where its router is, and which domain."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    #: the endpoints of the ROS system's Zenoh router (rmw_zenohd); loopback by default
+    connect: Annotated[list[str], Field(min_length=1)] = Field(default_factory=lambda: [ROS_ROUTER])
+    #: ROS_DOMAIN_ID
+    domain_id: Annotated[int, Field(ge=0, le=MAX_DOMAIN_ID)] = 0
+    #: a Zenoh configuration file for that side (TLS, credentials): its settings first, then ``connect``
+    config_file: Path | None = None
+
+
+class Config(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    robot: Name = DEFAULT_ROBOT_ID
+    ros: RosSide = Field(default_factory=RosSide)
+    #: the ROS node's name and namespace (``ros2 node list`` shows ``<namespace>/<node_name>``)
+    node_name: Annotated[str, AfterValidator(_node_name)] = "irmap"
+    namespace: Annotated[str, AfterValidator(_namespace)] = "/"
+    #: stream (a learner's or a stage's) -> topic, relative to ``namespace`` unless it starts with /
+    maps: Annotated[dict[Name, str], Field(min_length=1)] = Field(default_factory=lambda: {"classic": "/map"})
+    frame_id: str = "map"
+    #: trinary (map_server's; 100 occupied, 0 free, -1 unknown) or scale (0..100, -1 unknown)
+    mode: Literal["trinary", "scale"] = "trinary"
+
+    @model_validator(mode="after")
+    def _topics(self) -> Config:
+        seen: dict[str, str] = {}
+        for stream, topic in self.maps.items():
+            try:
+                full = wire.fully_qualified(topic, self.namespace)
+            except wire.RosNameError as exc:
+                raise ValueError(f"maps.{stream}: {exc}") from None
+            if full in seen:
+                raise ValueError(f"maps: {seen[full]} and {stream} are both published on {full}: give each its topic")
+            seen[full] = stream
+        return self
+
+    def topic_of(self, stream: str) -> str:
+        return wire.fully_qualified(self.maps[stream], self.namespace)
+
+
+def ros_session_config(ros: RosSide):
+    """The Zenoh configuration of the ROS side: a client of its router (retried for ``CONNECT_TIMEOUT_MS``, as
+    irmap's own clients), no scouting, timestamps on (rmw_zenoh's sessions stamp every sample; the advanced
+    publisher's cache needs them)."""
+    import zenoh
+
+    try:
+        conf = zenoh.Config.from_file(str(ros.config_file)) if ros.config_file else zenoh.Config()
+        conf.insert_json5("mode", json.dumps("client"))
+        conf.insert_json5("connect/endpoints", json.dumps(ros.connect))
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("timestamping/enabled", "true")
+    except Exception as exc:  # zenoh's ZError: a file that is not a Zenoh 1.x configuration
+        raise BusError(f"ros.config_file {ros.config_file}: not a usable Zenoh configuration for the ROS side",
+                       [str(exc).splitlines()[0], "give a Zenoh 1.x configuration file (json5)"]) from None
+    return conf
+
+
+def open_ros_side(ros: RosSide):
+    """The session to the ROS system's router, or a :class:`BusError` that says what to start."""
+    import zenoh
+
+    try:
+        return zenoh.open(ros_session_config(ros))
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot reach the ROS 2 system's Zenoh router at {', '.join(ros.connect)}",
+                       [str(exc).split(" at ")[0], "start it first (ros2 run rmw_zenoh_cpp rmw_zenohd), or give "
+                        "its endpoint in the ros2_bridge node's ros.connect"]) from None
+
+
+class Ros2BridgeNode(Node):
+    Config = Config
+
+    def __init__(self, ctx, config: Config):
+        super().__init__(ctx, config)
+        self.ros = None  # the ROS side's Zenoh session
+        self._tokens: list = []
+        self.pubs: dict[str, tuple] = {}  # stream -> (advanced publisher, GID, topic)
+        self.sent = {s: 0 for s in config.maps}  # OccupancyGrids published per stream (the attachment's seq)
+        self.last_seq: dict[str, int] = {}  # per stream, the scan seq of the last map published
+        self.bytes_sent = 0
+
+    def setup(self) -> None:
+        import zenoh
+        from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
+
+        cfg: Config = self.config
+        self.ros = open_ros_side(cfg.ros)
+        zid = str(self.ros.info.zid())
+        d = cfg.ros.domain_id
+        self._tokens.append(self.ros.liveliness().declare_token(
+            wire.node_token(d, zid, 0, cfg.node_name, cfg.namespace)))
+        for entity_id, stream in enumerate(cfg.maps, start=1):
+            topic = cfg.topic_of(stream)
+            token = wire.publisher_token(d, zid, 0, entity_id, cfg.node_name, topic, OCCUPANCY_GRID, wire.MAP_QOS,
+                                         cfg.namespace)
+            pub = declare_advanced_publisher(
+                self.ros, wire.data_key(d, topic, OCCUPANCY_GRID), reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=zenoh.CongestionControl.DROP, cache=CacheConfig(max_samples=wire.MAP_QOS.depth),
+                sample_miss_detection=MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_S),
+                publisher_detection=True)
+            self._tokens.append(self.ros.liveliness().declare_token(token))
+            self.pubs[stream] = (pub, wire.gid_of(token), topic)
+        self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(self.ctx.session, robot=cfg.robot),
+                           max_pending=4)
+        self.ctx.log.info("ROS 2 node %s%s on domain %d via %s: %s", cfg.namespace.rstrip("/") + "/", cfg.node_name,
+                          d, ", ".join(cfg.ros.connect),
+                          ", ".join(f"{s} -> {t}" for s, (_, _, t) in self.pubs.items()))
+
+    def _on_map(self, snap: MapSnapshot) -> None:
+        if snap.learner not in self.pubs:
+            return
+        pub, gid, _ = self.pubs[snap.learner]
+        cfg: Config = self.config
+        data = wire.occupancy_values(snap.logodds, snap.observed, mode=cfg.mode)
+        payload = wire.occupancy_grid_cdr(t_s=max(snap.seq, 0) * STEP_S, frame_id=cfg.frame_id,
+                                          resolution=snap.resolution, origin_xy=(snap.origin[0], snap.origin[1]),
+                                          data=data)
+        self.sent[snap.learner] += 1
+        pub.put(payload, attachment=wire.attachment(self.sent[snap.learner], time.time_ns(), gid))
+        self.bytes_sent += len(payload)
+        self.last_seq[snap.learner] = snap.seq
+
+    def _final_maps(self) -> None:
+        """The maps as the session ends: asked of the grid (still running: downstream nodes stop first)."""
+        key = MapSnapshot.key_pattern(self.ctx.session, robot=self.config.robot)
+        try:
+            replies = self.ctx.bus.query(key, timeout=FINAL_QUERY_TIMEOUT_S)
+        except Exception as exc:  # the grid is gone: the last live map stands
+            self.ctx.log.warning("ros2_bridge: no final maps (%s); the last live ones stand", exc)
+            return
+        for r in replies:
+            if r.encoding == "error":
+                continue
+            try:
+                msg = codec.decode(r.payload, r.encoding)
+            except DecodeError as exc:
+                self.ctx.reject(r.key, exc)
+                continue
+            if isinstance(msg, MapSnapshot):
+                self._on_map(msg)
+
+    def close(self) -> None:
+        if self.ros is None:
+            return
+        self._final_maps()
+        time.sleep(0.2)  # the last samples leave before the tokens go
+        for t in self._tokens:
+            t.undeclare()
+        for pub, _, _ in self.pubs.values():
+            pub.undeclare()
+        self.ros.close()
+        self.ros = None
+
+    def metrics(self) -> dict:
+        cfg: Config = self.config
+        return {"ros2": {self.ctx.name: {
+            "domain_id": cfg.ros.domain_id, "node": cfg.namespace.rstrip("/") + "/" + cfg.node_name,
+            "topics": {cfg.topic_of(s): {"stream": s, "published": self.sent[s], "last_seq": self.last_seq.get(s)}
+                       for s in cfg.maps},
+            "bytes": self.bytes_sent}}}
+
+
+NODE = Ros2BridgeNode

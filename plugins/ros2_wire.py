@@ -1,0 +1,238 @@
+"""ROS 2 on Zenoh, as rmw_zenoh speaks it: key expressions, liveliness tokens, attachments and CDR (issue #14).
+
+What a ROS 2 node running ``rmw_zenoh_cpp`` expects of a publisher, written from
+ros2/rmw_zenoh's ``docs/design.md`` and its sources (``liveliness_utils.cpp``,
+``attachment_helpers.cpp``, ``rmw_publisher_data.cpp``; the formats of rmw_zenoh
+0.2.4 and later on Jazzy, 0.6.0 and later on Rolling, and Kilted's). docs/interop.md
+says the same for people, with the sources. Nothing here opens a session: the
+node kind :mod:`plugins.ros2_bridge` does.
+
+- **Data key**: ``<domain>/<topic without its leading slash>/<pkg>::msg::dds_::<Name>_/<type hash>``;
+  the topic's inner slashes are kept (``/robot1/map`` is ``0/robot1/map/...``).
+- **Liveliness tokens** (what makes ``ros2 node list`` and ``ros2 topic list`` see it): a node's
+  ``@ros2_lv/<domain>/<zid>/<node id>/<node id>/NN/<enclave>/<namespace>/<node name>`` and a
+  publisher's ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/MP/<enclave>/<namespace>/<node name>/
+  <topic>/<type>/<hash>/<qos>``, every name "mangled" (each ``/`` written ``%``).
+- **QoS chunk**: ``<reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,<ns>:
+  <liveliness>,<lease s>,<ns>``, each value left empty where it is rmw_zenoh's default (reliable,
+  volatile, keep last, depth 42, infinite durations, automatic liveliness).
+- **Attachment** of every sample (rmw_zenoh drops a sample without one): the zenoh-ext serialization
+  of (int64 sequence number from 1, int64 source timestamp in ns since the epoch, 16-byte GID), i.e.
+  ``<q`` ``<q`` then ``0x10`` (the array's LEB128 length) then the 16 bytes: 33 bytes.
+- **Payload**: CDR, little-endian, with its 4-byte encapsulation header ``00 01 00 00``; every
+  primitive aligned to its size (8 at most) from the end of the header (XCDR1, as Fast DDS and
+  rmw_zenoh's serializer write it).
+
+The type hashes are REP 2011's RIHS01 of the Jazzy message definitions (the same for Humble's
+definitions through Rolling's), computed with the ``rosbags`` library; ``tests/plugins/test_ros2_wire.py``
+checks them and every byte of the CDR against ``rosbags``, and the keys and tokens against the examples
+of rmw_zenoh's design document.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+#: the liveliness tokens' admin space (``liveliness_utils.cpp`` ``ADMIN_SPACE``)
+ADMIN_SPACE = "@ros2_lv"
+#: a ``/`` in a name inside a liveliness token (``SLASH_REPLACEMENT``)
+SLASH_REPLACEMENT = "%"
+#: CDR little-endian encapsulation (``CDR_LE``): the first 4 bytes of every payload
+CDR_LE_HEADER = b"\x00\x01\x00\x00"
+#: rmw_zenoh's default QoS (``qos.cpp``): a token leaves these values out
+DEFAULT_DEPTH = 42
+#: RMW enums (``rmw/types.h``)
+RELIABLE, BEST_EFFORT = 1, 2
+TRANSIENT_LOCAL, VOLATILE = 1, 2
+KEEP_LAST, KEEP_ALL = 1, 2
+#: RIHS01 type hashes (REP 2011) of the messages irmap publishes, from the Jazzy definitions
+TYPE_HASHES = {
+    "nav_msgs/msg/OccupancyGrid": "RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7",
+    "nav_msgs/msg/Odometry": "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
+    "tf2_msgs/msg/TFMessage": "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087",
+    "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
+}
+#: occupancy values of nav_msgs/msg/OccupancyGrid: 0 free .. 100 occupied, -1 unknown
+ROS_FREE, ROS_OCCUPIED, ROS_UNKNOWN = 0, 100, -1
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+class RosNameError(ValueError):
+    """A ROS 2 name (topic, namespace, node) that rcl would refuse."""
+
+
+def check_name(name: str) -> str:
+    """A node's base name: letters, digits and ``_``, not starting with a digit (rcl's rule)."""
+    if not _NAME.match(name):
+        raise RosNameError(f"{name!r} is not a ROS 2 node name: letters, digits and _, not starting with a digit")
+    return name
+
+
+def fully_qualified(name: str, namespace: str = "/") -> str:
+    """A topic name resolved against a namespace, as rcl resolves it: ``map`` in ``/robot1`` is ``/robot1/map``,
+    ``/map`` stays ``/map``. Tokens are letters, digits and ``_`` (``~`` and substitutions are not supported)."""
+    full = name if name.startswith("/") else namespace.rstrip("/") + "/" + name
+    parts = full.split("/")[1:]
+    if not parts or any(not _NAME.match(p) for p in parts):
+        raise RosNameError(f"{name!r} (in namespace {namespace!r}) is not a ROS 2 topic name: tokens of letters, "
+                           "digits and _ separated by /, e.g. /map or robot1/map")
+    return full
+
+
+def check_namespace(namespace: str) -> str:
+    if namespace != "/" and (not namespace.startswith("/") or namespace.endswith("/")
+                             or any(not _NAME.match(p) for p in namespace.split("/")[1:])):
+        raise RosNameError(f"{namespace!r} is not a ROS 2 namespace: / or /token[/token...], e.g. /robot1")
+    return namespace
+
+
+def dds_type_name(ros_type: str) -> str:
+    """``nav_msgs/msg/OccupancyGrid`` -> ``nav_msgs::msg::dds_::OccupancyGrid_`` (``type_support_common.hpp``)."""
+    pkg, kind, name = ros_type.split("/")
+    return f"{pkg}::{kind}::dds_::{name}_"
+
+
+def mangle(name: str) -> str:
+    return name.replace("/", SLASH_REPLACEMENT)
+
+
+def data_key(domain_id: int, topic: str, ros_type: str, type_hash: str | None = None) -> str:
+    """The key expression of a topic's samples (``TopicInfo``): ``0/map/nav_msgs::msg::dds_::OccupancyGrid_/RIHS01_...``."""
+    stripped = topic[1:] if topic.startswith("/") else topic
+    stripped = stripped[:-1] if stripped.endswith("/") else stripped
+    return f"{domain_id}/{stripped}/{dds_type_name(ros_type)}/{type_hash or TYPE_HASHES[ros_type]}"
+
+
+@dataclass(frozen=True)
+class Qos:
+    """The QoS a publisher announces in its token."""
+
+    reliability: int = RELIABLE
+    durability: int = VOLATILE
+    history: int = KEEP_LAST
+    depth: int = DEFAULT_DEPTH
+
+    def chunk(self) -> str:
+        """``qos_to_keyexpr``: defaults left empty; deadline, lifespan and liveliness are always the defaults here."""
+        rel = "" if self.reliability == RELIABLE else str(self.reliability)
+        dur = "" if self.durability == VOLATILE else str(self.durability)
+        hist = "" if self.history == KEEP_LAST else str(self.history)
+        depth = "" if self.depth == DEFAULT_DEPTH else str(self.depth)
+        return f"{rel}:{dur}:{hist},{depth}:,:,:,,"
+
+
+#: a latched map, as nav2's map_server publishes /map: reliable, transient local, keep last 1
+MAP_QOS = Qos(RELIABLE, TRANSIENT_LOCAL, KEEP_LAST, 1)
+
+
+def node_token(domain_id: int, zid: str, node_id: int, name: str, namespace: str = "/", enclave: str = "/") -> str:
+    """A node's liveliness token (entity kind ``NN``: its own id twice)."""
+    return (f"{ADMIN_SPACE}/{domain_id}/{zid}/{node_id}/{node_id}/NN/{mangle(enclave)}/{mangle(namespace)}/"
+            f"{check_name(name)}")
+
+
+def publisher_token(domain_id: int, zid: str, node_id: int, entity_id: int, node: str, topic: str, ros_type: str,
+                    qos: Qos, namespace: str = "/", enclave: str = "/", type_hash: str | None = None) -> str:
+    """A publisher's liveliness token (entity kind ``MP``); ``topic`` fully qualified."""
+    return (f"{ADMIN_SPACE}/{domain_id}/{zid}/{node_id}/{entity_id}/MP/{mangle(enclave)}/{mangle(namespace)}/"
+            f"{check_name(node)}/{mangle(topic)}/{dds_type_name(ros_type)}/{type_hash or TYPE_HASHES[ros_type]}/"
+            f"{qos.chunk()}")
+
+
+def gid_of(token: str) -> bytes:
+    """A publisher's 16-byte GID, from its token. rmw_zenoh takes XXH3-128 of the token; any 16 bytes unique to the
+    publisher do (subscribers only compare them), so this is BLAKE2b-128, from the standard library."""
+    return hashlib.blake2b(token.encode(), digest_size=16).digest()
+
+
+def attachment(seq: int, source_timestamp_ns: int, gid: bytes) -> bytes:
+    """rmw_zenoh's 33-byte attachment (``AttachmentData::serialize_to_zbytes``)."""
+    if len(gid) != 16:
+        raise ValueError(f"a GID is 16 bytes, not {len(gid)}")
+    return struct.pack("<qq", seq, source_timestamp_ns) + b"\x10" + gid
+
+
+def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
+    """(sequence number, source timestamp ns, GID) of an attachment; ValueError if it is not one."""
+    if len(data) != 33 or data[16] != 0x10:
+        raise ValueError(f"not an rmw_zenoh attachment: {len(data)} bytes")
+    seq, ts = struct.unpack_from("<qq", data)
+    return seq, ts, bytes(data[17:])
+
+
+class CdrWriter:
+    """XCDR1 little-endian, as ROS 2 writes it: each primitive aligned to its size (8 at most), counted from the
+    end of the encapsulation header."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(CDR_LE_HEADER)
+
+    def _align(self, n: int) -> None:
+        self.buf += b"\x00" * (-(len(self.buf) - 4) % n)
+
+    def put(self, fmt: str, *values) -> None:
+        self._align(struct.calcsize(fmt[0]))
+        self.buf += struct.pack("<" + fmt, *values)
+
+    def string(self, s: str) -> None:
+        raw = s.encode() + b"\x00"
+        self.put("I", len(raw))
+        self.buf += raw
+
+    def int8_sequence(self, values: np.ndarray) -> None:
+        self.put("I", len(values))
+        self.buf += np.ascontiguousarray(values, dtype=np.int8).tobytes()
+
+    def time(self, sec: int, nanosec: int) -> None:
+        self.put("i", sec)
+        self.put("I", nanosec)
+
+
+def stamp(t_s: float) -> tuple[int, int]:
+    """builtin_interfaces/msg/Time of a time in s: (sec, nanosec), nanosec in [0, 1e9)."""
+    ns = int(round(t_s * 1e9))
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def occupancy_grid_cdr(*, t_s: float, frame_id: str, resolution: float, origin_xy: tuple[float, float],
+                       data: np.ndarray) -> bytes:
+    """A nav_msgs/msg/OccupancyGrid: header (stamp ``t_s``, ``frame_id``), info (map_load_time ``t_s``, resolution,
+    width, height, origin pose at ``origin_xy`` with identity orientation) and ``data`` int8[height, width], row 0
+    at the origin's y and columns along +x (ROS's convention; the PGM file of map_server is the other way up)."""
+    h, w = data.shape
+    cdr = CdrWriter()
+    cdr.time(*stamp(t_s))
+    cdr.string(frame_id)
+    cdr.time(*stamp(t_s))
+    cdr.put("f", resolution)
+    cdr.put("I", w)
+    cdr.put("I", h)
+    cdr.put("ddd", float(origin_xy[0]), float(origin_xy[1]), 0.0)
+    cdr.put("dddd", 0.0, 0.0, 0.0, 1.0)
+    cdr.int8_sequence(data.reshape(-1))
+    return bytes(cdr.buf)
+
+
+def occupancy_values(logodds: np.ndarray, observed: np.ndarray, *, mode: str = "trinary",
+                     occupied_p: float | None = None, free_p: float | None = None) -> np.ndarray:
+    """A map's cells as OccupancyGrid values, int8[H, W]: ``trinary`` (map_server's mode, the thresholds of irmap's
+    map files: 100 above ``occupied_p``, 0 below ``free_p``, -1 between and where unobserved) or ``scale``
+    (round(100 p) where observed, -1 elsewhere)."""
+    from irmap.framework.mapping.occupancy import FREE_P, OCCUPIED_P, probability
+
+    p = probability(np.asarray(logodds, dtype=np.float64))
+    seen = np.asarray(observed, dtype=bool)
+    if mode == "scale":
+        out = np.rint(100.0 * p).astype(np.int8)
+    else:
+        out = np.full(p.shape, ROS_UNKNOWN, np.int8)
+        out[p > (OCCUPIED_P if occupied_p is None else occupied_p)] = ROS_OCCUPIED
+        out[p < (FREE_P if free_p is None else free_p)] = ROS_FREE
+    out[~seen] = ROS_UNKNOWN
+    return out
