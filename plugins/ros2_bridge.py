@@ -1,4 +1,4 @@
-"""``ros2_bridge``: the grid's maps as ROS 2 ``nav_msgs/msg/OccupancyGrid`` topics, on rmw_zenoh's Zenoh (issue #14).
+"""``ros2_bridge``: the grid's maps, the odometry and /tf as ROS 2 topics, on rmw_zenoh's Zenoh (issue #14).
 
 A ROS 2 system running ``rmw_zenoh_cpp`` talks through its own Zenoh router
 (``ros2 run rmw_zenoh_cpp rmw_zenohd``, on ``tcp/localhost:7447``). This node opens a
@@ -14,7 +14,12 @@ nav2 or RViz subscribe to it like map_server's ``/map``.
   (0..100), unobserved cells -1, ``frame_id`` ``map`` by default, the stamp the simulated time
   of the last scan in it. When the session ends it asks the grid for each map once more and
   publishes that, the map the session's files hold.
-- **Durability.** Reliable, transient local, depth 1, as map_server's ``/map``: a subscriber
+- **Odometry and /tf** (``odom_topic``, ``tf``; every ``every``-th scan): ``nav_msgs/msg/Odometry`` of the
+  wheel odometry (``odom`` -> ``base_link``, forward speed and turn rate from the last scan sent), and
+  ``tf2_msgs/msg/TFMessage`` with ``map`` -> ``odom`` (the odometry's drift: the true pose times the
+  odometry's inverse) and ``odom`` -> ``base_link``. The bridge is no flow-control consumer: a scan it
+  cannot keep up with is dropped and counted (``nodes.<name>.dropped``), the drive never waits for it.
+- **Durability.** The maps: reliable, transient local, depth 1, as map_server's ``/map``: a subscriber
   that joins late gets the newest map at once (zenoh-ext's advanced publisher with a cache of
   one sample, as rmw_zenoh's transient-local publishers are).
 - **Security.** It listens on nothing; it connects to ``ros.connect`` (loopback by default).
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -37,7 +43,7 @@ from irmap.framework import codec
 from irmap.framework.bus import CONNECT_TIMEOUT_MS
 from irmap.framework.errors import BusError, DecodeError
 from irmap.framework.mapping.robot import STEP_S
-from irmap.framework.messages import DEFAULT_ROBOT_ID, MapSnapshot, Name
+from irmap.framework.messages import DEFAULT_ROBOT_ID, MapSnapshot, Name, Scan
 from irmap.framework.node import Node
 from irmap.plugins import ros2_wire as wire
 
@@ -50,6 +56,11 @@ HEARTBEAT_S = 0.5
 #: how long the end-of-session map request waits for the grid, s
 FINAL_QUERY_TIMEOUT_S = 10.0
 OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
+ODOMETRY = "nav_msgs/msg/Odometry"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+#: QoS of /odom (rclcpp's default profile, depth 10) and /tf (tf2_ros's TransformBroadcaster: depth 100)
+ODOM_QOS = wire.Qos(wire.RELIABLE, wire.VOLATILE, wire.KEEP_LAST, 10)
+TF_QOS = wire.Qos(wire.RELIABLE, wire.VOLATILE, wire.KEEP_LAST, 100)
 
 
 def _namespace(v: str) -> str:
@@ -89,9 +100,19 @@ class Config(BaseModel):
     namespace: Annotated[str, AfterValidator(_namespace)] = "/"
     #: stream (a learner's or a stage's) -> topic, relative to ``namespace`` unless it starts with /
     maps: Annotated[dict[Name, str], Field(min_length=1)] = Field(default_factory=lambda: {"classic": "/map"})
+    #: the maps' frame, the world's (the paper's robot knows its pose in it)
     frame_id: str = "map"
     #: trinary (map_server's; 100 occupied, 0 free, -1 unknown) or scale (0..100, -1 unknown)
     mode: Literal["trinary", "scale"] = "trinary"
+    #: the robot's wheel odometry as nav_msgs/msg/Odometry (``odom_frame`` -> ``base_frame``); null: none
+    odom_topic: str | None = "/odom"
+    #: /tf: ``frame_id`` -> ``odom_frame`` (the odometry's drift: true pose times odometry's inverse) and
+    #: ``odom_frame`` -> ``base_frame`` (the odometry), at every scan sent
+    tf: bool = True
+    odom_frame: str = "odom"
+    base_frame: str = "base_link"
+    #: odometry and /tf of every Nth scan (1: all of them, 62.5 per second)
+    every: Annotated[int, Field(ge=1, le=1000)] = 1
 
     @model_validator(mode="after")
     def _topics(self) -> Config:
@@ -104,6 +125,18 @@ class Config(BaseModel):
             if full in seen:
                 raise ValueError(f"maps: {seen[full]} and {stream} are both published on {full}: give each its topic")
             seen[full] = stream
+        if self.odom_topic is not None:
+            try:
+                full = wire.fully_qualified(self.odom_topic, self.namespace)
+            except wire.RosNameError as exc:
+                raise ValueError(f"odom_topic: {exc}") from None
+            if full in seen or (self.tf and full == "/tf"):
+                raise ValueError(f"odom_topic {full} is also a map's topic or /tf: give it its own")
+        if self.tf and "/tf" in seen:
+            raise ValueError("maps: /tf is tf2's topic: give the map another")
+        if len({self.frame_id, self.odom_frame, self.base_frame}) < 3:
+            raise ValueError(f"frame_id, odom_frame and base_frame must differ ({self.frame_id}, {self.odom_frame}, "
+                             f"{self.base_frame})")
         return self
 
     def topic_of(self, stream: str) -> str:
@@ -141,6 +174,20 @@ def open_ros_side(ros: RosSide):
                         "its endpoint in the ros2_bridge node's ros.connect"]) from None
 
 
+@dataclass
+class _Topic:
+    """One ROS 2 publisher of the bridge."""
+
+    publisher: object
+    gid: bytes
+    topic: str
+    sent: int = 0  # samples published: the attachment's sequence number is sent + 1
+
+    def put(self, payload: bytes) -> None:
+        self.sent += 1
+        self.publisher.put(payload, attachment=wire.attachment(self.sent, time.time_ns(), self.gid))
+
+
 class Ros2BridgeNode(Node):
     Config = Config
 
@@ -148,51 +195,89 @@ class Ros2BridgeNode(Node):
         super().__init__(ctx, config)
         self.ros = None  # the ROS side's Zenoh session
         self._tokens: list = []
-        self.pubs: dict[str, tuple] = {}  # stream -> (advanced publisher, GID, topic)
-        self.sent = {s: 0 for s in config.maps}  # OccupancyGrids published per stream (the attachment's seq)
+        self.maps: dict[str, _Topic] = {}  # stream -> its OccupancyGrid topic
+        self.odom: _Topic | None = None
+        self.tf: _Topic | None = None
         self.last_seq: dict[str, int] = {}  # per stream, the scan seq of the last map published
         self.bytes_sent = 0
+        self._prev: tuple[float, tuple[float, float, float]] | None = None  # (t, odometry) of the last scan sent
 
-    def setup(self) -> None:
+    def _declare(self, entity_id: int, topic: str, ros_type: str, qos: wire.Qos) -> _Topic:
         import zenoh
         from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
         cfg: Config = self.config
-        self.ros = open_ros_side(cfg.ros)
-        zid = str(self.ros.info.zid())
-        d = cfg.ros.domain_id
-        self._tokens.append(self.ros.liveliness().declare_token(
-            wire.node_token(d, zid, 0, cfg.node_name, cfg.namespace)))
-        for entity_id, stream in enumerate(cfg.maps, start=1):
-            topic = cfg.topic_of(stream)
-            token = wire.publisher_token(d, zid, 0, entity_id, cfg.node_name, topic, OCCUPANCY_GRID, wire.MAP_QOS,
-                                         cfg.namespace)
+        d, zid = cfg.ros.domain_id, str(self.ros.info.zid())
+        key = wire.data_key(d, topic, ros_type)
+        if qos.durability == wire.TRANSIENT_LOCAL:  # rmw_zenoh's transient local: a cache and its heartbeat
             pub = declare_advanced_publisher(
-                self.ros, wire.data_key(d, topic, OCCUPANCY_GRID), reliability=zenoh.Reliability.RELIABLE,
-                congestion_control=zenoh.CongestionControl.DROP, cache=CacheConfig(max_samples=wire.MAP_QOS.depth),
+                self.ros, key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.DROP,
+                cache=CacheConfig(max_samples=qos.depth),
                 sample_miss_detection=MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_S),
                 publisher_detection=True)
-            self._tokens.append(self.ros.liveliness().declare_token(token))
-            self.pubs[stream] = (pub, wire.gid_of(token), topic)
-        self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(self.ctx.session, robot=cfg.robot),
-                           max_pending=4)
+        else:
+            pub = self.ros.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
+                                             congestion_control=zenoh.CongestionControl.DROP)
+        token = wire.publisher_token(d, zid, 0, entity_id, cfg.node_name, topic, ros_type, qos, cfg.namespace)
+        self._tokens.append(self.ros.liveliness().declare_token(token))
+        return _Topic(pub, wire.gid_of(token), topic)
+
+    def setup(self) -> None:
+        cfg: Config = self.config
+        self.ros = open_ros_side(cfg.ros)
+        self._tokens.append(self.ros.liveliness().declare_token(
+            wire.node_token(cfg.ros.domain_id, str(self.ros.info.zid()), 0, cfg.node_name, cfg.namespace)))
+        ids = iter(range(1, 1 + len(cfg.maps) + 2))
+        for stream in cfg.maps:
+            self.maps[stream] = self._declare(next(ids), cfg.topic_of(stream), OCCUPANCY_GRID, wire.MAP_QOS)
+        if cfg.odom_topic is not None:
+            self.odom = self._declare(next(ids), wire.fully_qualified(cfg.odom_topic, cfg.namespace), ODOMETRY,
+                                      ODOM_QOS)
+        if cfg.tf:
+            self.tf = self._declare(next(ids), "/tf", TF_MESSAGE, TF_QOS)
+        s = self.ctx.session
+        self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(s, robot=cfg.robot), max_pending=4)
+        if self.odom or self.tf:  # never a flow-control consumer: a scan it cannot keep up with is dropped, counted
+            self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(s, robot=cfg.robot), max_pending=256)
+        topics = [f"{st} -> {t.topic}" for st, t in self.maps.items()] + [t.topic for t in (self.odom, self.tf) if t]
         self.ctx.log.info("ROS 2 node %s%s on domain %d via %s: %s", cfg.namespace.rstrip("/") + "/", cfg.node_name,
-                          d, ", ".join(cfg.ros.connect),
-                          ", ".join(f"{s} -> {t}" for s, (_, _, t) in self.pubs.items()))
+                          cfg.ros.domain_id, ", ".join(cfg.ros.connect), ", ".join(topics))
 
     def _on_map(self, snap: MapSnapshot) -> None:
-        if snap.learner not in self.pubs:
+        topic = self.maps.get(snap.learner)
+        if topic is None:
             return
-        pub, gid, _ = self.pubs[snap.learner]
         cfg: Config = self.config
         data = wire.occupancy_values(snap.logodds, snap.observed, mode=cfg.mode)
         payload = wire.occupancy_grid_cdr(t_s=max(snap.seq, 0) * STEP_S, frame_id=cfg.frame_id,
                                           resolution=snap.resolution, origin_xy=(snap.origin[0], snap.origin[1]),
                                           data=data)
-        self.sent[snap.learner] += 1
-        pub.put(payload, attachment=wire.attachment(self.sent[snap.learner], time.time_ns(), gid))
+        topic.put(payload)
         self.bytes_sent += len(payload)
         self.last_seq[snap.learner] = snap.seq
+
+    def _on_scan(self, scan: Scan) -> None:
+        cfg: Config = self.config
+        if scan.seq % cfg.every:
+            return
+        odom = tuple(float(v) for v in scan.pose_odom)
+        if self.odom is not None:
+            v = (0.0, 0.0)
+            if self._prev is not None and scan.t > self._prev[0]:  # forward speed and turn rate, from the last sent
+                dt = scan.t - self._prev[0]
+                dx, dy, dth = wire.compose(wire.inverse(self._prev[1]), odom)
+                v = (dx / dt, dth / dt)
+            payload = wire.odometry_cdr(t_s=scan.t, frame_id=cfg.odom_frame, child_frame_id=cfg.base_frame,
+                                        pose=odom, velocity=v)
+            self.odom.put(payload)
+            self.bytes_sent += len(payload)
+        if self.tf is not None:
+            drift = wire.compose(tuple(float(v) for v in scan.pose_true), wire.inverse(odom))
+            payload = wire.tf_message_cdr([(scan.t, cfg.frame_id, cfg.odom_frame, drift),
+                                           (scan.t, cfg.odom_frame, cfg.base_frame, odom)])
+            self.tf.put(payload)
+            self.bytes_sent += len(payload)
+        self._prev = (scan.t, odom)
 
     def _final_maps(self) -> None:
         """The maps as the session ends: asked of the grid (still running: downstream nodes stop first)."""
@@ -220,18 +305,20 @@ class Ros2BridgeNode(Node):
         time.sleep(0.2)  # the last samples leave before the tokens go
         for t in self._tokens:
             t.undeclare()
-        for pub, _, _ in self.pubs.values():
-            pub.undeclare()
+        for topic in [*self.maps.values(), self.odom, self.tf]:
+            if topic is not None:
+                topic.publisher.undeclare()
         self.ros.close()
         self.ros = None
 
     def metrics(self) -> dict:
         cfg: Config = self.config
-        return {"ros2": {self.ctx.name: {
-            "domain_id": cfg.ros.domain_id, "node": cfg.namespace.rstrip("/") + "/" + cfg.node_name,
-            "topics": {cfg.topic_of(s): {"stream": s, "published": self.sent[s], "last_seq": self.last_seq.get(s)}
-                       for s in cfg.maps},
-            "bytes": self.bytes_sent}}}
+        topics = {cfg.topic_of(s): {"stream": s, "published": t.sent, "last_seq": self.last_seq.get(s)}
+                  for s, t in self.maps.items()}
+        topics.update({t.topic: {"published": t.sent} for t in (self.odom, self.tf) if t is not None})
+        return {"ros2": {self.ctx.name: {"domain_id": cfg.ros.domain_id,
+                                         "node": cfg.namespace.rstrip("/") + "/" + cfg.node_name,
+                                         "topics": topics, "bytes": self.bytes_sent}}}
 
 
 NODE = Ros2BridgeNode

@@ -177,7 +177,8 @@ class CdrWriter:
         self.buf += b"\x00" * (-(len(self.buf) - 4) % n)
 
     def put(self, fmt: str, *values) -> None:
-        self._align(struct.calcsize(fmt[0]))
+        """``values`` packed by a ``struct`` format of one type (``"I"``, ``"ddd"``, ``"36d"``), aligned to it."""
+        self._align(struct.calcsize(fmt.lstrip("0123456789")[0]))
         self.buf += struct.pack("<" + fmt, *values)
 
     def string(self, s: str) -> None:
@@ -236,3 +237,59 @@ def occupancy_values(logodds: np.ndarray, observed: np.ndarray, *, mode: str = "
         out[p < (FREE_P if free_p is None else free_p)] = ROS_FREE
     out[~seen] = ROS_UNKNOWN
     return out
+
+
+def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by ``yaw`` about +z."""
+    return 0.0, 0.0, float(np.sin(yaw / 2.0)), float(np.cos(yaw / 2.0))
+
+
+def _header(cdr: CdrWriter, t_s: float, frame_id: str) -> None:
+    cdr.time(*stamp(t_s))
+    cdr.string(frame_id)
+
+
+def _planar_pose(cdr: CdrWriter, x: float, y: float, yaw: float) -> None:
+    cdr.put("ddd", float(x), float(y), 0.0)
+    cdr.put("dddd", *yaw_quaternion(yaw))
+
+
+def odometry_cdr(*, t_s: float, frame_id: str, child_frame_id: str, pose: tuple[float, float, float],
+                 velocity: tuple[float, float]) -> bytes:
+    """A nav_msgs/msg/Odometry of a planar robot: ``pose`` (x, y, yaw) in ``frame_id``, ``velocity`` (forward m/s,
+    turn rad/s) in ``child_frame_id``; covariances 0 (not estimated)."""
+    cdr = CdrWriter()
+    _header(cdr, t_s, frame_id)
+    cdr.string(child_frame_id)
+    _planar_pose(cdr, *pose)
+    cdr.put("36d", *([0.0] * 36))
+    cdr.put("ddd", float(velocity[0]), 0.0, 0.0)
+    cdr.put("ddd", 0.0, 0.0, float(velocity[1]))
+    cdr.put("36d", *([0.0] * 36))
+    return bytes(cdr.buf)
+
+
+def tf_message_cdr(transforms: list[tuple[float, str, str, tuple[float, float, float]]]) -> bytes:
+    """A tf2_msgs/msg/TFMessage of planar transforms: (t_s, parent frame, child frame, (x, y, yaw))."""
+    cdr = CdrWriter()
+    cdr.put("I", len(transforms))
+    for t_s, parent, child, (x, y, yaw) in transforms:
+        _header(cdr, t_s, parent)
+        cdr.string(child)
+        cdr.put("ddd", float(x), float(y), 0.0)
+        cdr.put("dddd", *yaw_quaternion(yaw))
+    return bytes(cdr.buf)
+
+
+def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The planar pose ``b`` expressed in ``a``'s frame, placed in ``a``'s parent: a * b."""
+    x, y, th = a
+    c, s = np.cos(th), np.sin(th)
+    return float(x + c * b[0] - s * b[1]), float(y + s * b[0] + c * b[1]), float(np.arctan2(np.sin(th + b[2]),
+                                                                                             np.cos(th + b[2])))
+
+
+def inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
+    x, y, th = a
+    c, s = np.cos(th), np.sin(th)
+    return float(-c * x - s * y), float(s * x - c * y), float(-th)

@@ -75,6 +75,12 @@ def test_a_session_publishes_its_map_as_ros2_sees_it_and_a_late_subscriber_gets_
     endpoint, ros = ros_side
     key = wire.data_key(0, "/map", GRID)
     early = RosSubscription(ros, key)
+    odom: list[bytes] = []
+    tf: list[bytes] = []
+    subs = [ros.declare_subscriber(wire.data_key(0, "/odom", "nav_msgs/msg/Odometry"),
+                                   lambda s: odom.append(s.payload.to_bytes())),
+            ros.declare_subscriber(wire.data_key(0, "/tf", "tf2_msgs/msg/TFMessage"),
+                                   lambda s: tf.append(s.payload.to_bytes()))]
     late: list[RosSubscription] = []
     tokens: list[str] = []
     seen: list[int] = []
@@ -124,7 +130,22 @@ def test_a_session_publishes_its_map_as_ros2_sees_it_and_a_late_subscriber_gets_
     assert late and late[0].samples, "the late subscriber got nothing"
     assert late[0].seqs()[0] <= seen[0] and late[0].seqs()[-1] == early.seqs()[-1]
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert metrics["ros2"]["ros"]["topics"]["/map"]["published"] == len(early.samples)
+    topics = metrics["ros2"]["ros"]["topics"]
+    assert topics["/map"]["published"] == len(early.samples)
+    # odometry and /tf at every scan: what the bridge received of the 375 scans, each once; counts add up
+    assert topics["/odom"]["published"] + metrics["nodes"]["ros"]["dropped"] == metrics["scans_published"] == 375
+    assert len(odom) == len(tf) == topics["/odom"]["published"] == topics["/tf"]["published"] > 300
+    first = STORE.deserialize_cdr(tf[0], "tf2_msgs/msg/TFMessage").transforms
+    assert [(f.header.frame_id, f.child_frame_id) for f in first] == [("map", "odom"), ("odom", "base_link")]
+    drift = first[0].transform.translation
+    assert abs(drift.x) < 1e-3 and abs(drift.y) < 1e-3  # odometry starts at the true pose: no drift yet
+    last = STORE.deserialize_cdr(odom[-1], "nav_msgs/msg/Odometry")
+    last_tf = STORE.deserialize_cdr(tf[-1], "tf2_msgs/msg/TFMessage").transforms[1].transform.translation
+    assert (last.header.frame_id, last.child_frame_id) == ("odom", "base_link")
+    assert (last.pose.pose.position.x, last.pose.pose.position.y) == (last_tf.x, last_tf.y)
+    assert 0 < abs(last.twist.twist.linear.x) < 0.5  # the Khepera III's wheels: under 0.5 m/s
+    for sub in subs:
+        sub.undeclare()
 
 
 def test_a_topic_ros_would_refuse_is_a_manifest_error_naming_the_field(tmp_path):

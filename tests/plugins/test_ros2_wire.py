@@ -95,3 +95,46 @@ def test_occupancy_values_are_map_servers_trinary_at_the_map_files_thresholds():
     got = wire.occupancy_values(logit(p), seen)
     assert got.tolist() == [[0, 0, -1], [100, 100, -1]]
     assert wire.occupancy_values(logit(p), seen, mode="scale").tolist() == [[10, 25, 50], [65, 99, -1]]
+
+
+def _time(t):
+    sec, ns = wire.stamp(t)
+    return STORE.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=ns)
+
+
+def _pose(x, y, yaw):
+    T = STORE.types
+    qx, qy, qz, qw = wire.yaw_quaternion(yaw)
+    return T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
+                                       orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw))
+
+
+def test_odometry_and_tf_are_byte_for_byte_rosbags_cdr():
+    T = STORE.types
+    V3 = T["geometry_msgs/msg/Vector3"]
+    pose, vel, t = (0.31, -0.2, 2.5), (0.12, -0.4), 7.016
+    ours = wire.odometry_cdr(t_s=t, frame_id="odom", child_frame_id="base_link", pose=pose, velocity=vel)
+    msg = T["nav_msgs/msg/Odometry"](
+        header=T["std_msgs/msg/Header"](stamp=_time(t), frame_id="odom"), child_frame_id="base_link",
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(*pose), covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=V3(x=vel[0], y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=vel[1])),
+            covariance=np.zeros(36)))
+    assert ours == bytes(STORE.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
+    tfs = [(t, "map", "odom", (0.01, 0.02, 0.03)), (t, "odom", "base_link", pose)]
+    ours = wire.tf_message_cdr(tfs)
+    msg = T["tf2_msgs/msg/TFMessage"](transforms=[T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](stamp=_time(ts), frame_id=parent), child_frame_id=child,
+        transform=T["geometry_msgs/msg/Transform"](
+            translation=V3(x=x, y=y, z=0.0),
+            rotation=T["geometry_msgs/msg/Quaternion"](**dict(zip("xyzw", wire.yaw_quaternion(yaw))))))
+        for ts, parent, child, (x, y, yaw) in tfs])
+    assert ours == bytes(STORE.serialize_cdr(msg, "tf2_msgs/msg/TFMessage"))
+
+
+def test_planar_poses_compose_and_invert():
+    a, b = (1.0, 2.0, 0.5), (-0.3, 0.4, 2.9)
+    assert wire.compose(a, wire.inverse(a)) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    back = wire.compose(wire.compose(a, b), wire.inverse(b))
+    assert back == pytest.approx(a, abs=1e-12)
+    assert wire.compose((0.0, 0.0, np.pi / 2), (1.0, 0.0, 0.0)) == pytest.approx((0.0, 1.0, np.pi / 2))
