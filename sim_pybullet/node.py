@@ -19,6 +19,12 @@ within a run continues the same drive: it hears where its consumers are
 up to the slowest one without publishing, and publishes again from there, so
 the scans after the crash are those of a run that never crashed (a consumer
 that already has one drops it as a duplicate).
+
+**The scan log** (``scan_log``, default ``scans.irlog`` in the output folder;
+framework/scanlog.py): every scan published, once each, as the bus carries it.
+A restarted simulator keeps the records of what it published before and
+writes again what it re-simulates and the file lost: the file is the bytes of
+an undisturbed run's.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from irmap.framework.errors import LaunchError
 from irmap.framework.messages import DEFAULT_ROBOT_ID, Name, Progress, RunState, Scan, liveliness_key, node_of
 from irmap.framework.node import BATCH_MAX, Node
 from irmap.framework.replay import MAX_WINDOW
+from irmap.framework.scanlog import DEFAULT_NAME as DEFAULT_LOG, ScanLogWriter
 from irmap.framework.mapping.robot import DEFAULT_ROBOT, STEP_S, RobotFile, robot_file
 
 #: the longest drive a config may ask for: a year of simulated time
@@ -89,6 +96,8 @@ class Config(BaseModel):
     seed: int = 0
     #: publish a scan every N control steps of 16 ms (1 = every step, 62.5 Hz)
     publish_every: Annotated[int, Field(ge=1)] = 1
+    #: every scan published, once each, in this file of the output folder (framework/scanlog.py; null: none)
+    scan_log: Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$", max_length=128)] | None = DEFAULT_LOG
     #: nodes that must be alive before the first scan and whose progress paces the run
     consumers: list[Name] = Field(default_factory=list)
     #: nodes that must be alive before the first scan but do not pace it (the logger)
@@ -152,6 +161,9 @@ class SimNode(Node):
         # a restarted simulator publishes again from the slowest consumer's progress on (of every robot:
         # they step together)
         self.resume_seq = (min(self.ctx.resume_point(r, rewind=0) for r in self.robots) if self.ctx.restart else 0)
+        # every scan published, once each (framework/scanlog.py): a restart keeps what was published before it
+        self.log = (ScanLogWriter(self.ctx.out_dir / cfg.scan_log, keep_below=self.resume_seq if self.ctx.restart
+                                  else None) if cfg.scan_log else None)
         for robot in self.robots:
             self.ctx.serve(RunState.key_pattern(self.ctx.session, robot=robot),
                            lambda _k, _p, robot=robot: [self._state("running", robot)])
@@ -251,13 +263,18 @@ class SimNode(Node):
                 scans = [Scan(robot=robot, seq=self.seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
                          for robot, s in zip(self.robots, steps)]
                 if resimulated:
-                    # before the restart: published already; kept for replay, not sent again
+                    # before the restart: published already; kept for replay, not sent again (and logged
+                    # again if the log lost it in the crash)
                     for scan in scans:
                         self.ctx.keep(scan)
+                        if self.log is not None and not self.log.has(scan):
+                            self.log.append(scan)
                     wall0 = time.monotonic() - self.t
                     continue
                 for scan in scans:
                     self.ctx.publish(scan, batch=True)
+                    if self.log is not None:
+                        self.log.append(scan)
             if step % RUN_STATE_EVERY == 0 and self.seq + 1 >= self.resume_seq:
                 self._run_state("running")  # the grid counts lost scans against it if the run is cut short
             if cfg.realtime and (step + 1) % cfg.realtime_burst == 0:
@@ -278,6 +295,8 @@ class SimNode(Node):
     def close(self) -> None:
         if getattr(self, "seq", -1) >= 0 and not self.done_sent and not getattr(self, "crashed", False):
             self._run_state("done")  # stopped mid-run: say how far it got (a crash is not an end: it restarts)
+        if getattr(self, "log", None) is not None:
+            self.log.close()
         sim = getattr(self, "sim", None)
         if sim is not None:
             sim.close()

@@ -76,10 +76,12 @@ def pid_of(out: Path, node: str) -> int:
 
 
 def maps(out: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Each learner's final map, and the scan log (every scan published, once each: the same bytes)."""
     got = {}
     for learner in ("classic", "nn"):
         with np.load(out / "maps" / f"{learner}.npz") as z:
             got[learner] = {k: z[k] for k in z.files}
+    got["scans.irlog"] = {"bytes": np.frombuffer((out / "scans.irlog").read_bytes(), np.uint8)}
     return got
 
 
