@@ -45,7 +45,7 @@ from irmap.framework.errors import BusError, DecodeError
 from irmap.framework.mapping.robot import STEP_S
 from irmap.framework.messages import DEFAULT_ROBOT_ID, MapSnapshot, Name, Scan
 from irmap.framework.node import Node
-from irmap.plugins import ros2_wire as wire
+import irmap.plugins.ros2_wire as wire
 
 #: rmw_zenohd's default endpoint (rmw_zenoh's DEFAULT_RMW_ZENOH_ROUTER_CONFIG.json5)
 ROS_ROUTER = "tcp/127.0.0.1:7447"
@@ -249,7 +249,7 @@ class Ros2BridgeNode(Node):
             return
         cfg: Config = self.config
         data = wire.occupancy_values(snap.logodds, snap.observed, mode=cfg.mode)
-        payload = wire.occupancy_grid_cdr(t_s=max(snap.seq, 0) * STEP_S, frame_id=cfg.frame_id,
+        payload = wire.occupancy_grid_cdr(t_s=(snap.seq + 1) * STEP_S, frame_id=cfg.frame_id,  # scan seq's t
                                           resolution=snap.resolution, origin_xy=(snap.origin[0], snap.origin[1]),
                                           data=data)
         topic.put(payload)

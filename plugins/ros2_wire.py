@@ -293,3 +293,68 @@ def inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
     x, y, th = a
     c, s = np.cos(th), np.sin(th)
     return float(-c * x - s * y), float(s * x - c * y), float(-th)
+
+
+#: the message definitions irmap writes, as ROS 2 Jazzy's .msg files with their comments and defaults left out
+#: (the ``ros2msg`` schemas of a rosbag2 MCAP; checked against rosbags' in the tests)
+MSG_DEFINITIONS = {
+    "builtin_interfaces/msg/Time": "int32 sec\nuint32 nanosec\n",
+    "std_msgs/msg/Header": "builtin_interfaces/Time stamp\nstring frame_id\n",
+    "geometry_msgs/msg/Point": "float64 x\nfloat64 y\nfloat64 z\n",
+    "geometry_msgs/msg/Quaternion": "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n",
+    "geometry_msgs/msg/Vector3": "float64 x\nfloat64 y\nfloat64 z\n",
+    "geometry_msgs/msg/Pose": "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n",
+    "geometry_msgs/msg/Twist": "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n",
+    "geometry_msgs/msg/PoseWithCovariance": "geometry_msgs/Pose pose\nfloat64[36] covariance\n",
+    "geometry_msgs/msg/TwistWithCovariance": "geometry_msgs/Twist twist\nfloat64[36] covariance\n",
+    "geometry_msgs/msg/Transform": "geometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation\n",
+    "geometry_msgs/msg/TransformStamped": "std_msgs/Header header\nstring child_frame_id\n"
+                                          "geometry_msgs/Transform transform\n",
+    "nav_msgs/msg/MapMetaData": "builtin_interfaces/Time map_load_time\nfloat32 resolution\nuint32 width\n"
+                                "uint32 height\ngeometry_msgs/Pose origin\n",
+    "nav_msgs/msg/OccupancyGrid": "std_msgs/Header header\nnav_msgs/MapMetaData info\nint8[] data\n",
+    "nav_msgs/msg/Odometry": "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+                             "geometry_msgs/TwistWithCovariance twist\n",
+    "sensor_msgs/msg/Range": "uint8 ULTRASOUND=0\nuint8 INFRARED=1\nstd_msgs/Header header\nuint8 radiation_type\n"
+                             "float32 field_of_view\nfloat32 min_range\nfloat32 max_range\nfloat32 range\n"
+                             "float32 variance\n",
+    "tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",
+}
+_SEPARATOR = "=" * 80 + "\n"
+
+
+def msgdef(ros_type: str) -> str:
+    """A type's definition and, after it, each type it uses (depth first, once each): the ``ros2msg`` schema text
+    rosbag2 writes into an MCAP (``MSG: pkg/Type`` headers, the ``msg`` part of the name left out)."""
+    order: list[str] = []
+
+    def visit(t: str) -> None:
+        for line in MSG_DEFINITIONS[t].splitlines():
+            field_type = line.split()[0].split("[")[0]
+            if "/" in field_type:
+                pkg, name = field_type.split("/")
+                full = f"{pkg}/msg/{name}"
+                if full not in order:
+                    order.append(full)
+                    visit(full)
+
+    visit(ros_type)
+    out = MSG_DEFINITIONS[ros_type]
+    for t in order:
+        pkg, _, name = t.split("/")
+        out += f"{_SEPARATOR}MSG: {pkg}/{name}\n{MSG_DEFINITIONS[t]}"
+    return out
+
+
+#: sensor_msgs/msg/Range's radiation_type of an infrared sensor
+INFRARED = 1
+
+
+def range_cdr(*, t_s: float, frame_id: str, field_of_view: float, min_range: float, max_range: float,
+              range_m: float, variance: float = 0.0) -> bytes:
+    """A sensor_msgs/msg/Range (Jazzy's, with ``variance``) of an infrared sensor; REP 117: +inf is no detection."""
+    cdr = CdrWriter()
+    _header(cdr, t_s, frame_id)
+    cdr.put("B", INFRARED)
+    cdr.put("fffff", field_of_view, min_range, max_range, range_m, variance)
+    return bytes(cdr.buf)

@@ -118,7 +118,7 @@ GROUPS = {
     "irmap.sim_pybullet.robot": "kind sim", "irmap.sim_pybullet.sensors": "kind sim",
     "irmap.sim_pybullet.controller": "kind sim",
     "irmap.sim_pybullet.cli": "tools", "irmap.sim_pybullet.calibrate": "tools",
-    "irmap.plugins.map_cli": "tools", "irmap.plugins.swap_cli": "tools",
+    "irmap.plugins.map_cli": "tools", "irmap.plugins.swap_cli": "tools", "irmap.plugins.ros2_export": "tools",
     "irmap.learners_onnx.contract": "models", "irmap.learners_onnx.features": "models",
     "irmap.learners_onnx.ism": "models", "irmap.learners_onnx.stage": "models",
     "irmap.learners_onnx": "tools",

@@ -1,0 +1,96 @@
+"""irmap export --rosbag: a finished session as a rosbag2 (MCAP) bag, read back by rosbags (an independent reader and
+CDR deserializer) and compared, message by message, with the session's scan log and map files."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from irmap.framework.cli import main
+from irmap.framework.launcher import launch
+from irmap.framework.manifest import load_manifest
+from irmap.framework.mapping.occupancy import load_npz
+from irmap.framework.mapping.robot import shipped_robot
+from irmap.framework.scanlog import read_scan_log
+from irmap.learners_onnx.evaluate import build_manifest
+from irmap.plugins import ros2_wire as wire
+
+REPO = Path(__file__).resolve().parents[2]
+STORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("export")
+    manifest = build_manifest(str(REPO / "deploy" / "worlds" / "demo.yaml"), 2.0, 1, [])
+    path = d / "manifest.yaml"
+    path.write_text(yaml.safe_dump(manifest))
+    assert launch(load_manifest(path), d / "out") == 0
+    return d / "out"
+
+
+@pytest.mark.parametrize("ros_type", ["nav_msgs/msg/Odometry", "nav_msgs/msg/OccupancyGrid", "sensor_msgs/msg/Range",
+                                      "tf2_msgs/msg/TFMessage"])
+def test_the_schemas_are_rosbags_message_definitions(ros_type):
+    assert wire.msgdef(ros_type) == STORE.generate_msgdef(ros_type, ros_version=2)[0]
+
+
+def test_a_session_exported_is_every_scan_and_map_as_ros2_reads_them(session, tmp_path, capsys):
+    bag = tmp_path / "drive"
+    assert main(["export", str(session), "--rosbag", str(bag), "--json", "--quiet"]) == 0
+    counts = json.loads(capsys.readouterr().out)["topics"]
+    scans = list(read_scan_log(session / "scans.irlog"))
+    robot = shipped_robot()
+    assert len(scans) == 125 and [s.seq for s in scans] == list(range(125))
+    per_scan = {"/odom": 125, "/tf": 125, **{f"/ir/{n}": 125 for n in robot.ir_names}}
+    assert counts == {"/tf_static": 1, **per_scan, "/irmap/classic/map": 1}
+    got: dict[str, list] = {}
+    with Reader(bag) as reader:  # rosbags: metadata.yaml, the MCAP's records and the CDR, read its own way
+        assert {c.topic: c.msgtype for c in reader.connections}["/ir/ds0"] == "sensor_msgs/msg/Range"
+        for conn, t_ns, raw in reader.messages():
+            got.setdefault(conn.topic, []).append((t_ns, STORE.deserialize_cdr(raw, conn.msgtype)))
+        assert reader.message_count == sum(counts.values())
+    assert {k: len(v) for k, v in got.items()} == counts
+    for (t_ns, odom), scan in zip(got["/odom"], scans):
+        assert t_ns == round(scan.t * 1e9) and (odom.header.stamp.sec, odom.header.stamp.nanosec) == wire.stamp(scan.t)
+        assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == (scan.pose_odom[0], scan.pose_odom[1])
+        assert 2 * math.atan2(odom.pose.pose.orientation.z, odom.pose.pose.orientation.w) == pytest.approx(
+            scan.pose_odom[2])
+    # each range is the lookup table's inversion of the raw reading, +inf where nothing is in range
+    want = robot.range_from_value(np.stack([s.ir for s in scans]))
+    ds3 = robot.ir_names.index("ds3")
+    ranges = np.array([m.range for _, m in got["/ir/ds3"]])
+    near = want[:, ds3] < robot.ir_max_range
+    assert np.allclose(ranges[near], want[near, ds3], atol=1e-6) and np.all(np.isinf(ranges[~near]))
+    assert got["/ir/ds3"][0][1].header.frame_id == "ds3" and got["/ir/ds3"][0][1].radiation_type == 1
+    static = got["/tf_static"][0][1].transforms
+    assert [s.child_frame_id for s in static] == list(robot.ir_names)
+    assert static[ds3].transform.translation.x == pytest.approx(robot.ir_poses[ds3, 0])
+    # /tf: map -> odom -> base_link puts the robot at its true pose
+    last = got["/tf"][-1][1].transforms
+    drift = (last[0].transform.translation.x, last[0].transform.translation.y,
+             2 * math.atan2(last[0].transform.rotation.z, last[0].transform.rotation.w))
+    base = (last[1].transform.translation.x, last[1].transform.translation.y,
+            2 * math.atan2(last[1].transform.rotation.z, last[1].transform.rotation.w))
+    assert wire.compose(drift, base) == pytest.approx(tuple(scans[-1].pose_true), abs=1e-9)
+    # the map: the session's file, trinary, where the file says
+    final = load_npz(session / "maps" / "classic.npz")
+    grid = got["/irmap/classic/map"][0][1]
+    assert (grid.info.width, grid.info.height) == final.logodds.shape[::-1]
+    assert np.array_equal(np.asarray(grid.data).reshape(final.logodds.shape),
+                          wire.occupancy_values(final.logodds, final.observed))
+
+
+def test_what_cannot_be_exported_is_said(session, tmp_path, capsys):
+    assert main(["export", str(tmp_path), "--rosbag", str(tmp_path / "bag")]) == 2
+    assert "scans.irlog is missing" in capsys.readouterr().err
+    (tmp_path / "taken").mkdir()
+    assert main(["export", str(session), "--rosbag", str(tmp_path / "taken")]) == 2
+    assert "exists: a bag is written to a new folder" in capsys.readouterr().err
