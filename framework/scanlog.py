@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import BinaryIO, Iterator
 
 from irmap.framework import codec
-from irmap.framework.errors import DecodeError, IrmapError
+from irmap.framework.errors import DecodeError, IrmapError, ManifestError
 from irmap.framework.messages import Message
+from irmap.framework.paths import ValidFile
 
 MAGIC = b"IRMAPLOG"
 VERSION = 1
@@ -124,3 +125,17 @@ class ScanLogWriter:
             self._f.flush()
             os.fsync(self._f.fileno())
             self._f.close()
+
+
+def check_scan_log(path: Path) -> None:
+    """A manifest's scan log (``sim.replay``): a file that starts as one (its records are read when replayed)."""
+    with open(path, "rb") as f:
+        head = f.read(len(HEADER))
+    if head[:len(MAGIC)] != MAGIC:
+        raise ManifestError(f"{path}", ["not an irmap scan log: give a session's scans.irlog"])
+    if head != HEADER:
+        raise ManifestError(f"{path}", [f"a scan log of another format version (this irmap reads {VERSION})"])
+
+
+#: a config field naming a scan log, relative to the manifest's folder
+ScanLogFile = ValidFile(check_scan_log, "scan log")

@@ -20,6 +20,10 @@ up to the slowest one without publishing, and publishes again from there, so
 the scans after the crash are those of a run that never crashed (a consumer
 that already has one drops it as a duplicate).
 
+**Replay** (``replay: FILE``): no physics; the scans of a session's log are
+published instead, step by step, under the same flow control, restarts
+included: the same learners make the recording session's maps, bit for bit.
+
 **The scan log** (``scan_log``, default ``scans.irlog`` in the output folder;
 framework/scanlog.py): every scan published, once each, as the bus carries it.
 A restarted simulator keeps the records of what it published before and
@@ -30,6 +34,7 @@ an undisturbed run's.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -38,7 +43,7 @@ from irmap.framework.errors import LaunchError
 from irmap.framework.messages import DEFAULT_ROBOT_ID, Name, Progress, RunState, Scan, liveliness_key, node_of
 from irmap.framework.node import BATCH_MAX, Node
 from irmap.framework.replay import MAX_WINDOW
-from irmap.framework.scanlog import DEFAULT_NAME as DEFAULT_LOG, ScanLogWriter
+from irmap.framework.scanlog import DEFAULT_NAME as DEFAULT_LOG, ScanLogFile, ScanLogWriter
 from irmap.framework.mapping.robot import DEFAULT_ROBOT, STEP_S, RobotFile, robot_file
 
 #: the longest drive a config may ask for: a year of simulated time
@@ -111,6 +116,11 @@ class Config(BaseModel):
     stall_timeout_s: Annotated[float, Field(gt=0)] = 60.0
     #: several rays per IR sensor, e.g. {rays: 5, aperture_deg: 10}; absent: one ray (Webots' default)
     ir_cone: IRConeConfig | None = None
+    #: a scan log (``scans.irlog`` of a finished session, docs/protocol.md section 11) to publish instead of
+    #: simulating: the same scans, in the same order, under the same flow control, so that other learners
+    #: map the same drive again; ``duration_s``, if given, cuts it; ``seed``, ``publish_every`` and
+    #: ``ir_cone`` do not apply
+    replay: ScanLogFile | None = None
 
 
     @model_validator(mode="after")
@@ -122,6 +132,28 @@ class Config(BaseModel):
             raise ValueError(f"the world {self.world} names its robots ({', '.join(r.id for r in robots)}): "
                              f"robot: {self.robot} has no meaning; remove it")
         return self
+
+
+def replay_steps(path: Path, robots: list[str], duration_s: float | None) -> list[list[Scan]]:
+    """The scans of a log, grouped by step (seq), each step holding every robot's in ``robots`` order; refused
+    with what to do when the log is not one complete run of these robots."""
+    from irmap.framework.scanlog import read_scan_log
+
+    steps: dict[int, dict[str, Scan]] = {}
+    for msg in read_scan_log(path):
+        if not isinstance(msg, Scan):
+            raise LaunchError(f"sim.replay {path}: holds a {type(msg).__name__}, not only scans")
+        if msg.robot not in robots:
+            raise LaunchError(f"sim.replay {path}: has scans of robot {msg.robot!r}, and the world's robots are "
+                              f"{robots}", ["give the world (and robot name) the logged session drove"])
+        if duration_s is not None and round(msg.t / STEP_S) > round(duration_s / STEP_S):
+            break  # the steps a simulation of duration_s drives
+        steps.setdefault(msg.seq, {})[msg.robot] = msg
+    seqs = sorted(steps)
+    if seqs != list(range(len(seqs))) or any(len(v) != len(robots) for v in steps.values()):
+        raise LaunchError(f"sim.replay {path}: not a complete run (scans 0 to {len(seqs) - 1}, each robot's)",
+                          ["give the scans.irlog of a session that finished"])
+    return [[steps[k][r] for r in robots] for k in seqs]
 
 
 class SimNode(Node):
@@ -139,7 +171,13 @@ class SimNode(Node):
         self.robots = [rid or cfg.robot or DEFAULT_ROBOT_ID for rid, _pose in self.world.starts()]
         self.description = load_robot(cfg.description)
         cone = IRCone(**cfg.ir_cone.model_dump()) if cfg.ir_cone is not None else None
-        self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone, robot=self.description)
+        self.replayed: list[list[Scan]] | None = None
+        if cfg.replay is not None:  # no physics: the scans of the log, step by step
+            self.sim = None
+            self.replayed = replay_steps(cfg.replay, self.robots,
+                                         cfg.duration_s if "duration_s" in cfg.model_fields_set else None)
+        else:
+            self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone, robot=self.description)
         text = cfg.description.read_text()
         for robot in self.robots:
             # before any scan: a consumer asks for it when its first scan arrives (docs/protocol.md)
@@ -243,25 +281,22 @@ class SimNode(Node):
     def _drive(self) -> int:
         cfg: Config = self.config
         self._wait_alive()
-        n_steps = int(round(cfg.duration_s / STEP_S))
         wall0 = time.monotonic()
         if self.resume_seq:
             self.ctx.log.info("restarted: re-simulating up to scan %d, then publishing from it", self.resume_seq)
-        for step in range(n_steps):
+        for step, (t, logged) in enumerate(self._steps()):
             if self.ctx.stop_event.is_set():
                 break
-            steps = self.sim.step_all()
-            self.t = steps[0].t
+            self.t = t
             self.ctx.poll()  # every step: a slow publish_every at live pace is no hang
-            if step % cfg.publish_every == 0:
+            if logged is not None:
                 resimulated = self.seq + 1 < self.resume_seq
                 if not resimulated:
                     self._wait_window(self.seq + 1)
                     if self.ctx.stop_event.is_set():
                         break
                 self.seq += 1
-                scans = [Scan(robot=robot, seq=self.seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
-                         for robot, s in zip(self.robots, steps)]
+                scans = logged(self.seq)
                 if resimulated:
                     # before the restart: published already; kept for replay, not sent again (and logged
                     # again if the log lost it in the crash)
@@ -292,6 +327,23 @@ class SimNode(Node):
         self.ctx.log.info("run over: %d scans in %.1f simulated s (%.1f s wall)", self.seq + 1, self.t, self.run_wall_s)
         return 0
 
+    def _steps(self):
+        """(t, scans of the step or None) per control step: the simulation's, or the replayed log's (every step
+        of a log was published). ``scans(seq)`` makes the step's scans."""
+        cfg: Config = self.config
+        if self.replayed is not None:
+            for scans in self.replayed:
+                yield scans[0].t, (lambda _seq, scans=scans: scans)
+            return
+        for step in range(int(round(cfg.duration_s / STEP_S))):
+            steps = self.sim.step_all()
+            if step % cfg.publish_every:
+                yield steps[0].t, None
+                continue
+            yield steps[0].t, (lambda seq, steps=steps: [
+                Scan(robot=robot, seq=seq, t=s.t, ir=s.ir, pose_true=s.pose_true, pose_odom=s.pose_odom)
+                for robot, s in zip(self.robots, steps)])
+
     def close(self) -> None:
         if getattr(self, "seq", -1) >= 0 and not self.done_sent and not getattr(self, "crashed", False):
             self._run_state("done")  # stopped mid-run: say how far it got (a crash is not an end: it restarts)
@@ -311,6 +363,8 @@ class SimNode(Node):
             sim["run_wall_s"] = round(self.run_wall_s, 4)  # first scan to the last consumer's progress
         if len(self.robots) > 1:
             sim["robots"] = list(self.robots)
+        if self.config.replay is not None:
+            sim["replay"] = str(self.config.replay)
         # of each robot: they step together, so each published as many (with the same seqs)
         return {"scans_published": max(self.seq + 1, self.resume_seq), "sim": sim}
 

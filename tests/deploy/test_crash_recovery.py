@@ -93,8 +93,8 @@ def undisturbed(tmp_path_factory):
     return maps(out)
 
 
-def disturbed(tmp: Path, victim: str, sig: int, realtime: bool = False) -> tuple[Path, str]:
-    proc, out, log = start(tmp, f"hit-{victim}", realtime)
+def disturbed(tmp: Path, victim: str, sig: int, realtime: bool = False, *sets: str) -> tuple[Path, str]:
+    proc, out, log = start(tmp, f"hit-{victim}", realtime, *sets)
     try:
         pid = pid_of(out, victim)
         # mid-run: once the grid has checkpointed (128 scans), well before the 1250th
@@ -143,6 +143,15 @@ def test_sigkill_of_any_one_node_loses_nothing_and_changes_no_bit(tmp_path, undi
         assert (resume, rewind) == (max(0, seq + 1 - CHECKPOINT_LEAD), CHECKPOINT_LEAD) if victim != "sim" \
             else (resume, rewind) == (seq + 1, 0)
     assert 0 < seq < SCANS - 1
+
+
+def test_a_replaying_simulator_killed_mid_run_loses_nothing_either(tmp_path, undisturbed):
+    """The shipped log is this manifest's drive (tests/sim_pybullet/test_replay.py): replayed, with the simulator
+    killed mid-run, it gives the undisturbed maps and log to the bit."""
+    out, text = disturbed(tmp_path, "sim", signal.SIGKILL, False, f"sim.replay={REPO}/deploy/logs/demo_20s.irlog")
+    assert "sim exited (signal 9); restarting" in text
+    assert_nothing_lost(out, undisturbed, "sim", "signal 9")
+    assert json.loads((out / "metrics.json").read_text())["sim"]["replay"].endswith("demo_20s.irlog")
 
 
 def test_a_hung_learner_is_killed_restarted_and_loses_nothing(tmp_path, undisturbed):
