@@ -125,3 +125,72 @@ def register(sub: argparse._SubParsersAction) -> None:
         a.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the grid (default 5)")
         a.add_argument("--json", action="store_true", help="print JSON (the shape below) for scripts")
         a.set_defaults(func=func)
+
+
+IMPORT_DESCRIPTION = """\
+Read a ROS map_server map (its YAML file and the PGM or PNG it names, as nav2's
+map_server reads them: negate, occupied_thresh, free_thresh, mode trinary, scale
+or raw) into irmap's map form: --out writes it as an .npz (logodds, observed,
+resolution, origin), known cells observed at log-odds logit(occupancy / 100)
+clamped to +-10. --score scores irmap maps (.npz files: a session's
+maps/<stream>.npz) against it with equation (10), the imported map taken as the
+truth: over the cells it knows and the map observed; coverage is the share of
+its known cells the map observed. Both must share irmap's lattice (one
+resolution, origins whole cells apart)."""
+
+IMPORT_EPILOG = """\
+--json prints one object:
+  {"map": "lab.yaml", "mode": "trinary", "shape": [H, W], "resolution": 0.025, "origin": [x, y],
+   "cells_known": N, "cells_occupied": N, "out": "lab.npz" or null,
+   "scores": {"out/demo/maps/classic.npz": {"fitness_all": ..., "fitness_occupied": ..., "cells_scored": ...,
+              "coverage": ...}}}
+
+examples:
+  irmap import-map lab.yaml --out lab.npz
+  irmap import-map out/demo/maps/classic.yaml --score out/demo/maps/nn.npz out/demo/maps/nn_plus.npz
+"""
+
+
+def cmd_import_map(args: argparse.Namespace) -> int:
+    from irmap.framework.errors import ManifestError
+    from irmap.framework.mapping.occupancy import load_npz
+    from irmap.framework.mapping.ros_map import load_ros_map, score_against
+
+    if args.out is None and not args.score:
+        raise ManifestError("irmap import-map: nothing to do", ["give --out FILE.npz, --score MAP.npz..., or both"])
+    dense, meta = load_ros_map(args.map)
+    if args.out is not None:
+        save_npz(args.out, dense.logodds, dense.observed, dense.resolution, dense.origin)
+    scores = {}
+    for path in args.score:
+        try:
+            scores[str(path)] = score_against(load_npz(path), dense)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ManifestError(f"{path}: cannot be scored against {args.map}", [str(exc)]) from None
+    known = dense.observed
+    report = {"map": str(args.map), "mode": meta["mode"], "shape": list(dense.logodds.shape),
+              "resolution": dense.resolution, "origin": [float(v) for v in dense.origin],
+              "cells_known": int(known.sum()), "cells_occupied": int((known & (dense.logodds > 0)).sum()),
+              "out": str(args.out) if args.out is not None else None, "scores": scores}
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return ExitCode.OK
+    print(f"{args.map}: {meta['mode']}, {report['shape'][1]} x {report['shape'][0]} cells of {dense.resolution} m, "
+          f"{report['cells_known']} known ({report['cells_occupied']} occupied)"
+          + (f"; wrote {args.out}" if args.out is not None else ""))
+    for path, s in scores.items():
+        print(f"  {path}: fitness all {s['fitness_all']:.4f} occupied {s['fitness_occupied']:.4f} over "
+              f"{s['cells_scored']} cells, coverage {s['coverage']:.2f}")
+    return ExitCode.OK
+
+
+def register_import(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("import-map", help="read a ROS map_server map (YAML + PGM/PNG) into irmap's form; score maps "
+                                          "against it", description=IMPORT_DESCRIPTION, epilog=IMPORT_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("map", type=Path, metavar="FILE.yaml", help="the map_server YAML file")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE.npz", help="write it as irmap's .npz map")
+    p.add_argument("--score", type=Path, nargs="+", default=[], metavar="MAP.npz",
+                   help="irmap maps to score against it (equation 10, the imported map as the truth)")
+    p.add_argument("--json", action="store_true", help="print JSON (the shape below) for scripts")
+    p.set_defaults(func=cmd_import_map)
