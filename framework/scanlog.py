@@ -95,7 +95,10 @@ class ScanLogWriter:
             keep = len(HEADER)
             with open(self.path, "rb") as f:
                 for end, encoding, payload in _records(f, self.path):
-                    msg = codec.decode(payload, encoding)
+                    try:
+                        msg = codec.decode(payload, encoding)
+                    except DecodeError:  # damaged: cut there, as a torn record; what follows is written again
+                        break
                     if msg.seq >= keep_below:
                         break
                     keep, self.last[msg.robot] = end, msg.seq

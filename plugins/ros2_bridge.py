@@ -17,7 +17,8 @@ nav2 or RViz subscribe to it like map_server's ``/map``.
 - **Odometry and /tf** (``odom_topic``, ``tf``; every ``every``-th scan): ``nav_msgs/msg/Odometry`` of the
   wheel odometry (``odom`` -> ``base_link``, forward speed and turn rate from the last scan sent), and
   ``tf2_msgs/msg/TFMessage`` with ``map`` -> ``odom`` (the odometry's drift: the true pose times the
-  odometry's inverse) and ``odom`` -> ``base_link``. The bridge is no flow-control consumer: a scan it
+  odometry's inverse) and ``odom`` -> ``base_link``; ``/clock`` (``clock``) the simulated time, for nodes
+  with ``use_sim_time``. The bridge is no flow-control consumer: a scan it
   cannot keep up with is dropped and counted (``nodes.<name>.dropped``), the drive never waits for it.
 - **Durability.** The maps: reliable, transient local, depth 1, as map_server's ``/map``: a subscriber
   that joins late gets the newest map at once (zenoh-ext's advanced publisher with a cache of
@@ -34,9 +35,9 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Annotated, Literal
 
+import pydantic
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from irmap.framework import codec
@@ -44,6 +45,7 @@ from irmap.framework.bus import CONNECT_TIMEOUT_MS
 from irmap.framework.errors import BusError, DecodeError
 from irmap.framework.mapping.robot import STEP_S
 from irmap.framework.messages import DEFAULT_ROBOT_ID, MapSnapshot, Name, Scan
+from irmap.framework.paths import InFile
 from irmap.framework.node import Node
 import irmap.plugins.ros2_wire as wire
 
@@ -61,6 +63,11 @@ TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 #: QoS of /odom (rclcpp's default profile, depth 10) and /tf (tf2_ros's TransformBroadcaster: depth 100)
 ODOM_QOS = wire.Qos(wire.RELIABLE, wire.VOLATILE, wire.KEEP_LAST, 10)
 TF_QOS = wire.Qos(wire.RELIABLE, wire.VOLATILE, wire.KEEP_LAST, 100)
+#: /clock: depth 1 (a reliable publisher serves best-effort subscriptions too, as rclcpp's clock one)
+CLOCK = "rosgraph_msgs/msg/Clock"
+CLOCK_QOS = wire.Qos(wire.RELIABLE, wire.VOLATILE, wire.KEEP_LAST, 1)
+#: scans queued for the bridge at most (past it one is dropped and counted), and the scan times kept for stamps
+SCAN_QUEUE, SCAN_TIMES = 256, 4096
 
 
 def _namespace(v: str) -> str:
@@ -86,8 +93,9 @@ class RosSide(BaseModel):
     connect: Annotated[list[str], Field(min_length=1)] = Field(default_factory=lambda: [ROS_ROUTER])
     #: ROS_DOMAIN_ID
     domain_id: Annotated[int, Field(ge=0, le=MAX_DOMAIN_ID)] = 0
-    #: a Zenoh configuration file for that side (TLS, credentials): its settings first, then ``connect``
-    config_file: Path | None = None
+    #: a Zenoh configuration file for that side (TLS, credentials), relative to the manifest's folder: its
+    #: settings first, then ``connect`` (and no ``listen``: the bridge is a client)
+    config_file: Annotated[pydantic.FilePath, InFile] | None = None
 
 
 class Config(BaseModel):
@@ -109,6 +117,9 @@ class Config(BaseModel):
     #: /tf: ``frame_id`` -> ``odom_frame`` (the odometry's drift: true pose times odometry's inverse) and
     #: ``odom_frame`` -> ``base_frame`` (the odometry), at every scan sent
     tf: bool = True
+    #: /clock (rosgraph_msgs/msg/Clock): the simulated time, at every scan sent, for nodes with use_sim_time
+    #: (every stamp the bridge sends is simulated time, counted from the drive's start)
+    clock: bool = True
     odom_frame: str = "odom"
     base_frame: str = "base_link"
     #: odometry and /tf of every Nth scan (1: all of them, 62.5 per second)
@@ -153,6 +164,7 @@ def ros_session_config(ros: RosSide):
         conf = zenoh.Config.from_file(str(ros.config_file)) if ros.config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps("client"))
         conf.insert_json5("connect/endpoints", json.dumps(ros.connect))
+        conf.insert_json5("listen/endpoints", "[]")  # whatever the file says: nothing listens
         conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("timestamping/enabled", "true")
@@ -198,9 +210,12 @@ class Ros2BridgeNode(Node):
         self.maps: dict[str, _Topic] = {}  # stream -> its OccupancyGrid topic
         self.odom: _Topic | None = None
         self.tf: _Topic | None = None
+        self.clock: _Topic | None = None
         self.last_seq: dict[str, int] = {}  # per stream, the scan seq of the last map published
         self.bytes_sent = 0
         self._prev: tuple[float, tuple[float, float, float]] | None = None  # (t, odometry) of the last scan sent
+        self._scan_t: dict[int, float] = {}  # seq -> t of the recent scans: a map's stamp is its last scan's time
+        self.scans_heard = self.scans_skipped = 0  # heard = sent as /odom and /tf + skipped (every, none asked)
 
     def _declare(self, entity_id: int, topic: str, ros_type: str, qos: wire.Qos) -> _Topic:
         import zenoh
@@ -227,7 +242,7 @@ class Ros2BridgeNode(Node):
         self.ros = open_ros_side(cfg.ros)
         self._tokens.append(self.ros.liveliness().declare_token(
             wire.node_token(cfg.ros.domain_id, str(self.ros.info.zid()), 0, cfg.node_name, cfg.namespace)))
-        ids = iter(range(1, 1 + len(cfg.maps) + 2))
+        ids = iter(range(1, 1 + len(cfg.maps) + 3))
         for stream in cfg.maps:
             self.maps[stream] = self._declare(next(ids), cfg.topic_of(stream), OCCUPANCY_GRID, wire.MAP_QOS)
         if cfg.odom_topic is not None:
@@ -235,11 +250,15 @@ class Ros2BridgeNode(Node):
                                       ODOM_QOS)
         if cfg.tf:
             self.tf = self._declare(next(ids), "/tf", TF_MESSAGE, TF_QOS)
+        if cfg.clock:
+            self.clock = self._declare(next(ids), "/clock", CLOCK, CLOCK_QOS)
         s = self.ctx.session
-        self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(s, robot=cfg.robot), max_pending=4)
-        if self.odom or self.tf:  # never a flow-control consumer: a scan it cannot keep up with is dropped, counted
-            self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(s, robot=cfg.robot), max_pending=256)
-        topics = [f"{st} -> {t.topic}" for st, t in self.maps.items()] + [t.topic for t in (self.odom, self.tf) if t]
+        # every map (about one a second per stream); scans never make the drive wait for the bridge (it is no
+        # flow-control consumer): one it cannot keep up with is dropped and counted (nodes.<name>.dropped)
+        self.ctx.subscribe(MapSnapshot, self._on_map, MapSnapshot.key_pattern(s, robot=cfg.robot))
+        self.ctx.subscribe(Scan, self._on_scan, Scan.key_pattern(s, robot=cfg.robot), max_pending=SCAN_QUEUE)
+        topics = [f"{st} -> {t.topic}" for st, t in self.maps.items()] + [t.topic for t in (self.odom, self.tf, self.clock)
+                                                                             if t]
         self.ctx.log.info("ROS 2 node %s%s on domain %d via %s: %s", cfg.namespace.rstrip("/") + "/", cfg.node_name,
                           cfg.ros.domain_id, ", ".join(cfg.ros.connect), ", ".join(topics))
 
@@ -249,7 +268,8 @@ class Ros2BridgeNode(Node):
             return
         cfg: Config = self.config
         data = wire.occupancy_values(snap.logodds, snap.observed, mode=cfg.mode)
-        payload = wire.occupancy_grid_cdr(t_s=(snap.seq + 1) * STEP_S, frame_id=cfg.frame_id,  # scan seq's t
+        t = self._scan_t.get(snap.seq, (snap.seq + 1) * STEP_S)  # the scan's own time (publish_every 1 if unheard)
+        payload = wire.occupancy_grid_cdr(t_s=t, frame_id=cfg.frame_id,
                                           resolution=snap.resolution, origin_xy=(snap.origin[0], snap.origin[1]),
                                           data=data)
         topic.put(payload)
@@ -258,7 +278,12 @@ class Ros2BridgeNode(Node):
 
     def _on_scan(self, scan: Scan) -> None:
         cfg: Config = self.config
-        if scan.seq % cfg.every:
+        self.scans_heard += 1
+        self._scan_t[scan.seq] = scan.t
+        while len(self._scan_t) > SCAN_TIMES:  # the maps' stamps need the recent ones only
+            self._scan_t.pop(next(iter(self._scan_t)))
+        if scan.seq % cfg.every or not (self.odom or self.tf or self.clock):
+            self.scans_skipped += 1
             return
         odom = tuple(float(v) for v in scan.pose_odom)
         if self.odom is not None:
@@ -271,6 +296,8 @@ class Ros2BridgeNode(Node):
                                         pose=odom, velocity=v)
             self.odom.put(payload)
             self.bytes_sent += len(payload)
+        if self.clock is not None:
+            self.clock.put(wire.clock_cdr(scan.t))
         if self.tf is not None:
             drift = wire.compose(tuple(float(v) for v in scan.pose_true), wire.inverse(odom))
             payload = wire.tf_message_cdr([(scan.t, cfg.frame_id, cfg.odom_frame, drift),
@@ -301,24 +328,34 @@ class Ros2BridgeNode(Node):
     def close(self) -> None:
         if self.ros is None:
             return
-        self._final_maps()
-        time.sleep(0.2)  # the last samples leave before the tokens go
-        for t in self._tokens:
-            t.undeclare()
-        for topic in [*self.maps.values(), self.odom, self.tf]:
-            if topic is not None:
-                topic.publisher.undeclare()
-        self.ros.close()
-        self.ros = None
+        try:
+            self._final_maps()
+            for stream, topic in self.maps.items():
+                if not topic.sent:
+                    self.ctx.log.warning("no map of stream %r was heard, so %s stayed empty: is it one of the "
+                                         "grid's learners or stages (grid.learners, grid.stages)?", stream, topic.topic)
+            time.sleep(0.2)  # the last samples leave before the tokens go
+        except Exception as exc:  # the last maps are lost, not the ROS side's session
+            self.ctx.log.warning("ros2_bridge: the final maps were not published (%s)", exc)
+        finally:
+            for t in [*self._tokens, *(x.publisher for x in [*self.maps.values(), self.odom, self.tf, self.clock]
+                                       if x)]:
+                try:
+                    t.undeclare()
+                except Exception:
+                    pass
+            self.ros.close()
+            self.ros = None
 
     def metrics(self) -> dict:
         cfg: Config = self.config
         topics = {cfg.topic_of(s): {"stream": s, "published": t.sent, "last_seq": self.last_seq.get(s)}
                   for s, t in self.maps.items()}
-        topics.update({t.topic: {"published": t.sent} for t in (self.odom, self.tf) if t is not None})
+        topics.update({t.topic: {"published": t.sent} for t in (self.odom, self.tf, self.clock) if t is not None})
         return {"ros2": {self.ctx.name: {"domain_id": cfg.ros.domain_id,
                                          "node": cfg.namespace.rstrip("/") + "/" + cfg.node_name,
-                                         "topics": topics, "bytes": self.bytes_sent}}}
+                                         "topics": topics, "bytes": self.bytes_sent,
+                                         "scans_heard": self.scans_heard, "scans_skipped": self.scans_skipped}}}
 
 
 NODE = Ros2BridgeNode

@@ -4,7 +4,7 @@ From the session's scan log (``DIR/scans.irlog``: every scan published, once eac
 and its map files, it writes the bag directory ``BAG`` as ``ros2 bag record -s mcap``
 does: ``BAG/metadata.yaml`` and ``BAG/<name>_0.mcap`` (profile ``ros2``, schemas
 ``ros2msg``, messages ``cdr``). ``ros2 bag play BAG`` replays the drive; ``ros2 bag
-info BAG`` lists it. Topics, stamped with the simulated time (the first scan at 0 s):
+info BAG`` lists it. Topics, stamped with the simulated time (each scan's own, the first at 0.016 s):
 
 - ``/odom``: ``nav_msgs/msg/Odometry`` per scan (the wheel odometry, ``odom`` ->
   ``base_link``, speeds from the scan before);
@@ -18,7 +18,9 @@ info BAG`` lists it. Topics, stamped with the simulated time (the first scan at 
   its N-th scan, and the final map at the time of the last scan.
 
 Several robots (a world with ``robots:``): each robot's topics under ``/<robot>``
-(``/<robot>/odom``, ...), frames prefixed ``<robot>/``.
+(``/<robot>/odom``, ...), frames prefixed ``<robot>/``, a robot's own maps on
+``/<robot>/irmap/<stream>/map``. Names become ROS name tokens: ``-`` is written ``_``,
+and a name starting with a digit gets a ``_`` before it.
 """
 
 from __future__ import annotations
@@ -47,8 +49,15 @@ def _session_robot(folder: Path, given: str | None):
     aperture (rad) if the session's simulator had one."""
     from irmap.framework.mapping.robot import load_robot, robot_arg, shipped_robot
 
-    spec_path = folder / ".run" / "sim.json"
-    config = json.loads(spec_path.read_text()).get("config", {}) if spec_path.exists() else {}
+    config = {}
+    for spec_path in sorted((folder / ".run").glob("*.json")):  # the session's simulator, whatever its name
+        try:
+            spec = json.loads(spec_path.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(spec, dict) and spec.get("kind") == "sim":
+            config = spec.get("config") or {}
+            break
     cone = config.get("ir_cone") or {}
     aperture = math.radians(float(cone.get("aperture_deg", 0.0))) if cone else 0.0
     if given:
@@ -58,19 +67,33 @@ def _session_robot(folder: Path, given: str | None):
     return shipped_robot(), aperture
 
 
+def ros_token(name: str) -> str:
+    """An irmap name (lower-case letters, digits, ``_`` and ``-``) as a ROS name token (letters, digits and ``_``,
+    not starting with a digit): ``-`` becomes ``_``, a leading digit gets a ``_`` before it."""
+    token = re.sub(r"[^A-Za-z0-9_]", "_", name)
+    return "_" + token if token[:1].isdigit() else token
+
+
 def _ns(robot: str, several: bool) -> tuple[str, str]:
     """Topic prefix and frame prefix of a robot."""
-    return (f"/{robot}", f"{robot}/") if several else ("", "")
+    return (f"/{ros_token(robot)}", f"{ros_token(robot)}/") if several else ("", "")
 
 
 def _map_files(folder: Path) -> list[tuple[int | None, str, Path]]:
-    """(scan count or None for the final map, stream, file) of every map of the session."""
+    """(scan count or None for the final map, topic, file) of every map of the session: ``<stream>.npz`` on
+    ``/irmap/<stream>/map``, a robot's own ``<stream>.<robot>.npz`` (several robots) on
+    ``/<robot>/irmap/<stream>/map``."""
     maps = folder / "maps"
-    out = []
+    found = []
     for sub in sorted(maps.glob("after_*")):
         if re.fullmatch(r"after_\d+", sub.name):
-            out += [(int(sub.name[6:]), f.stem, f) for f in sorted(sub.glob("*.npz"))]
-    out += [(None, f.stem, f) for f in sorted(maps.glob("*.npz"))]
+            found += [(int(sub.name[6:]), f) for f in sorted(sub.glob("*.npz"))]
+    found += [(None, f) for f in sorted(maps.glob("*.npz"))]
+    out = []
+    for n, f in found:
+        stream, _, robot = f.stem.partition(".")
+        topic = (f"/{ros_token(robot)}" if robot else "") + f"/irmap/{ros_token(stream)}/map"
+        out.append((n, wire.fully_qualified(topic), f))
     return out
 
 
@@ -79,7 +102,6 @@ def export_rosbag(folder: Path, bag: Path, *, robot_file: str | None = None, qui
     from mcap.writer import CompressionType, Writer
 
     from irmap.framework.mapping.occupancy import load_npz
-    from irmap.framework.mapping.robot import STEP_S
     from irmap.framework.progress import bar
     from irmap.framework.scanlog import read_scan_log
 
@@ -120,7 +142,7 @@ def export_rosbag(folder: Path, bag: Path, *, robot_file: str | None = None, qui
         for robot in robots:  # the sensors on the robot, once
             topics, frames = _ns(robot, several)
             put(f"{topics}/tf_static" if several else "/tf_static", TF, 0.0, wire.tf_message_cdr(
-                [(0.0, f"{frames}base_link", f"{frames}{name}", (float(x), float(y), math.radians(h)))
+                [(0.0, f"{frames}base_link", f"{frames}{ros_token(name)}", (float(x), float(y), math.radians(h)))
                  for name, (x, y, _z, h) in zip(description.ir_names, description.ir_poses)]))
         ranges = description.range_from_value
         lo, hi = float(description.ir_lookup[0][0]), description.ir_max_range
@@ -142,17 +164,18 @@ def export_rosbag(folder: Path, bag: Path, *, robot_file: str | None = None, qui
                     [(scan.t, "map", f"{frames}odom", drift), (scan.t, f"{frames}odom", f"{frames}base_link", odom)]))
                 r = ranges(scan.ir)
                 for name, value in zip(description.ir_names, r):
-                    put(f"{topics}/ir/{name}", RANGE, scan.t, wire.range_cdr(
-                        t_s=scan.t, frame_id=f"{frames}{name}", field_of_view=aperture, min_range=lo, max_range=hi,
+                    put(f"{topics}/ir/{ros_token(name)}", RANGE, scan.t, wire.range_cdr(
+                        t_s=scan.t, frame_id=f"{frames}{ros_token(name)}", field_of_view=aperture, min_range=lo, max_range=hi,
                         range_m=float(value) if value < hi else math.inf))
                 progress.update(1)
         last_t = max(s.t for s in scans)
-        for n, stream, path in _map_files(folder):
+        t_of = {s.seq: s.t for s in scans}  # after_N: the map as it stood at scan N - 1 (whatever publish_every)
+        for n, topic, path in _map_files(folder):
             m = load_npz(path)
             if not m.observed.size:
                 continue
-            t = last_t if n is None else n * STEP_S  # scan k is at (k + 1) steps: the N-th scan at N steps
-            put(f"/irmap/{stream}/map", GRID, t, wire.occupancy_grid_cdr(
+            t = last_t if n is None else t_of.get(n - 1, last_t)
+            put(topic, GRID, t, wire.occupancy_grid_cdr(
                 t_s=t, frame_id="map", resolution=m.resolution, origin_xy=(m.origin[0], m.origin[1]),
                 data=wire.occupancy_values(m.logodds, m.observed)))
         w.finish()

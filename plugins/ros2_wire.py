@@ -56,6 +56,8 @@ TYPE_HASHES = {
     "nav_msgs/msg/Odometry": "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
     "tf2_msgs/msg/TFMessage": "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087",
     "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
+    "rosgraph_msgs/msg/Clock": "RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564",
+    "sensor_msgs/msg/Range": "RIHS01_b42b62562e93cbfe9d42b82fe5994dfa3d63d7d5c90a317981703f7388adff3a",
 }
 #: occupancy values of nav_msgs/msg/OccupancyGrid: 0 free .. 100 occupied, -1 unknown
 ROS_FREE, ROS_OCCUPIED, ROS_UNKNOWN = 0, 100, -1
@@ -319,6 +321,7 @@ MSG_DEFINITIONS = {
                              "float32 field_of_view\nfloat32 min_range\nfloat32 max_range\nfloat32 range\n"
                              "float32 variance\n",
     "tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",
+    "rosgraph_msgs/msg/Clock": "builtin_interfaces/Time clock\n",
 }
 _SEPARATOR = "=" * 80 + "\n"
 
@@ -357,4 +360,11 @@ def range_cdr(*, t_s: float, frame_id: str, field_of_view: float, min_range: flo
     _header(cdr, t_s, frame_id)
     cdr.put("B", INFRARED)
     cdr.put("fffff", field_of_view, min_range, max_range, range_m, variance)
+    return bytes(cdr.buf)
+
+
+def clock_cdr(t_s: float) -> bytes:
+    """A rosgraph_msgs/msg/Clock: the simulated time, for nodes with ``use_sim_time``."""
+    cdr = CdrWriter()
+    cdr.time(*stamp(t_s))
     return bytes(cdr.buf)

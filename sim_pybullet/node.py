@@ -51,6 +51,8 @@ MAX_DURATION_S = 365 * 24 * 3600.0
 
 #: a "running" RunState (with the last scan's number) once per simulated second
 RUN_STATE_EVERY = int(round(1.0 / STEP_S))
+#: simulated seconds a simulation drives when its manifest says nothing
+DEFAULT_DURATION_S = 60.0
 from irmap.framework.mapping.world import WorldFile
 
 
@@ -90,8 +92,8 @@ class Config(BaseModel):
     #: the robot description file it simulates (docs/robots.md): the shipped Khepera III by default,
     #: ``robots/epuck.yaml`` for the e-puck; served on the bus for the other nodes
     description: RobotFile = robot_file(DEFAULT_ROBOT)
-    #: simulated seconds to drive
-    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S, allow_inf_nan=False)] = 60.0
+    #: simulated seconds to drive (default DEFAULT_DURATION_S; replaying, default the whole log)
+    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S, allow_inf_nan=False)] | None = None
     #: pace to the wall clock instead of running as fast as the consumers allow
     realtime: bool = False
     #: at live pace, keep the wall clock every this many steps and publish the scans between in one batch:
@@ -134,9 +136,10 @@ class Config(BaseModel):
         return self
 
 
-def replay_steps(path: Path, robots: list[str], duration_s: float | None) -> list[list[Scan]]:
+def replay_steps(path: Path, robots: list[str], duration_s: float | None, n_ir: int) -> list[list[Scan]]:
     """The scans of a log, grouped by step (seq), each step holding every robot's in ``robots`` order; refused
-    with what to do when the log is not one complete run of these robots."""
+    with what to do when the log is not one complete run of these robots, ``n_ir`` readings a scan.
+    (A log is read whole: about 250 bytes a scan on disk, some more in memory.)"""
     from irmap.framework.scanlog import read_scan_log
 
     steps: dict[int, dict[str, Scan]] = {}
@@ -146,10 +149,19 @@ def replay_steps(path: Path, robots: list[str], duration_s: float | None) -> lis
         if msg.robot not in robots:
             raise LaunchError(f"sim.replay {path}: has scans of robot {msg.robot!r}, and the world's robots are "
                               f"{robots}", ["give the world (and robot name) the logged session drove"])
+        if len(msg.ir) != n_ir:
+            raise LaunchError(f"sim.replay {path}: scan {msg.seq} has {len(msg.ir)} IR readings, and the robot "
+                              f"description has {n_ir} sensors", ["give sim.description the robot that drove it"])
         if duration_s is not None and round(msg.t / STEP_S) > round(duration_s / STEP_S):
             break  # the steps a simulation of duration_s drives
+        if msg.robot in steps.get(msg.seq, {}):
+            raise LaunchError(f"sim.replay {path}: scan {msg.seq} of {msg.robot} is in it twice",
+                              ["give the scans.irlog of one session, as it wrote it"])
         steps.setdefault(msg.seq, {})[msg.robot] = msg
     seqs = sorted(steps)
+    if not seqs:
+        raise LaunchError(f"sim.replay {path}: no scan to publish" + (f" within {duration_s:g} s" if duration_s
+                                                                    else ""), ["give a log of a session that drove"])
     if seqs != list(range(len(seqs))) or any(len(v) != len(robots) for v in steps.values()):
         raise LaunchError(f"sim.replay {path}: not a complete run (scans 0 to {len(seqs) - 1}, each robot's)",
                           ["give the scans.irlog of a session that finished"])
@@ -174,8 +186,10 @@ class SimNode(Node):
         self.replayed: list[list[Scan]] | None = None
         if cfg.replay is not None:  # no physics: the scans of the log, step by step
             self.sim = None
-            self.replayed = replay_steps(cfg.replay, self.robots,
-                                         cfg.duration_s if "duration_s" in cfg.model_fields_set else None)
+            if cfg.scan_log and Path(cfg.replay).resolve() == (self.ctx.out_dir / cfg.scan_log).resolve():
+                raise LaunchError(f"sim.replay {cfg.replay} is this session's own scan log, which it rewrites",
+                                  ["give the session another --out, or copy the log elsewhere first"])
+            self.replayed = replay_steps(cfg.replay, self.robots, cfg.duration_s, self.description.n_ir)
         else:
             self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone, robot=self.description)
         text = cfg.description.read_text()
@@ -335,7 +349,7 @@ class SimNode(Node):
             for scans in self.replayed:
                 yield scans[0].t, (lambda _seq, scans=scans: scans)
             return
-        for step in range(int(round(cfg.duration_s / STEP_S))):
+        for step in range(int(round((cfg.duration_s or DEFAULT_DURATION_S) / STEP_S))):
             steps = self.sim.step_all()
             if step % cfg.publish_every:
                 yield steps[0].t, None

@@ -63,3 +63,22 @@ def test_a_file_that_is_not_a_log_is_refused(tmp_path):
     bad.write_bytes(HEADER[:-4] + (9).to_bytes(4, "little"))
     with pytest.raises(ScanLogError, match="another format version"):
         list(read_scan_log(bad))
+
+
+def test_records_a_crash_lost_below_the_resume_point_are_written_again_by_the_resimulation(tmp_path):
+    path = tmp_path / "scans.irlog"
+    w = ScanLogWriter(path)
+    ends = []
+    for k in range(6):
+        w.append(scan(k))
+        w.flush()
+        ends.append(path.stat().st_size)
+    w.close()
+    whole = path.read_bytes()
+    path.write_bytes(whole[:ends[2]])  # the buffer lost scans 3 to 5; the consumers had done 4 (resume at 5)
+    again = ScanLogWriter(path, keep_below=5)
+    assert [again.has(scan(k)) for k in range(6)] == [True, True, True, False, False, False]
+    for k in range(3, 6):  # 3 and 4 re-simulated (logged as the log lacks them), 5 on published
+        again.append(scan(k))
+    again.close()
+    assert path.read_bytes() == whole

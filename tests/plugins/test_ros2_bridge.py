@@ -77,10 +77,13 @@ def test_a_session_publishes_its_map_as_ros2_sees_it_and_a_late_subscriber_gets_
     early = RosSubscription(ros, key)
     odom: list[bytes] = []
     tf: list[bytes] = []
+    clock: list[bytes] = []
     subs = [ros.declare_subscriber(wire.data_key(0, "/odom", "nav_msgs/msg/Odometry"),
                                    lambda s: odom.append(s.payload.to_bytes())),
             ros.declare_subscriber(wire.data_key(0, "/tf", "tf2_msgs/msg/TFMessage"),
-                                   lambda s: tf.append(s.payload.to_bytes()))]
+                                   lambda s: tf.append(s.payload.to_bytes())),
+            ros.declare_subscriber(wire.data_key(0, "/clock", "rosgraph_msgs/msg/Clock"),
+                                   lambda s: clock.append(s.payload.to_bytes()))]
     late: list[RosSubscription] = []
     tokens: list[str] = []
     seen: list[int] = []
@@ -125,16 +128,18 @@ def test_a_session_publishes_its_map_as_ros2_sees_it_and_a_late_subscriber_gets_
     want = wire.occupancy_values(final.logodds, final.observed)
     assert np.array_equal(np.asarray(msg.data).reshape(want.shape), want)
     assert {0, 100, -1} <= set(np.unique(want).tolist())
-    # transient local: the late subscriber, declared after map 1 was out, got map 1 from the publisher's cache
     # transient local: the late subscriber's first map is one published before it existed, from the cache
     assert late and late[0].samples, "the late subscriber got nothing"
     assert late[0].seqs()[0] <= seen[0] and late[0].seqs()[-1] == early.seqs()[-1]
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     topics = metrics["ros2"]["ros"]["topics"]
     assert topics["/map"]["published"] == len(early.samples)
-    # odometry and /tf at every scan: what the bridge received of the 375 scans, each once; counts add up
-    assert topics["/odom"]["published"] + metrics["nodes"]["ros"]["dropped"] == metrics["scans_published"] == 375
-    assert len(odom) == len(tf) == topics["/odom"]["published"] == topics["/tf"]["published"] > 300
+    # odometry and /tf at every scan: what the bridge heard of the 375 scans, each once; counts add up
+    bridge = metrics["ros2"]["ros"]
+    assert bridge["scans_heard"] + metrics["nodes"]["ros"]["dropped"] == metrics["scans_published"] == 375
+    assert topics["/odom"]["published"] == bridge["scans_heard"] - bridge["scans_skipped"] and not bridge["scans_skipped"]
+    assert len(odom) == len(tf) == len(clock) == topics["/odom"]["published"] == topics["/tf"]["published"] > 300
+    assert STORE.deserialize_cdr(clock[-1], "rosgraph_msgs/msg/Clock").clock.sec == 6  # the last scan: 375 x 16 ms
     first = STORE.deserialize_cdr(tf[0], "tf2_msgs/msg/TFMessage").transforms
     assert [(f.header.frame_id, f.child_frame_id) for f in first] == [("map", "odom"), ("odom", "base_link")]
     drift = first[0].transform.translation

@@ -94,3 +94,28 @@ def test_what_cannot_be_exported_is_said(session, tmp_path, capsys):
     (tmp_path / "taken").mkdir()
     assert main(["export", str(session), "--rosbag", str(tmp_path / "taken")]) == 2
     assert "exists: a bag is written to a new folder" in capsys.readouterr().err
+
+
+def test_two_robots_every_other_step_and_snapshots_export_with_ros_names_and_their_scans_times(tmp_path, capsys):
+    """Two robots (per-robot topics and frames, each robot's own maps), a scan every other step (a scan's time is
+    not seq x 16 ms), each robot's map snapshot after 40 scans (stamped with scan 39's time)."""
+    out = tmp_path / "out"
+    m = load_manifest(REPO / "deploy" / "two_robots.yaml",
+                      ["sim.duration_s=2", "sim.publish_every=2", "grid.maps_after=[40]", "grid.learners=[classic]",
+                       "sim.consumers=[classic_a,classic_b,grid]", "sim.wait_for=[]"],
+                      only=["sim", "classic_a", "classic_b", "grid"])
+    assert launch(m, out) == 0
+    assert main(["export", str(out), "--rosbag", str(tmp_path / "bag"), "--json", "--quiet"]) == 0
+    counts = json.loads(capsys.readouterr().out)["topics"]
+    scans = list(read_scan_log(out / "scans.irlog"))
+    assert len(scans) == 2 * 63 and next(s.t for s in scans if s.seq == 1) == pytest.approx(3 * 0.016)
+    assert counts["/k3a/odom"] == counts["/k3b/odom"] == 63 and counts["/k3a/tf_static"] == 1
+    assert {t for t in counts if t.endswith("/map")} >= {"/irmap/classic/map", "/k3a/irmap/classic/map",
+                                                          "/k3b/irmap/classic/map"}
+    t39 = next(s.t for s in scans if s.seq == 39)
+    with Reader(tmp_path / "bag") as reader:
+        stamps = [t for c, t, _ in reader.messages() if c.topic == "/k3a/irmap/classic/map"]
+        frames = {STORE.deserialize_cdr(raw, c.msgtype).header.frame_id for c, _, raw in reader.messages()
+                  if c.topic == "/k3b/ir/ds0"}
+    assert sorted(stamps) == [round(t39 * 1e9), round(max(s.t for s in scans) * 1e9)]
+    assert frames == {"k3b/ds0"}

@@ -138,3 +138,14 @@ def test_planar_poses_compose_and_invert():
     back = wire.compose(wire.compose(a, b), wire.inverse(b))
     assert back == pytest.approx(a, abs=1e-12)
     assert wire.compose((0.0, 0.0, np.pi / 2), (1.0, 0.0, 0.0)) == pytest.approx((0.0, 1.0, np.pi / 2))
+
+
+def test_clock_and_range_are_byte_for_byte_rosbags_cdr():
+    T = STORE.types
+    assert wire.clock_cdr(3.25) == bytes(STORE.serialize_cdr(T["rosgraph_msgs/msg/Clock"](clock=_time(3.25)),
+                                                            "rosgraph_msgs/msg/Clock"))
+    ours = wire.range_cdr(t_s=1.5, frame_id="ds3", field_of_view=0.2, min_range=0.0, max_range=0.2, range_m=0.05)
+    msg = T["sensor_msgs/msg/Range"](header=T["std_msgs/msg/Header"](stamp=_time(1.5), frame_id="ds3"),
+                                     radiation_type=1, field_of_view=0.2, min_range=0.0, max_range=0.2, range=0.05,
+                                     variance=0.0)
+    assert ours == bytes(STORE.serialize_cdr(msg, "sensor_msgs/msg/Range"))

@@ -81,3 +81,52 @@ def test_the_shipped_replay_maps_as_the_session_that_recorded_its_log(tmp_path):
             assert all(np.array_equal(a[k], b[k]) for k in a.files), stream
     m = json.loads((tmp_path / "replayed" / "metrics.json").read_text())
     assert m["streams"]["dt_plus"]["scans_integrated"] == 1250 and m["streams"]["dt_plus"]["scans_lost"] == 0
+
+
+def _renumbered(scans, start_seq: int):
+    from irmap.framework.mapping.robot import STEP_S
+    return [s.model_copy(update={"seq": start_seq + k, "t": (start_seq + k + 1) * STEP_S}) for k, s in enumerate(scans)]
+
+
+def test_a_log_longer_than_the_default_duration_replays_whole(tmp_path):
+    from irmap.framework.scanlog import ScanLogWriter
+
+    shipped = list(read_scan_log(REPO / "deploy" / "logs" / "demo_20s.irlog"))
+    long_log = tmp_path / "long.irlog"
+    w = ScanLogWriter(long_log)
+    for k in range(4):  # 80 simulated s: past the 60 s a simulation drives by default
+        for s in _renumbered(shipped, k * len(shipped)):
+            w.append(s)
+    w.close()
+    manifest = build_manifest(WORLD, 1.0, 1, [])
+    del manifest["nodes"]["sim"]["config"]["duration_s"]
+    manifest["nodes"]["sim"]["config"]["replay"] = str(long_log)
+    out = run(tmp_path, "long", manifest)
+    assert json.loads((out / "metrics.json").read_text())["scans_published"] == 5000
+    assert (out / "scans.irlog").read_bytes() == long_log.read_bytes()
+
+
+def test_a_log_that_is_not_one_run_of_this_robot_is_refused_with_what_to_give(tmp_path):
+    from irmap.framework.scanlog import ScanLogWriter
+
+    shipped = list(read_scan_log(REPO / "deploy" / "logs" / "demo_20s.irlog"))[:50]
+    twice = tmp_path / "twice.irlog"
+    w = ScanLogWriter(twice)
+    for s in shipped + shipped[-1:]:
+        w.append(s)
+    w.close()
+    cases = [({"replay": str(twice)}, "scan 49 of k3 is in it twice"),
+             ({"replay": str(REPO / "deploy" / "logs" / "demo_20s.irlog"),
+               "description": str(REPO / "deploy" / "robots" / "epuck.yaml")}, "has 9 IR readings"),
+             ({"replay": str(tmp_path / "own" / "scans.irlog")}, "is this session's own scan log")]
+    (tmp_path / "own").mkdir()
+    (tmp_path / "own" / "scans.irlog").write_bytes((REPO / "deploy" / "logs" / "demo_20s.irlog").read_bytes())
+    for k, (sets, why) in enumerate(cases):
+        manifest = build_manifest(WORLD, 1.0, 1, [])
+        manifest["nodes"]["sim"]["config"].update(sets)
+        manifest["nodes"]["sim"]["restart"] = {"policy": "never"}
+        path = tmp_path / f"bad{k}.yaml"
+        path.write_text(yaml.safe_dump(manifest))
+        out = tmp_path / ("own" if "own" in why else f"bad{k}")
+        assert launch(load_manifest(path), out) != 0
+        assert why in (out / "logs" / "sim.log").read_text(), why
