@@ -146,7 +146,7 @@ def test_sigkill_of_any_one_node_loses_nothing_and_changes_no_bit(tmp_path, undi
 
 
 def test_a_replaying_simulator_killed_mid_run_loses_nothing_either(tmp_path, undisturbed):
-    """The shipped log is this manifest's drive (tests/sim_pybullet/test_replay.py): replayed, with the simulator
+    """The shipped log is this manifest's drive (tests/sim_pybullet/test_scan_replay.py): replayed, with the simulator
     killed mid-run, it gives the undisturbed maps and log to the bit."""
     out, text = disturbed(tmp_path, "sim", signal.SIGKILL, False, f"sim.replay={REPO}/deploy/logs/demo_20s.irlog")
     assert "sim exited (signal 9); restarting" in text
