@@ -161,3 +161,9 @@ def test_no_node_kind_imports_another_and_the_drawing_is_the_code():
     block = doc.split("<!-- imports: generated -->")[1].split("```mermaid")[1].split("```")[0]
     drawn = {tuple(x.strip().strip('"') for x in line.split("-->")) for line in block.splitlines() if "-->" in line}
     assert drawn == edges
+
+
+def test_test_modules_have_basenames_of_their_own():
+    """The test folders are not packages: two test files of one basename collide when collected in one run."""
+    names = [p.name for p in (REPO / "tests").rglob("test_*.py") if "node_modules" not in p.parts]
+    assert sorted({n for n in names if names.count(n) > 1}) == []
