@@ -203,6 +203,88 @@ def _write_metadata(bag: Path, mcap_path: Path, counts: dict[str, int], types: d
     (bag / "metadata.yaml").write_text(yaml.safe_dump(info, sort_keys=False))
 
 
+def import_rosbag(bag: Path, out: Path, *, robot_file: str | None = None, robot_name: str | None = None) -> int:
+    """A rosbag2 folder (MCAP) with irmap's topics (``/odom``, ``/tf``, ``/ir/<sensor>``, or each under
+    ``/<robot>``) as a scan log: one scan per odometry message, its IR readings the robot's lookup table read
+    forward at each Range (a miss, ``+inf``, reads the table's last row, as the sensor does), its true pose
+    ``map`` -> ``odom`` of /tf at that stamp times the odometry (the odometry alone without it). Returns the
+    scans written."""
+    import numpy as np
+    import yaml
+    from mcap.reader import make_reader
+
+    from irmap.framework.mapping.robot import robot_arg, shipped_robot
+    from irmap.framework.messages import DEFAULT_ROBOT_ID, Scan
+    from irmap.framework.scanlog import ScanLogWriter
+
+    meta_path = bag / "metadata.yaml"
+    if not meta_path.exists():
+        raise ExportError(f"{bag}: not a rosbag2 folder (no metadata.yaml)", ["give the folder ros2 bag record or "
+                                                                            "irmap export wrote"])
+    info = (yaml.safe_load(meta_path.read_text()) or {}).get("rosbag2_bagfile_information", {})
+    if info.get("storage_identifier") != "mcap":
+        raise ExportError(f"{bag}: storage {info.get('storage_identifier')!r}, not mcap",
+                          ["convert it: ros2 bag convert (storage_id: mcap)"])
+    description = robot_arg(robot_file) if robot_file else shipped_robot()
+    names = {ros_token(n): n for n in description.ir_names}
+    table = description.ir_lookup
+    odom: dict[str, list[tuple[float, tuple]]] = {}
+    ranges: dict[tuple[str, int], dict[str, float]] = {}
+    drift: dict[tuple[str, int], tuple] = {}
+    for rel in info.get("relative_file_paths", []):
+        with open(bag / rel, "rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
+                topic = channel.topic
+                prefix, _, leaf = topic.rpartition("/")
+                if leaf == "odom":
+                    t, _frame, _child, pose = wire.read_odometry(message.data)
+                    odom.setdefault(prefix, []).append((t, pose))
+                elif prefix.endswith("/ir") and leaf in names:
+                    t, _frame, r = wire.read_range(message.data)
+                    ranges.setdefault((prefix[:-3], round(t * 1e9)), {})[names[leaf]] = r
+                elif leaf == "tf":
+                    for t, parent, child, tr in wire.read_tf_message(message.data):
+                        if parent == "map" and child.endswith("odom"):
+                            drift[(prefix, round(t * 1e9))] = tr
+    if not odom:
+        raise ExportError(f"{bag}: no odometry topic (/odom or /<robot>/odom)", ["give a bag of a drive"])
+    robots = sorted(odom)
+    several = len(robots) > 1
+    w = ScanLogWriter(out)
+    n = 0
+    try:
+        steps = [sorted(odom[r], key=lambda e: e[0]) for r in robots]
+        if len({len(s) for s in steps}) > 1:
+            raise ExportError(f"{bag}: the robots' odometry counts differ ({[len(s) for s in steps]})")
+        for seq, per in enumerate(zip(*steps)):
+            for prefix, (t, pose) in zip(robots, per):
+                key = (prefix, round(t * 1e9))
+                got = ranges.get(key, {})
+                missing = [nm for nm in description.ir_names if nm not in got]
+                if missing:
+                    raise ExportError(f"{bag}: the odometry at {t:.3f} s has no range of {', '.join(missing)}",
+                                      ["a scan is an odometry message and one Range per sensor, same stamp"])
+                r = np.array([got[nm] for nm in description.ir_names], np.float64)
+                ir = np.interp(np.where(np.isfinite(r), r, table[-1, 0]), table[:, 0], table[:, 1])
+                true = wire.compose(drift[key], pose) if key in drift else pose
+                robot = (prefix.strip("/") if several else None) or robot_name or DEFAULT_ROBOT_ID
+                w.append(Scan(robot=robot, seq=seq, t=t, ir=ir.astype(np.float32), pose_true=np.array(true),
+                              pose_odom=np.array(pose)))
+                n += 1
+    finally:
+        w.close()
+    return n
+
+
+def cmd_import_bag(args: argparse.Namespace) -> int:
+    n = import_rosbag(args.bag, args.out, robot_file=args.robot, robot_name=args.robot_name)
+    if args.json:
+        print(json.dumps({"log": str(args.out), "scans": n}))
+    else:
+        print(f"wrote {args.out} ({n} scans): replay it with sim.replay: {args.out}")
+    return ExitCode.OK
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     if args.rosbag is None:
         raise ExportError("irmap export: say what to write", ["give --rosbag BAG (a new folder)"])
@@ -228,3 +310,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print {bag, topics: {topic: count}}")
     p.set_defaults(func=cmd_export)
+
+
+IMPORT_DESCRIPTION = """A rosbag2 folder (MCAP storage) as a scan log to replay (sim.replay): one scan per odometry
+message (/odom, or /<robot>/odom), its IR readings the robot's lookup table read forward at each
+sensor's Range of the same stamp (/ir/<sensor>; +inf, nothing detected, reads the table's last
+row), its true pose map -> odom of /tf at that stamp times the odometry. A bag irmap export wrote
+has these topics; a real robot's bag needs them. The readings are as the table's mean curve gives
+them: the sensor noise and the readings below the table's last row are not in a Range."""
+
+
+def register_import(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("import-bag", help="a rosbag2 (MCAP) of a drive as a scan log to replay (sim.replay)",
+                       description=IMPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("bag", type=Path, metavar="BAG", help="the rosbag2 folder")
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.irlog", help="the scan log to write")
+    p.add_argument("--robot", default=None, metavar="FILE|NAME",
+                   help="the robot description: its sensors and lookup table (default the Khepera III)")
+    p.add_argument("--robot-name", default=None, metavar="NAME",
+                   help="the robot's name in the scans, one robot (default k3)")
+    p.add_argument("--json", action="store_true", help="print {log, scans}")
+    p.set_defaults(func=cmd_import_bag)

@@ -368,3 +368,67 @@ def clock_cdr(t_s: float) -> bytes:
     cdr = CdrWriter()
     cdr.time(*stamp(t_s))
     return bytes(cdr.buf)
+
+
+class CdrReader:
+    """The reverse of :class:`CdrWriter`: XCDR1 little-endian (``00 01 00 00``), aligned from after the header."""
+
+    def __init__(self, data: bytes):
+        if bytes(data[:4]) != CDR_LE_HEADER:
+            raise ValueError(f"not little-endian CDR: header {bytes(data[:4]).hex()}")
+        self.data, self.pos = bytes(data), 4
+
+    def get(self, fmt: str):
+        size = struct.calcsize(fmt.lstrip("0123456789")[0])
+        self.pos += -(self.pos - 4) % size
+        values = struct.unpack_from("<" + fmt, self.data, self.pos)
+        self.pos += struct.calcsize("<" + fmt)
+        return values
+
+    def string(self) -> str:
+        (n,) = self.get("I")
+        raw = self.data[self.pos:self.pos + n]
+        if len(raw) != n or not n or raw[-1:] != b"\x00":
+            raise ValueError("a CDR string cut short or not NUL-terminated")
+        self.pos += n
+        return raw[:-1].decode()
+
+    def time(self) -> float:
+        sec, nanosec = self.get("iI")
+        return sec + nanosec * 1e-9
+
+
+def _yaw(qx: float, qy: float, qz: float, qw: float) -> float:
+    return float(np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
+
+
+def read_odometry(data: bytes) -> tuple[float, str, str, tuple[float, float, float]]:
+    """(stamp s, frame_id, child_frame_id, planar pose (x, y, yaw)) of a nav_msgs/msg/Odometry."""
+    r = CdrReader(data)
+    t, frame = r.time(), r.string()
+    child = r.string()
+    x, y, _z = r.get("ddd")
+    q = r.get("dddd")
+    return t, frame, child, (x, y, _yaw(*q))
+
+
+def read_tf_message(data: bytes) -> list[tuple[float, str, str, tuple[float, float, float]]]:
+    """(stamp s, parent, child, planar transform (x, y, yaw)) of each transform of a tf2_msgs/msg/TFMessage."""
+    r = CdrReader(data)
+    (n,) = r.get("I")
+    out = []
+    for _ in range(n):
+        t, parent = r.time(), r.string()
+        child = r.string()
+        x, y, _z = r.get("ddd")
+        out.append((t, parent, child, (x, y, _yaw(*r.get("dddd")))))
+    return out
+
+
+def read_range(data: bytes) -> tuple[float, str, float]:
+    """(stamp s, frame_id, range m) of a sensor_msgs/msg/Range."""
+    r = CdrReader(data)
+    t, frame = r.time(), r.string()
+    r.get("B")
+    _fov, _lo, _hi, rng = r.get("ffff")
+    return t, frame, rng

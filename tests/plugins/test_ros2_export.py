@@ -119,3 +119,38 @@ def test_two_robots_every_other_step_and_snapshots_export_with_ros_names_and_the
                   if c.topic == "/k3b/ir/ds0"}
     assert sorted(stamps) == [round(t39 * 1e9), round(max(s.t for s in scans) * 1e9)]
     assert frames == {"k3b/ds0"}
+
+
+def test_a_bag_imported_back_is_the_drive_and_the_classic_model_maps_it_to_the_bit(session, tmp_path, capsys):
+    """export, then import-bag: poses and times as logged, each IR reading the table's forward reading of its range
+    (the logged value where the table holds it, the last row's where nothing was in range); replayed, the classic
+    model (which reads ranges) makes the session's map bit for bit."""
+    bag, log = tmp_path / "bag", tmp_path / "back.irlog"
+    assert main(["export", str(session), "--rosbag", str(bag), "--quiet"]) == 0
+    assert main(["import-bag", str(bag), "--out", str(log), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["scans"] == 125
+    a, b = list(read_scan_log(session / "scans.irlog")), list(read_scan_log(log))
+    robot = shipped_robot()
+    table = robot.ir_lookup
+    assert [s.seq for s in b] == [s.seq for s in a] and all(abs(x.t - y.t) < 1e-9 for x, y in zip(a, b))
+    # positions as sent; the heading through its quaternion and back, to the last bits of a double
+    assert max(np.abs(x.pose_odom - y.pose_odom).max() for x, y in zip(a, b)) < 1e-12
+    assert max(np.abs(x.pose_true - y.pose_true).max() for x, y in zip(a, b)) < 1e-12
+    ia, ib = np.stack([s.ir for s in a]).astype(float), np.stack([s.ir for s in b]).astype(float)
+    held = (ia <= table[0, 1]) & (robot.range_from_value(ia) < robot.ir_max_range)
+    assert held.mean() > 0.3 and np.allclose(ib[held], ia[held], rtol=1e-6)
+    far = robot.range_from_value(ia) >= robot.ir_max_range
+    assert far.any() and np.all(ib[far] == table[-1, 1])
+    manifest = build_manifest(str(REPO / "deploy" / "worlds" / "demo.yaml"), 2.0, 1, [])
+    del manifest["nodes"]["sim"]["config"]["duration_s"]
+    manifest["nodes"]["sim"]["config"]["replay"] = str(log)
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(manifest))
+    assert launch(load_manifest(path), tmp_path / "again") == 0
+    with np.load(session / "maps" / "classic.npz") as x, np.load(tmp_path / "again" / "maps" / "classic.npz") as y:
+        assert all(np.array_equal(x[k], y[k]) for k in x.files)
+
+
+def test_a_folder_that_is_not_a_bag_is_said(tmp_path, capsys):
+    assert main(["import-bag", str(tmp_path), "--out", str(tmp_path / "x.irlog")]) == 2
+    assert "not a rosbag2 folder (no metadata.yaml)" in capsys.readouterr().err
