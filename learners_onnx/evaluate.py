@@ -191,20 +191,9 @@ def table_markdown(rows: list[dict], header_line: str) -> str:
 
 def on_truth_lattice(logodds, observed, origin, res: float, truth) -> tuple[np.ndarray, np.ndarray]:
     """A map's cells copied onto the ground truth's lattice (the world), so that every panel lines up."""
-    from irmap.framework.mapping.occupancy import origin_cell
+    from irmap.framework.mapping.occupancy import on_lattice
 
-    h, w = truth.occupied.shape
-    l = np.zeros((h, w), np.float64)
-    o = np.zeros((h, w), bool)
-    i0, j0 = origin_cell(origin, res)
-    di, dj = i0 - truth.i0, j0 - truth.j0
-    mh, mw = observed.shape
-    r0, r1 = max(0, di), min(h, di + mh)
-    c0, c1 = max(0, dj), min(w, dj + mw)
-    if r0 < r1 and c0 < c1:
-        l[r0:r1, c0:c1] = logodds[r0 - di:r1 - di, c0 - dj:c1 - dj]
-        o[r0:r1, c0:c1] = observed[r0 - di:r1 - di, c0 - dj:c1 - dj]
-    return l, o
+    return on_lattice(logodds, observed, origin, res, truth.i0, truth.j0, truth.occupied.shape)
 
 
 def figure9(out: Path, world_path: str, streams: list[str], path: Path) -> None:
@@ -392,7 +381,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = p.add_argument_group("the evaluation protocol: many unseen arenas, several drive lengths and seeds")
     g.add_argument("--worlds", nargs="+", metavar="SPEC",
                    help="run the protocol instead of one session: random:N (the first N generated arenas no model "
-                        "has seen), random:A-B (arenas A to B: random:10-19 is ten others) and/or world files; --world, --duration and --seed are then not used")
+                        "has seen), random:A-B (arenas A to B: random:10-19 is ten others) and/or world files; "
+                        "--world, --duration and --seed are then not used")
     g.add_argument("--lengths", nargs="+", type=float, default=None, metavar="S",
                    help="the drive lengths reported, simulated s: one drive of the longest per run "
                         f"(default {' '.join(f'{t:g}' for t in DEFAULT_LENGTHS)})")

@@ -285,26 +285,17 @@ class Ros2BridgeNode(Node):
         if scan.seq % cfg.every or not (self.odom or self.tf or self.clock):
             self.scans_skipped += 1
             return
-        odom = tuple(float(v) for v in scan.pose_odom)
+        odometry, tf = wire.odometry_and_tf(scan.t, scan.pose_true, scan.pose_odom, self._prev, map_frame=cfg.frame_id,
+                                            odom_frame=cfg.odom_frame, base_frame=cfg.base_frame)
         if self.odom is not None:
-            v = (0.0, 0.0)
-            if self._prev is not None and scan.t > self._prev[0]:  # forward speed and turn rate, from the last sent
-                dt = scan.t - self._prev[0]
-                dx, dy, dth = wire.compose(wire.inverse(self._prev[1]), odom)
-                v = (dx / dt, dth / dt)
-            payload = wire.odometry_cdr(t_s=scan.t, frame_id=cfg.odom_frame, child_frame_id=cfg.base_frame,
-                                        pose=odom, velocity=v)
-            self.odom.put(payload)
-            self.bytes_sent += len(payload)
+            self.odom.put(odometry)
+            self.bytes_sent += len(odometry)
         if self.clock is not None:
             self.clock.put(wire.clock_cdr(scan.t))
         if self.tf is not None:
-            drift = wire.compose(tuple(float(v) for v in scan.pose_true), wire.inverse(odom))
-            payload = wire.tf_message_cdr([(scan.t, cfg.frame_id, cfg.odom_frame, drift),
-                                           (scan.t, cfg.odom_frame, cfg.base_frame, odom)])
-            self.tf.put(payload)
-            self.bytes_sent += len(payload)
-        self._prev = (scan.t, odom)
+            self.tf.put(tf)
+            self.bytes_sent += len(tf)
+        self._prev = (scan.t, tuple(float(v) for v in scan.pose_odom))
 
     def _final_maps(self) -> None:
         """The maps as the session ends: asked of the grid (still running: downstream nodes stop first)."""

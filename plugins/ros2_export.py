@@ -150,18 +150,12 @@ def export_rosbag(folder: Path, bag: Path, *, robot_file: str | None = None, qui
         with bar(total=len(scans), desc="export", unit="scan", quiet=quiet) as progress:
             for scan in scans:
                 topics, frames = _ns(scan.robot, several)
-                odom = tuple(float(v) for v in scan.pose_odom)
-                v = (0.0, 0.0)
-                if scan.robot in prev and scan.t > prev[scan.robot][0]:
-                    dt = scan.t - prev[scan.robot][0]
-                    dx, _dy, dth = wire.compose(wire.inverse(prev[scan.robot][1]), odom)
-                    v = (dx / dt, dth / dt)
-                prev[scan.robot] = (scan.t, odom)
-                put(f"{topics}/odom", ODOMETRY, scan.t, wire.odometry_cdr(
-                    t_s=scan.t, frame_id=f"{frames}odom", child_frame_id=f"{frames}base_link", pose=odom, velocity=v))
-                drift = wire.compose(tuple(float(x) for x in scan.pose_true), wire.inverse(odom))
-                put(f"{topics}/tf", TF, scan.t, wire.tf_message_cdr(
-                    [(scan.t, "map", f"{frames}odom", drift), (scan.t, f"{frames}odom", f"{frames}base_link", odom)]))
+                odometry, tf = wire.odometry_and_tf(scan.t, scan.pose_true, scan.pose_odom, prev.get(scan.robot),
+                                                    map_frame="map", odom_frame=f"{frames}odom",
+                                                    base_frame=f"{frames}base_link")
+                prev[scan.robot] = (scan.t, tuple(float(v) for v in scan.pose_odom))
+                put(f"{topics}/odom", ODOMETRY, scan.t, odometry)
+                put(f"{topics}/tf", TF, scan.t, tf)
                 r = ranges(scan.ir)
                 for name, value in zip(description.ir_names, r):
                     put(f"{topics}/ir/{ros_token(name)}", RANGE, scan.t, wire.range_cdr(

@@ -283,6 +283,23 @@ def tf_message_cdr(transforms: list[tuple[float, str, str, tuple[float, float, f
     return bytes(cdr.buf)
 
 
+def odometry_and_tf(t_s: float, pose_true, pose_odom, prev: tuple[float, tuple] | None, *, map_frame: str,
+                    odom_frame: str, base_frame: str) -> tuple[bytes, bytes]:
+    """One scan's nav_msgs/msg/Odometry (``odom_frame`` -> ``base_frame``; forward speed and turn rate since
+    ``prev``, the (t, odometry) of the scan before, 0 without one) and tf2_msgs/msg/TFMessage (``map_frame`` ->
+    ``odom_frame``: the odometry's drift, the true pose times the odometry's inverse; ``odom_frame`` ->
+    ``base_frame``: the odometry)."""
+    odom = tuple(float(v) for v in pose_odom)
+    v = (0.0, 0.0)
+    if prev is not None and t_s > prev[0]:
+        dt = t_s - prev[0]
+        dx, _dy, dth = compose(inverse(prev[1]), odom)
+        v = (dx / dt, dth / dt)
+    drift = compose(tuple(float(x) for x in pose_true), inverse(odom))
+    return (odometry_cdr(t_s=t_s, frame_id=odom_frame, child_frame_id=base_frame, pose=odom, velocity=v),
+            tf_message_cdr([(t_s, map_frame, odom_frame, drift), (t_s, odom_frame, base_frame, odom)]))
+
+
 def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
     """The planar pose ``b`` expressed in ``a``'s frame, placed in ``a``'s parent: a * b."""
     x, y, th = a

@@ -300,6 +300,23 @@ def origin_cell(origin, resolution: float) -> tuple[int, int]:
     return int(round(origin[1] / resolution)), int(round(origin[0] / resolution))
 
 
+def on_lattice(logodds, observed, origin, resolution: float, i0: int, j0: int, shape) -> tuple[np.ndarray, np.ndarray]:
+    """A dense map's cells copied into an array of ``shape`` whose element [0, 0] is global cell (i0, j0): its
+    log-odds (float64, 0 elsewhere) and observed flags (False elsewhere); cells outside ``shape`` are left out."""
+    h, w = shape
+    l = np.zeros((h, w), np.float64)
+    o = np.zeros((h, w), bool)
+    mi, mj = origin_cell(origin, resolution)
+    di, dj = mi - i0, mj - j0
+    mh, mw = np.shape(observed)
+    r0, r1 = max(0, di), min(h, di + mh)
+    c0, c1 = max(0, dj), min(w, dj + mw)
+    if r0 < r1 and c0 < c1:
+        l[r0:r1, c0:c1] = logodds[r0 - di:r1 - di, c0 - dj:c1 - dj]
+        o[r0:r1, c0:c1] = observed[r0 - di:r1 - di, c0 - dj:c1 - dj]
+    return l, o
+
+
 def dense_cells(mask: np.ndarray, origin, resolution: float) -> np.ndarray:
     """Global (i, j) cells, int64[N, 2], of the True elements of a dense array, in row-major order."""
     r, c = np.nonzero(mask)

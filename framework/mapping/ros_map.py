@@ -29,7 +29,7 @@ import numpy as np
 import yaml
 
 from irmap.framework.errors import ManifestError
-from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, DenseMap
+from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, DenseMap, logodds
 
 MODES = ("trinary", "scale", "raw")
 
@@ -160,12 +160,9 @@ def load_ros_map(path: str | Path) -> tuple[DenseMap, dict]:
             if alpha is not None:
                 value[alpha < 255] = -1.0
     known = value >= 0
-    p = np.clip(value / 100.0, 0.0, 1.0)
-    with np.errstate(divide="ignore"):
-        l = np.log(p) - np.log1p(-p)
-    logodds = np.where(known, np.clip(l, *DEFAULT_CLAMP), 0.0).astype(np.float32)
+    l = np.where(known, np.clip(logodds(np.clip(value / 100.0, 0.0, 1.0)), *DEFAULT_CLAMP), 0.0).astype(np.float32)
     res = float(meta["resolution"])
-    return DenseMap(logodds, known, res, np.array([float(origin[0]), float(origin[1])])), {**meta, "mode": mode}
+    return DenseMap(l, known, res, np.array([float(origin[0]), float(origin[1])])), {**meta, "mode": mode}
 
 
 def score_against(dense: DenseMap, reference: DenseMap) -> dict[str, float]:
@@ -173,27 +170,17 @@ def score_against(dense: DenseMap, reference: DenseMap) -> dict[str, float]:
     (occupied above p = 0.5, free below) and ``dense`` observed; ``coverage`` is the share of the reference's
     known cells ``dense`` observed. Both on one lattice: the same resolution, origins a whole number of cells
     apart (else ValueError)."""
-    from irmap.framework.mapping.occupancy import origin_cell, probability
+    from irmap.framework.mapping.occupancy import on_lattice, origin_cell, probability
 
     if abs(dense.resolution - reference.resolution) > 1e-12:
         raise ValueError(f"cells of {dense.resolution} m and {reference.resolution} m: give maps of one resolution")
     res = dense.resolution
-    offsets = []
     for m in (dense, reference):
         cells = np.asarray(m.origin, np.float64) / res
         if np.any(np.abs(cells - np.rint(cells)) > 1e-6):
             raise ValueError(f"origin {list(m.origin)} is not on the {res} m lattice: shift the map by under a cell")
-        offsets.append(origin_cell(m.origin, res))
-    (di, dj), (ri, rj) = offsets
-    h, w = reference.observed.shape
-    l = np.zeros((h, w))
-    o = np.zeros((h, w), bool)
-    mh, mw = dense.observed.shape
-    r0, r1 = max(0, di - ri), min(h, di - ri + mh)
-    c0, c1 = max(0, dj - rj), min(w, dj - rj + mw)
-    if r0 < r1 and c0 < c1:
-        l[r0:r1, c0:c1] = dense.logodds[r0 - (di - ri):r1 - (di - ri), c0 - (dj - rj):c1 - (dj - rj)]
-        o[r0:r1, c0:c1] = dense.observed[r0 - (di - ri):r1 - (di - ri), c0 - (dj - rj):c1 - (dj - rj)]
+    l, o = on_lattice(dense.logodds, dense.observed, dense.origin, res, *origin_cell(reference.origin, res),
+                      reference.observed.shape)
     known = reference.observed & (reference.logodds != 0)
     truth = reference.logodds > 0
     both = known & o
