@@ -1,9 +1,10 @@
-"""The bus: irmap's small interface over Zenoh.
+"""The bus: irmap's small interface over Zenoh, or over ZeroMQ (framework/bus_zmq.py).
 
-Nodes never see Zenoh types: they publish and subscribe messages through
-:class:`framework.node.NodeContext`, which uses this module. A second
-transport would implement the same five verbs (publish, subscribe, query,
-serve queries, liveliness) and nothing else would change.
+Nodes never see Zenoh or ZeroMQ types: they publish and subscribe messages through
+:class:`framework.node.NodeContext`, which uses this module. :class:`Bus` is the
+interface, five verbs (publish, subscribe, query, serve queries, liveliness);
+:class:`ZenohBus` implements it on Zenoh, ``ZmqBus`` on ZeroMQ, and a session
+picks one (``bus.transport``).
 
 Topology: the launcher holds one Zenoh *router* session listening on loopback
 (a free port unless the manifest says otherwise); every node process opens
@@ -50,14 +51,41 @@ def free_port(host: str = LOOPBACK) -> int:
         raise BusError(f"cannot pick a free port on {host!r}", [str(exc), "give the port in bus.listen"]) from None
 
 
-def resolve_listen(endpoints: list[str]) -> list[str]:
-    """Replace a ``:0`` port by a concrete free port, so it can be told to children."""
+def free_ports(host: str, span: int) -> int:
+    """The first of ``span`` consecutive TCP ports that are free right now on ``host`` (the ZeroMQ proxy's)."""
+    for _ in range(200):
+        first = free_port(host)
+        if first + span > 65536:
+            continue
+        socks = []
+        try:
+            for p in range(first + 1, first + span):
+                family, kind, _, _, addr = socket.getaddrinfo(host, p, type=socket.SOCK_STREAM)[0]
+                s = socket.socket(family, kind)
+                socks.append(s)
+                s.bind(addr)
+            return first
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise BusError(f"cannot find {span} consecutive free ports on {host!r}", ["give the port in bus.listen"])
+
+
+def resolve_listen(endpoints: list[str], transport: str = "zenoh") -> list[str]:
+    """Replace a ``:0`` port by a concrete free port, so it can be told to children; on ``zeromq``, the
+    first of the proxy's consecutive free ports."""
+    span = 1
+    if transport == "zeromq":
+        from irmap.framework.bus_zmq import PORT_SPAN as span
     out = []
     for ep in endpoints:
         proto, _, addr = ep.partition("/")
         host, _, port = addr.rpartition(":")
         if port == "0":
-            ep = f"{proto}/{host}:{free_port(host.strip('[]') or LOOPBACK)}"
+            h = host.strip("[]") or LOOPBACK
+            ep = f"{proto}/{host}:{free_port(h) if span == 1 else free_ports(h, span)}"
         out.append(ep)
     return out
 
@@ -162,8 +190,103 @@ class Received:
     encoding: str
 
 
+#: the buses a session may run on (``bus.transport``): Zenoh (this module) and ZeroMQ (framework/bus_zmq.py)
+TRANSPORTS = ("zenoh", "zeromq")
+
+
 class Bus:
+    """A process's single connection to the bus: publish, subscribe, query, serve queries, liveliness.
+
+    :meth:`router` and :meth:`client` open one on the session's transport: a :class:`ZenohBus`, or a
+    :class:`~irmap.framework.bus_zmq.ZmqBus`. Both deliver every sample to every matching subscriber,
+    in order, and run callbacks on threads of their own.
+    """
+
+    transport = ""
+    label = ""
+
+    @staticmethod
+    def router(listen: list[str], connect: list[str] = (), config_file: Path | None = None,
+               auth: Credentials | None = None, tls: TlsFiles | None = None, acl: dict | None = None,
+               *, transport: str = "zenoh") -> Bus:
+        """The session's router (Zenoh) or proxy (ZeroMQ), and this process's connection to it."""
+        if transport == "zeromq":
+            from irmap.framework.bus_zmq import ZmqBus
+
+            extra = [what for what, v in (("bus.connect", connect), ("bus.zenoh_config", config_file),
+                                          ("bus.tls", tls), ("access control", acl)) if v]
+            if extra:
+                raise BusError(f"the zeromq transport has no {', '.join(extra)}",
+                               ["they are Zenoh's (docs/interop.md, ZeroMQ): use transport zenoh, or drop them"])
+            return ZmqBus.open_router(list(listen), auth)
+        _transport(transport)
+        return ZenohBus.open_router(listen, connect, config_file, auth, tls, acl)
+
+    @staticmethod
+    def client(connect: list[str], config_file: Path | None = None, auth: Credentials | None = None,
+               *, auth_from_env: bool = False, tls: TlsFiles | None = None,
+               connect_timeout_ms: int = CONNECT_TIMEOUT_MS, transport: str = "zenoh") -> Bus:
+        """A client of ``connect``, presenting ``auth`` (or, with ``auth_from_env``, what the launcher
+        put in this process's environment: see :meth:`Credentials.take_from_env`) and, on ``tls/``
+        links, ``tls``'s certificate; it gives up (BusError) when no router has taken it within
+        ``connect_timeout_ms``."""
+        if auth_from_env:
+            auth = Credentials.take_from_env()
+        hints = ["is the session still running? Its router accepts only clients with the session's "
+                 "credentials (docs/protocol.md, Authentication)" + ("" if auth else ": none were given")]
+        if transport == "zeromq":
+            from irmap.framework.bus_zmq import ZmqBus
+
+            return ZmqBus.open_client(list(connect), auth, hints, connect_timeout_ms)
+        _transport(transport)
+        if any(ep.startswith("tls/") for ep in connect):
+            hints.append("its tls/ links accept only a certificate of the session CA (bus.tls, irmap certs init)"
+                         + ("" if tls else ": none was given"))
+        return ZenohBus(_config("client", [], list(connect), config_file, auth, tls=tls,
+                                connect_timeout_ms=connect_timeout_ms),
+                        f"client of {', '.join(connect)}", hints)
+
+    def publish(self, key: str, payload: bytes, encoding: str, *, lossless: bool = True) -> None:
+        raise NotImplementedError
+
+    def subscribe(self, key: str, callback: Callable[[Received], None]) -> object:
+        raise NotImplementedError
+
+    def serve(self, key: str, handler: Callable[[str, bytes], list[tuple[str, bytes, str]]]) -> object:
+        raise NotImplementedError
+
+    def query(self, key: str, payload: bytes | None = None, timeout: float = 5.0, *,
+              every_reply: bool = False) -> list[Received]:
+        raise NotImplementedError
+
+    def declare_token(self, key: str) -> object:
+        raise NotImplementedError
+
+    def alive(self, pattern: str, timeout: float = 2.0) -> list[str]:
+        raise NotImplementedError
+
+    def watch(self, pattern: str, callback: Callable[[str, bool], None]) -> object:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _transport(name: str) -> None:
+    if name not in TRANSPORTS:
+        raise BusError(f"unknown bus transport {name!r}", [f"bus.transport is one of {', '.join(TRANSPORTS)}"])
+
+
+class ZenohBus(Bus):
     """One Zenoh session: the process's single connection to the bus."""
+
+    transport = "zenoh"
 
     def __init__(self, conf: zenoh.Config, label: str, hints: list[str] = ()):
         try:
@@ -177,8 +300,8 @@ class Bus:
         self._closed = False
 
     @classmethod
-    def router(cls, listen: list[str], connect: list[str] = (), config_file: Path | None = None,
-               auth: Credentials | None = None, tls: TlsFiles | None = None, acl: dict | None = None) -> Bus:
+    def open_router(cls, listen: list[str], connect: list[str] = (), config_file: Path | None = None,
+                    auth: Credentials | None = None, tls: TlsFiles | None = None, acl: dict | None = None) -> ZenohBus:
         """A router; with ``auth`` it accepts only sessions that present it, and presents it to ``connect``;
         with ``tls`` its ``tls/`` links verify both ends against the session CA (framework/tls.py)."""
         label = f"router on {', '.join(listen)}"
@@ -195,25 +318,6 @@ class Bus:
             return cls(_config("router", list(listen), list(connect), config_file, auth, dictionary, tls, acl), label,
                        ["bus.connect: do those routers belong to this session, with its credentials?"]
                        if connect else [])
-
-    @classmethod
-    def client(cls, connect: list[str], config_file: Path | None = None, auth: Credentials | None = None,
-               *, auth_from_env: bool = False, tls: TlsFiles | None = None,
-               connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> Bus:
-        """A client of ``connect``, presenting ``auth`` (or, with ``auth_from_env``, what the launcher
-        put in this process's environment: see :meth:`Credentials.take_from_env`) and, on ``tls/``
-        links, ``tls``'s certificate; it gives up (BusError) when no router has taken it within
-        ``connect_timeout_ms``."""
-        if auth_from_env:
-            auth = Credentials.take_from_env()
-        hints = ["is the session still running? Its router accepts only clients with the session's "
-                 "credentials (docs/protocol.md, Authentication)" + ("" if auth else ": none were given")]
-        if any(ep.startswith("tls/") for ep in connect):
-            hints.append("its tls/ links accept only a certificate of the session CA (bus.tls, irmap certs init)"
-                         + ("" if tls else ": none was given"))
-        return cls(_config("client", [], list(connect), config_file, auth, tls=tls,
-                           connect_timeout_ms=connect_timeout_ms),
-                   f"client of {', '.join(connect)}", hints)
 
     def _call(self, what: str, key: str, fn, *args, **kwargs):
         """Zenoh errors (a malformed key expression, a closed session) as BusError."""
@@ -333,9 +437,3 @@ class Bus:
             self._session.close()
         except Exception:  # closing twice or during interpreter exit
             log.debug("closing the Zenoh session failed", exc_info=True)
-
-    def __enter__(self) -> Bus:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -373,13 +373,13 @@ class Launcher:
         """(listen endpoints, whether this launcher opens the router, the TLS files) of this launcher."""
         m = self.m
         if self.host is None:
-            return resolve_listen(m.bus.listen), True, m.bus.tls_files()
+            return resolve_listen(m.bus.listen, m.bus.transport), True, m.bus.tls_files()
         from irmap.framework.tls import TlsFiles
 
         spec = m.hosts[self.host]
         tls = TlsFiles(spec.tls.ca, spec.tls.cert, spec.tls.key) if spec.tls else None
         if spec.role == "base":
-            return resolve_listen(spec.listen), True, tls
+            return resolve_listen(spec.listen, m.bus.transport), True, tls
         return list(spec.connect or m.hosts[m.base_host()].listen), False, tls
 
     def _join(self, zcfg: Path | None, tls) -> Bus:
@@ -387,7 +387,7 @@ class Launcher:
         deadline = time.monotonic() + JOIN_S
         while True:
             try:
-                return Bus.client(self.endpoints, zcfg, auth=self.auth, tls=tls)
+                return Bus.client(self.endpoints, zcfg, auth=self.auth, tls=tls, transport=self.m.bus.transport)
             except BusError as exc:
                 if time.monotonic() > deadline or self._signal is not None:
                     raise LaunchError(f"host {self.host}: the base host's router did not let it in within "
@@ -452,7 +452,7 @@ class Launcher:
         # not even the output folder that the running session may be using.
         entry_path = register(SessionEntry(m.session, self.endpoints, os.getpid(), str(self.out_dir), m.file,
                                            auth=self.auth.to_dict(), joined=joins,
-                                           tls=tls.to_dict() if tls else None))
+                                           tls=tls.to_dict() if tls else None, transport=m.bus.transport))
         old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
         def on_signal(signum: int, _frame: object) -> None:
@@ -480,7 +480,8 @@ class Launcher:
                     self.audit = DenialAudit(lambda host, message, key: (
                         f"    launch | WARNING access control refused host {host}: {message} on {key} "
                         f"(not its role's; each one counted in metrics.json bus.denied)")).start()
-                self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls, acl=acl)
+                self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls, acl=acl,
+                                      transport=m.bus.transport)
             else:  # another host of the session: a client of the base host's router, as its nodes are
                 self.bus = self._join(zcfg, tls)
         except BaseException:
@@ -501,7 +502,7 @@ class Launcher:
                 if self.only and name not in self.only:
                     continue
                 run = RunSpec(session=m.session, name=name, kind=spec.kind, config=m.configs[name].model_dump(mode="json"),
-                              connect=connect, zenoh_config=str(zcfg) if zcfg else None,
+                              connect=connect, transport=m.bus.transport, zenoh_config=str(zcfg) if zcfg else None,
                               tls=tls.to_dict() if tls else None,
                               out_dir=str(self.out_dir), log_level=self.log_level)
                 path = run_dir / f"{name}.json"
@@ -568,7 +569,12 @@ class Launcher:
     def _merge_metrics(self) -> dict[str, Any]:
         nodes = {c.name: {"exit_codes": c.exit_codes, "restarts": c.n_restarts, "restart_reasons": c.restart_reasons}
                  for c in self.children}
-        extra = {"bus": {"denied": self.audit.counts()}} if self.audit is not None else None
+        bus: dict[str, Any] = {"transport": self.m.bus.transport}
+        if self.audit is not None:
+            bus["denied"] = self.audit.counts()
+        if self.m.bus.transport == "zeromq" and self.bus is not None:
+            bus["refused_connections"] = self.bus.denied  # failed CURVE handshakes at the proxy
+        extra = {"bus": bus}
         return merge_metrics(self.out_dir, self.m.session, nodes, warn=lambda line: say("launch", line), extra=extra)
 
 

@@ -76,6 +76,13 @@ def _check_endpoints(endpoints: list[str], tls: TlsSpec | None, allow_plaintext:
                          f"certificate and key: irmap certs init DIR --host NAME)")
 
 
+def _check_zeromq(endpoints: list[str], where: str) -> None:
+    """The zeromq transport's endpoints: one, ``tcp/HOST:PORT`` (its sockets are PORT, PORT+1, PORT+2)."""
+    if len(endpoints) != 1 or not re.match(r"^tcp/.+:\d+$", endpoints[0]):
+        raise ValueError(f"{where}: the zeromq transport listens on exactly one tcp/HOST:PORT endpoint "
+                         f"(it uses PORT, PORT+1 and PORT+2; :0 picks three free ones), not {endpoints}")
+
+
 def _endpoint_list(eps: list[str]) -> list[str]:
     for ep in eps:
         if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+", ep):
@@ -106,6 +113,9 @@ class HostSpec(BaseModel):
 class BusSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    #: the bus: ``zenoh`` (a router in the launcher), or ``zeromq`` (a proxy in the launcher, three
+    #: consecutive ports from its one ``listen`` endpoint's; CURVE-encrypted; docs/interop.md)
+    transport: Literal["zenoh", "zeromq"] = "zenoh"
     #: where the launcher's router listens; a ``:0`` port means "pick a free one"
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     #: other routers to join (a session spanning machines)
@@ -128,6 +138,13 @@ class BusSpec(BaseModel):
 
     @pydantic.model_validator(mode="after")
     def _secure(self) -> BusSpec:
+        if self.transport == "zeromq":
+            _check_zeromq(self.listen, "bus.listen")
+            zenoh_only = [name for name in ("connect", "zenoh_config", "tls") if getattr(self, name)]
+            if zenoh_only:
+                raise ValueError(f"bus.{', bus.'.join(zenoh_only)}: Zenoh's, not the zeromq transport's "
+                                 f"(docs/interop.md, ZeroMQ): drop them, or use transport: zenoh")
+            return self  # every zeromq link is CURVE-encrypted: no plaintext to refuse
         _check_endpoints([*self.listen, *self.connect], self.tls, self.allow_plaintext, "bus.tls")
         return self
 
@@ -193,6 +210,11 @@ class Manifest(BaseModel):
             if h.role != "base" and h.listen:
                 raise ValueError(f"hosts.{name}.listen: only the base host listens (the others are its clients)")
             eps = h.listen if h.role == "base" else (h.connect or base.listen)
+            if self.bus.transport == "zeromq":
+                if h.tls is not None:
+                    raise ValueError(f"hosts.{name}.tls: Zenoh's; the zeromq transport encrypts with CURVE")
+                _check_zeromq(eps, f"hosts.{name}.{'listen' if h.role == 'base' else 'connect'}")
+                continue
             _check_endpoints(eps, h.tls, self.bus.allow_plaintext, f"hosts.{name}.tls")
         bad = {n: s.host for n, s in self.nodes.items() if s.host not in self.hosts}
         if bad:

@@ -18,6 +18,8 @@ class RunSpec(pydantic.BaseModel):
     kind: str
     config: dict
     connect: list[str]
+    #: the session's bus: ``zenoh`` or ``zeromq`` (framework/bus.py, TRANSPORTS)
+    transport: str = "zenoh"
     zenoh_config: str | None = None
     #: the host's TLS files (paths only: framework/tls.py), for a session whose router listens on tls/
     tls: dict[str, str] | None = None

@@ -84,6 +84,8 @@ class SessionEntry:
     joined: bool = False
     #: the paths of the host's TLS files (``ca``, ``cert``, ``key``) when the router listens on tls/
     tls: dict[str, str] | None = None
+    #: the session's bus transport (``bus.transport``): how a tool joins it
+    transport: str = "zenoh"
 
     @property
     def tls_files(self):
