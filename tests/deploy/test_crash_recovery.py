@@ -145,6 +145,15 @@ def test_sigkill_of_any_one_node_loses_nothing_and_changes_no_bit(tmp_path, undi
     assert 0 < seq < SCANS - 1
 
 
+@pytest.mark.parametrize("victim", ["grid", "sim"])
+def test_on_zeromq_a_sigkill_loses_nothing_and_the_maps_are_those_of_zenoh_to_the_bit(tmp_path, undisturbed, victim):
+    """The same session on the second transport, its node killed mid-run: the undisturbed Zenoh run's maps and log."""
+    out, text = disturbed(tmp_path, victim, signal.SIGKILL, False, "bus.transport=zeromq")
+    assert f"{victim} exited (signal 9); restarting" in text
+    assert_nothing_lost(out, undisturbed, victim, "signal 9")
+    assert json.loads((out / "metrics.json").read_text())["bus"] == {"transport": "zeromq", "refused_connections": 0}
+
+
 def test_a_replaying_simulator_killed_mid_run_loses_nothing_either(tmp_path, undisturbed):
     """The shipped log is this manifest's drive (tests/sim_pybullet/test_scan_replay.py): replayed, with the simulator
     killed mid-run, it gives the undisturbed maps and log to the bit."""

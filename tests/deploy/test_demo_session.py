@@ -74,14 +74,21 @@ def test_outputs_exist_and_the_recording_verifies(demo):
     assert verify.returncode == 0, verify.stdout + verify.stderr
 
 
-def test_same_seed_same_map_whatever_the_pacing(tmp_path):
-    """Flow control makes the map independent of timing: a window of 1 scan vs 64 gives the same bytes."""
+def test_same_seed_same_map_whatever_the_pacing_and_the_bus(tmp_path):
+    """Flow control makes the map independent of timing: a window of 1 scan vs 64 gives the same bytes, on Zenoh
+    or on ZeroMQ."""
     a = run_demo(tmp_path / "a", "sim.duration_s=8", "sim.window=64", session="det-a")
     b = run_demo(tmp_path / "b", "sim.duration_s=8", "sim.window=1", "rerun.scan_every=5", session="det-b")
-    assert a.returncode == 0 and b.returncode == 0, a.stdout + b.stdout
-    ma, mb = load_npz(tmp_path / "a/maps/classic.npz"), load_npz(tmp_path / "b/maps/classic.npz")
-    assert np.array_equal(ma.logodds, mb.logodds) and np.array_equal(ma.observed, mb.observed)
-    assert np.array_equal(ma.origin, mb.origin)
+    z = run_demo(tmp_path / "z", "sim.duration_s=8", "sim.window=1", "bus.transport=zeromq", session="det-z")
+    assert a.returncode == 0 and b.returncode == 0 and z.returncode == 0, a.stdout + b.stdout + z.stdout
+    for learner in ("classic", "nn", "nn_plus", "refined_plus"):
+        ma = load_npz(tmp_path / f"a/maps/{learner}.npz")
+        for other in ("b", "z"):
+            mb = load_npz(tmp_path / f"{other}/maps/{learner}.npz")
+            assert np.array_equal(ma.logodds, mb.logodds) and np.array_equal(ma.observed, mb.observed), (learner, other)
+            assert np.array_equal(ma.origin, mb.origin)
+    assert json.loads((tmp_path / "z/metrics.json").read_text())["bus"]["transport"] == "zeromq"
+    ma = load_npz(tmp_path / "a/maps/classic.npz")
     c = run_demo(tmp_path / "c", "sim.duration_s=8", "sim.seed=2", session="det-c")
     assert c.returncode == 0
     mc = load_npz(tmp_path / "c/maps/classic.npz")

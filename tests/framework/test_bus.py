@@ -1,11 +1,28 @@
-"""The bus over real Zenoh sessions on loopback: exact counts, liveliness, queries."""
+"""The bus over real sessions on loopback, on both transports (Zenoh, ZeroMQ): exact counts, liveliness, queries."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from irmap.framework.bus import Bus
+import pytest
+
+from irmap.framework.bus import TRANSPORTS, Bus, Credentials, resolve_listen
+
+
+@pytest.fixture(params=TRANSPORTS)
+def net(request):
+    """A router (Zenoh) or proxy (ZeroMQ) on fresh loopback ports, with fresh credentials; yields a client factory."""
+    transport, creds = request.param, Credentials.fresh()
+    endpoints = resolve_listen(["tcp/127.0.0.1:0"], transport)
+    router = Bus.router(endpoints, auth=creds, transport=transport)
+
+    def client() -> Bus:
+        return Bus.client(endpoints, auth=creds, transport=transport)
+
+    client.transport = transport
+    yield client
+    router.close()
 
 
 def wait_until(pred, timeout=10.0):
@@ -17,8 +34,8 @@ def wait_until(pred, timeout=10.0):
     return pred()
 
 
-def test_every_published_sample_is_delivered_once_in_order(router):
-    with Bus.client(router) as a, Bus.client(router) as b:
+def test_every_published_sample_is_delivered_once_in_order(net):
+    with net() as a, net() as b:
         got: list[bytes] = []
         b.subscribe("irmap/s1/k3/scan", lambda s: got.append(s.payload))
         time.sleep(0.3)  # subscription declared through the router
@@ -29,8 +46,8 @@ def test_every_published_sample_is_delivered_once_in_order(router):
         assert [int.from_bytes(p, "little") for p in got] == list(range(2000))
 
 
-def test_sessions_do_not_hear_each_other(router):
-    with Bus.client(router) as a, Bus.client(router) as b:
+def test_sessions_do_not_hear_each_other(net):
+    with net() as a, net() as b:
         got = []
         b.subscribe("irmap/one/**", lambda s: got.append(s.key))
         time.sleep(0.3)
@@ -41,11 +58,11 @@ def test_sessions_do_not_hear_each_other(router):
         assert got == ["irmap/one/k3/scan"]
 
 
-def test_liveliness_tokens_appear_and_vanish(router):
-    with Bus.client(router) as watcher:
+def test_liveliness_tokens_appear_and_vanish(net):
+    with net() as watcher:
         events = []
         watcher.watch("irmap/s/@node/*", lambda k, alive: events.append((k, alive)))
-        node = Bus.client(router)
+        node = net()
         node.declare_token("irmap/s/@node/grid")
         assert wait_until(lambda: ("irmap/s/@node/grid", True) in events)
         # the liveliness query agrees with the events; on a loaded machine one query came back empty (CI, two
@@ -56,8 +73,8 @@ def test_liveliness_tokens_appear_and_vanish(router):
         assert wait_until(lambda: watcher.alive("irmap/s/@node/*") == [])
 
 
-def test_queries_get_answers_and_errors(router):
-    with Bus.client(router) as server, Bus.client(router) as client:
+def test_queries_get_answers_and_errors(net):
+    with net() as server, net() as client:
         calls = threading.Event()
 
         def handler(key, payload):
@@ -75,3 +92,30 @@ def test_queries_get_answers_and_errors(router):
         [err] = errs  # one answer, and no timeout after it
         assert err.encoding == "error" and b"refused: boom" in err.payload
         assert calls.is_set()
+
+
+def test_verbatim_chunks_are_matched_only_by_name_and_wildcards_by_zenohs_rules(net):
+    with net() as a, net() as b:
+        got = []
+        b.subscribe("irmap/s/**", lambda s: got.append(s.key))
+        b.subscribe("irmap/s/@status/*", lambda s: got.append("status:" + s.key))
+        time.sleep(0.3)
+        for key in ("irmap/s/k3/scan", "irmap/s/@status/grid", "irmap/s/k3/ism/nn", "irmap/t/k3/scan"):
+            a.publish(key, b"x", "text/plain")
+        assert wait_until(lambda: len(got) >= 3)
+        time.sleep(0.2)
+        assert sorted(got) == ["irmap/s/k3/ism/nn", "irmap/s/k3/scan", "status:irmap/s/@status/grid"]
+
+
+def test_a_query_reaches_every_matching_queryable_and_each_reply_is_kept_when_asked(net):
+    with net() as s1, net() as s2, net() as asker:
+        s1.serve("irmap/s/k3/map/classic", lambda k, p: [("irmap/s/k3/map/classic", b"c", "text/plain")])
+        s2.serve("irmap/s/k3/map/*", lambda k, p: [("irmap/s/k3/map/nn", b"n1", "text/plain"),
+                                                   ("irmap/s/k3/map/nn", b"n2", "text/plain")])
+        time.sleep(0.3)
+        latest = asker.query("irmap/s/k3/map/*")
+        assert sorted((r.key, r.payload) for r in latest) == [("irmap/s/k3/map/classic", b"c"),
+                                                               ("irmap/s/k3/map/nn", b"n2")]
+        every = asker.query("irmap/s/k3/map/nn", every_reply=True)
+        assert [r.payload for r in every] == [b"n1", b"n2"]
+        assert asker.query("irmap/s/k3/map/classic") and asker.query("irmap/s/nothing/here", timeout=1.0) == []

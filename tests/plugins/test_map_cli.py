@@ -7,15 +7,20 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
+from irmap.framework.bus import TRANSPORTS
 from irmap.framework.mapping.occupancy import load_npz
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def test_map_get_and_save_from_a_running_session(tmp_path):
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_map_get_and_save_from_a_running_session(tmp_path, transport):
     manifest = tmp_path / "m.yaml"
     manifest.write_text(f"""\
 session: live-map
+bus: {{transport: {transport}}}
 nodes:
   sim:
     kind: sim

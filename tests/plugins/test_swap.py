@@ -21,7 +21,7 @@ import pytest
 from conftest import serve_robot, wait_until
 
 from irmap.framework import codec
-from irmap.framework.bus import Bus
+from irmap.framework.bus import TRANSPORTS, Bus
 from irmap.framework.errors import ModelError
 from irmap.framework.messages import (IsmPatch, NodeStatus, Progress, RunState, Scan, SwapCommit, SwapRequest,
                                 liveliness_key, node_of)
@@ -85,7 +85,7 @@ class LiveSession:
     """``irmap launch`` of one learner (``nn``) and a grid, no simulator: the test publishes the scans."""
 
     def __init__(self, tmp_path: Path, name: str, restart: dict | None = None, hang_timeout_s: float | None = None,
-                 **learner_config):
+                 transport: str = "zenoh", **learner_config):
         self.name, self.out = name, tmp_path / "out"
         self.manifest = tmp_path / "session.yaml"
         nn = {"kind": "onnx_learner", "config": {"model": str(A), **learner_config}}
@@ -93,7 +93,7 @@ class LiveSession:
             nn["restart"] = restart
         if hang_timeout_s:  # a learner the test stops is not hung
             nn["hang_timeout_s"] = hang_timeout_s
-        self.manifest.write_text(json.dumps({"session": name, "nodes": {
+        self.manifest.write_text(json.dumps({"session": name, "bus": {"transport": transport}, "nodes": {
             "nn": nn, "grid": {"kind": "grid", "config": {"learners": ["nn"]}}}}))
         self.log = tmp_path / "launch.log"
         self.integrated = -1  # the grid's Progress: every scan up to it is integrated
@@ -116,7 +116,7 @@ class LiveSession:
                 entry = find(self.name)
             except Exception:
                 time.sleep(0.1)
-        self.bus = Bus.client(entry.endpoints, auth=getattr(entry, "credentials", None))
+        self.bus = Bus.client(entry.endpoints, auth=entry.credentials, transport=entry.transport)
         serve_robot(self.bus, self.name)  # as the simulator would: the learner asks at its first scan
         self.wait_alive("nn", "grid")
         self.bus.subscribe(Progress.key_pattern(self.name, robot="k3", node="grid"), self._on_progress)
@@ -215,8 +215,9 @@ def swap_entry(seq, old, new, path, source, token=None) -> dict:
 # -- by query, under a full-speed stream -----------------------------------------------------------------------
 
 
-def test_a_hot_swap_under_a_full_speed_stream_integrates_every_scan_exactly_once(tmp_path):
-    with LiveSession(tmp_path, "swap-live") as s:
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_a_hot_swap_under_a_full_speed_stream_integrates_every_scan_exactly_once(tmp_path, transport):
+    with LiveSession(tmp_path, "swap-live", transport=transport) as s:
         s.stream(200)
         answered = threading.Event()
 
