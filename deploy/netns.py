@@ -136,21 +136,24 @@ def certificates(out: Path):
                              "edge": [LINKS["edge"][1]]})
 
 
-def distribute(manifest: dict, certs: Path, base_dir: Path) -> dict:
-    """A one-host manifest turned into a three-host one: hosts, TLS, credentials, each node on its kind's host.
+def distribute(manifest: dict, certs: Path, base_dir: Path, transport: str = "zenoh") -> dict:
+    """A one-host manifest turned into a three-host one: hosts, TLS (Zenoh) or CURVE (ZeroMQ, whose keys come
+    from the credentials), credentials, each node on its kind's host.
 
     Relative paths in node configs are made absolute from ``base_dir`` (the manifest's folder)."""
     from irmap.framework.tls import CREDENTIALS_FILE
 
     def tls(h: str) -> dict:
-        return {"ca": str(certs / "ca.pem"), "cert": str(certs / f"{h}.pem"), "key": str(certs / f"{h}.key")}
+        return {"tls": {"ca": str(certs / "ca.pem"), "cert": str(certs / f"{h}.pem"), "key": str(certs / f"{h}.key")}} \
+            if transport == "zenoh" else {}
 
+    proto = "tls" if transport == "zenoh" else "tcp"
     out = json.loads(json.dumps(manifest))
-    out["bus"] = {"credentials": str(certs / CREDENTIALS_FILE)}
+    out["bus"] = {"credentials": str(certs / CREDENTIALS_FILE), "transport": transport}
     out["hosts"] = {
-        "base": {"role": "base", "listen": [f"tls/{b}:{PORT}" for b, _ in LINKS.values()], "tls": tls("base")},
-        "robot": {"role": "robot", "connect": [f"tls/{LINKS['robot'][0]}:{PORT}"], "tls": tls("robot")},
-        "edge": {"role": "edge", "connect": [f"tls/{LINKS['edge'][0]}:{PORT}"], "tls": tls("edge")},
+        "base": {"role": "base", "listen": [f"{proto}/{b}:{PORT}" for b, _ in LINKS.values()], **tls("base")},
+        "robot": {"role": "robot", "connect": [f"{proto}/{LINKS['robot'][0]}:{PORT}"], **tls("robot")},
+        "edge": {"role": "edge", "connect": [f"{proto}/{LINKS['edge'][0]}:{PORT}"], **tls("edge")},
     }
     for spec in out["nodes"].values():
         spec["host"] = HOST_OF_KIND.get(spec["kind"], "base")

@@ -1,7 +1,7 @@
 """The bus over ZeroMQ (``bus: {transport: zeromq}``): the same five verbs as Zenoh's, through a proxy.
 
 Topology (docs/protocol.md, section 1b): the launcher holds the *proxy*, three
-sockets on three consecutive ports of one endpoint ``tcp/HOST:PORT``:
+sockets on three consecutive ports of each endpoint ``tcp/HOST:PORT`` it listens on:
 
 * ``PORT``: an XSUB socket, to which every process's PUB connects;
 * ``PORT + 1``: an XPUB socket, to which every process's SUB connects;
@@ -53,11 +53,12 @@ log = logging.getLogger(__name__)
 
 #: how often a node pings the proxy (s); the proxy answers each ping
 PING_S = 0.25
-#: a node that has heard no answer for this long takes the proxy for gone: its watchers see every token vanish (s)
-PROXY_LOST_S = 3.0
 #: a client the proxy has heard nothing from for this long is gone, its connection open or not (a stopped
 #: process): Zenoh's default lease (s)
 LEASE_S = 10.0
+#: a node that has heard no answer for this long takes the proxy for gone: its watchers see every token vanish (s);
+#: a lease, as a Zenoh client's, so that a cut shorter than it (a robot's Wi-Fi) ends nothing
+PROXY_LOST_S = LEASE_S
 #: how often a probe is sent again while a subscription is being put in force (s)
 PROBE_EVERY_S = 0.02
 #: how long :meth:`ZmqBus.subscribe` waits for the proxy to put a subscription in force (s)
@@ -114,11 +115,15 @@ def _secure_client(sock: zmq.Socket, keys: CurveKeys | None) -> None:
         sock.curve_secretkey = keys.client_secret
 
 
-def _prepare(sock: zmq.Socket, address: str) -> zmq.Socket:
+def _prepare(sock: zmq.Socket, ipv6: bool) -> zmq.Socket:
     sock.linger = 0
     sock.sndhwm = 0
     sock.rcvhwm = 0
-    if address.startswith("tcp://["):
+    # ZMTP heartbeats: a connection silent for a lease (a cut link, a peer gone without a FIN) is closed and
+    # made again, instead of holding what is sent to it for as long as TCP retries
+    sock.heartbeat_ivl = int(PING_S * 4 * 1000)
+    sock.heartbeat_timeout = int(LEASE_S * 1000)
+    if ipv6:
         sock.ipv6 = True
     return sock
 
@@ -164,8 +169,8 @@ class _Query:
 class ZmqProxy:
     """The launcher's proxy: XSUB -> XPUB in ZeroMQ's own proxy loop (C), and the control ROUTER in a thread."""
 
-    def __init__(self, endpoint: str, keys: CurveKeys | None):
-        self.endpoint = endpoint
+    def __init__(self, endpoints: list[str], keys: CurveKeys | None):
+        self.endpoints = list(endpoints)
         self._ctx = zmq.Context()
         self._auth = None
         self.provider = None
@@ -175,10 +180,12 @@ class ZmqProxy:
             self.provider = _OnlySessionKey(keys.client_public)
             self._auth.configure_curve_callback("*", credentials_provider=self.provider)
             self._auth.log.setLevel(logging.WARNING)  # it logs every connection it lets in at DEBUG
-        pub_in, pub_out, ctl = zmq_endpoints(endpoint)
-        self._xsub = _prepare(self._ctx.socket(zmq.XSUB), pub_in)
-        self._xpub = _prepare(self._ctx.socket(zmq.XPUB), pub_out)
-        self._router = _prepare(self._ctx.socket(zmq.ROUTER), ctl)
+        addresses = [zmq_endpoints(ep) for ep in endpoints]  # per endpoint: (XSUB, XPUB, ROUTER)
+        ipv6 = any(a.startswith("tcp://[") for trio in addresses for a in trio)
+        self._xsub = _prepare(self._ctx.socket(zmq.XSUB), ipv6)
+        self._xpub = _prepare(self._ctx.socket(zmq.XPUB), ipv6)
+        self._router = _prepare(self._ctx.socket(zmq.ROUTER), ipv6)
+        self._router.router_handover = True  # a client that reconnects (a cut link) takes its name back at once
         # which client a closed connection was: ZeroMQ's ROUTER_NOTIFY is a draft API that the wheels lack,
         # so the proxy keeps each client's file descriptor (SRCFD) and watches the ROUTER's disconnections
         # and counts the connections whose CURVE handshake failed (not the session's keys)
@@ -194,12 +201,14 @@ class ZmqProxy:
         self._woken = self._ctx.socket(zmq.PAIR)
         self._woken.connect(f"inproc://irmap-proxy-wake-{id(self)}")
         try:
-            for sock, address in ((self._xsub, pub_in), (self._xpub, pub_out), (self._router, ctl)):
+            for sock in (self._xsub, self._xpub, self._router):
                 _secure_server(sock, keys)
-                sock.bind(address)
+            for trio in addresses:  # every endpoint's three addresses: a host reached on several links
+                for sock, address in zip((self._xsub, self._xpub, self._router), trio):
+                    sock.bind(address)
         except zmq.ZMQError as exc:
             self._close_sockets(steered)
-            raise BusError(f"the zeromq proxy cannot listen on {endpoint}", [
+            raise BusError(f"the zeromq proxy cannot listen on {', '.join(endpoints)}", [
                 f"{exc} (it needs ports PORT, PORT+1 and PORT+2)", "give bus.listen a free port, or :0"]) from None
         self._xsub.send(b"\x01")  # every publication reaches the proxy; its XPUB filters for the subscribers
         self._clients: dict[bytes, _Client] = {}
@@ -308,6 +317,8 @@ class ZmqProxy:
         client = self._clients.get(ident)
         if client is None:  # not (or no longer) known: it must say HELLO and all it had declared again
             self._send(ident, b"REREG")
+            if verb == b"SYNC":  # what it waits for comes after its declarations, which it now sends again
+                self._send(ident, b"F", args[0])
             return
         if verb == b"PING":
             self._send(ident, b"PONG")
@@ -337,6 +348,8 @@ class ZmqProxy:
                     self._send(ident, b"LIVE", wid, key.encode(), b"1")
         elif verb == b"UNWATCH":
             client.watches.pop(args[0], None)
+        elif verb == b"SYNC":  # everything this client said before is in force
+            self._send(ident, b"F", args[0])
         elif verb == b"ALIVE":
             qid, pattern = args[0], args[1].decode()
             keys = [k.encode() for k in sorted(self._alive) if keyexpr.intersects(pattern, k)]
@@ -449,9 +462,10 @@ class ZmqBus(Bus):
         self._keys = CurveKeys.of(auth) if auth is not None else None
         self._id = secrets.token_hex(8)
         self._ctx = zmq.Context()
-        self._pub = _prepare(self._ctx.socket(zmq.PUB), pub_in)
-        self._sub = _prepare(self._ctx.socket(zmq.SUB), pub_out)
-        self._ctl = _prepare(self._ctx.socket(zmq.DEALER), ctl)
+        ipv6 = pub_in.startswith("tcp://[")
+        self._pub = _prepare(self._ctx.socket(zmq.PUB), ipv6)
+        self._sub = _prepare(self._ctx.socket(zmq.SUB), ipv6)
+        self._ctl = _prepare(self._ctx.socket(zmq.DEALER), ipv6)
         self._ctl.routing_id = self._id.encode()
         for sock, address in ((self._pub, pub_in), (self._sub, pub_out), (self._ctl, ctl)):
             _secure_client(sock, self._keys)
@@ -479,7 +493,6 @@ class ZmqBus(Bus):
         self._dispatcher = threading.Thread(target=self._dispatch_loop, name="zmq callbacks", daemon=True)
         self._io.start()
         self._dispatcher.start()
-        self._send_ctl(b"HELLO")
         # in force once a probe of ours came back through the proxy: our PUB has its subscription, it has ours
         if not self._probe(connect_timeout_ms / 1000):
             self.close()
@@ -488,13 +501,12 @@ class ZmqBus(Bus):
 
     @classmethod
     def open_router(cls, listen: list[str], auth: Credentials | None) -> ZmqBus:
-        if len(listen) != 1:
-            raise BusError("the zeromq transport listens on exactly one endpoint",
-                           [f"bus.listen has {len(listen)}: {', '.join(listen) or '(none)'}"])
-        proxy = ZmqProxy(listen[0], CurveKeys.of(auth) if auth is not None else None)
+        if not listen:
+            raise BusError("the zeromq proxy has no endpoint to listen on", ["give bus.listen one: tcp/127.0.0.1:0"])
+        proxy = ZmqProxy(listen, CurveKeys.of(auth) if auth is not None else None)
         connect = [listen[0].replace("0.0.0.0", "127.0.0.1")]
         try:
-            return cls(connect, auth, f"zeromq proxy on {listen[0]}", proxy=proxy)
+            return cls(connect, auth, f"zeromq proxy on {', '.join(listen)}", proxy=proxy)
         except BaseException:
             proxy.close()
             raise
@@ -522,7 +534,8 @@ class ZmqBus(Bus):
         poller = zmq.Poller()
         for s in (self._sub, self._ctl, self._pipe_in):
             poller.register(s, zmq.POLLIN)
-        last_ping = 0.0
+        self._ctl.send_multipart([b"HELLO"])  # before anything else this process says to the proxy
+        last_ping = time.monotonic()
         while True:
             events = dict(poller.poll(int(PING_S * 1000 / 2)))
             now = time.monotonic()
@@ -594,7 +607,13 @@ class ZmqBus(Bus):
             if self._proxy_lost:
                 self._proxy_lost = False
                 log.info("%s: the proxy answers again", self.label)
+                with self._lock:
+                    watches = [(wid, w[0]) for wid, w in self._watches.items()]
+                for wid, pattern in watches:  # their history again: the tokens alive now come back
+                    self._send_ctl(b"WATCH", wid, pattern.encode())
         elif verb == b"REREG":
+            log.info("%s: the proxy no longer knew this process: declaring its queryables, tokens and watches again",
+                     self.label)
             self._reregister()
         elif verb == b"Q":
             self._workers.submit(self._answer, args[0], args[1].decode(), args[2].decode(), args[3])
@@ -639,6 +658,17 @@ class ZmqBus(Bus):
             self._send_ctl(b"TOKEN", k.encode())
         for wid, p in watches:
             self._send_ctl(b"WATCH", wid, p.encode())
+
+    def _sync(self, what: str) -> None:
+        """Return once the proxy has acted on everything this process told it before (one round trip)."""
+        qid = str(next(self._ids)).encode()
+        p = self._pending[qid] = _Pending(what)
+        self._send_ctl(b"SYNC", qid)
+        ok = p.done.wait(SUBSCRIBE_TIMEOUT_S)
+        self._pending.pop(qid, None)
+        if not ok and not self._closed:
+            raise BusError(f"{what} failed", [f"the proxy did not confirm it within {SUBSCRIBE_TIMEOUT_S:g} s: "
+                                              "is the session running?"])
 
     def _dispatch_loop(self) -> None:
         while True:
@@ -700,6 +730,7 @@ class ZmqBus(Bus):
         with self._lock:
             self._serves.setdefault(key, []).append(handler)
         self._send_ctl(b"SERVE", key.encode())
+        self._sync(f"serving {key!r}")  # a query asked after this returns reaches the handler
 
         def undo() -> None:
             with self._lock:
@@ -757,6 +788,7 @@ class ZmqBus(Bus):
         with self._lock:
             self._tokens[key] += 1
         self._send_ctl(b"TOKEN", key.encode())
+        self._sync(f"declaring a token on {key!r}")
 
         def undo() -> None:
             with self._lock:
@@ -778,6 +810,7 @@ class ZmqBus(Bus):
         with self._lock:
             self._watches[wid] = (pattern, callback, set())
         self._send_ctl(b"WATCH", wid, pattern.encode())
+        self._sync(f"watching {pattern!r}")  # the tokens alive now are queued for the callback first
 
         def undo() -> None:
             with self._lock:

@@ -77,10 +77,11 @@ def _check_endpoints(endpoints: list[str], tls: TlsSpec | None, allow_plaintext:
 
 
 def _check_zeromq(endpoints: list[str], where: str) -> None:
-    """The zeromq transport's endpoints: one, ``tcp/HOST:PORT`` (its sockets are PORT, PORT+1, PORT+2)."""
-    if len(endpoints) != 1 or not re.match(r"^tcp/.+:\d+$", endpoints[0]):
-        raise ValueError(f"{where}: the zeromq transport listens on exactly one tcp/HOST:PORT endpoint "
-                         f"(it uses PORT, PORT+1 and PORT+2; :0 picks three free ones), not {endpoints}")
+    """The zeromq transport's endpoints: ``tcp/HOST:PORT`` (its sockets are PORT, PORT+1, PORT+2)."""
+    bad = [ep for ep in endpoints if not re.match(r"^tcp/.+:\d+$", ep)]
+    if bad or not endpoints:
+        raise ValueError(f"{where}: the zeromq transport takes tcp/HOST:PORT endpoints (it uses PORT, PORT+1 and "
+                         f"PORT+2; :0 picks three free ones), not {', '.join(bad) or 'none'}")
 
 
 def _endpoint_list(eps: list[str]) -> list[str]:

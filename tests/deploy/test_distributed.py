@@ -43,10 +43,11 @@ def _one_host() -> dict:
     }}
 
 
-def test_three_hosts_over_tls_map_exactly_as_one_host(hosts, tmp_path):
+@pytest.mark.parametrize("transport", ["zenoh", "zeromq"])
+def test_three_hosts_over_tls_or_curve_map_exactly_as_one_host(hosts, tmp_path, transport):
     certs = tmp_path / "certs"
     certificates(certs)
-    manifest = distribute(_one_host(), certs, REPO / "deploy")
+    manifest = distribute(_one_host(), certs, REPO / "deploy", transport)
     assert {n: s["host"] for n, s in manifest["nodes"].items()} == {"sim": "robot", "classic": "edge", "nn": "edge",
                                                                     "grid": "base"}
     path = tmp_path / "three.yaml"
@@ -65,9 +66,12 @@ def test_three_hosts_over_tls_map_exactly_as_one_host(hosts, tmp_path):
         # loaded machine) is counted and dropped, and the maps below stay bit for bit those of one host
         assert (s["scans_integrated"], s["scans_lost"]) == (188, 0), s
     assert json.loads((tmp_path / "robot" / "metrics.json").read_text())["scans_published"] == 188
-    # the router's access control refused nothing the shipped nodes send (framework/acl.py, DenialAudit)
-    assert m["bus"]["denied"] == {}, m["bus"]
-    assert "access control refused" not in logs["base"]
+    if transport == "zenoh":
+        # the router's access control refused nothing the shipped nodes send (framework/acl.py, DenialAudit)
+        assert m["bus"]["denied"] == {}, m["bus"]
+        assert "access control refused" not in logs["base"]
+    else:  # every host's CURVE handshake passed: each presented the credentials' keys
+        assert m["bus"] == {"transport": "zeromq", "refused_connections": 0}, m["bus"]
 
     # the same nodes on one host, plaintext loopback: the same maps, bit for bit
     one = tmp_path / "one.yaml"
@@ -136,7 +140,8 @@ def test_a_host_that_speaks_another_protocol_is_refused_and_told_which_side_to_u
             update={"host": "base"}))
 
 
-def test_a_partition_of_the_edge_host_loses_nothing(hosts, tmp_path):
+@pytest.mark.parametrize("transport", ["zenoh", "zeromq"])
+def test_a_partition_of_the_edge_host_loses_nothing(hosts, tmp_path, transport):
     """The edge host's link goes down for 5 s mid-run, then up: every scan is still integrated once."""
     import threading
 
@@ -149,7 +154,7 @@ def test_a_partition_of_the_edge_host_loses_nothing(hosts, tmp_path):
         "grid": {"kind": "grid", "config": {"learners": ["classic"], "world": world}}}}
     certificates(tmp_path / "certs")
     path = tmp_path / "part.yaml"
-    path.write_text(yaml.safe_dump(distribute(one, tmp_path / "certs", REPO / "deploy")))
+    path.write_text(yaml.safe_dump(distribute(one, tmp_path / "certs", REPO / "deploy", transport)))
     cut: dict[str, bool] = {}
 
     def partition() -> None:

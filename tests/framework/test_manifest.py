@@ -77,7 +77,7 @@ BROKEN = [
     (GOOD.replace("session: t1", "session: t1\nbus: {transport: zeromq, connect: [tcp/10.0.0.2:7447]}"), [], 2, "bus",
      "bus.connect: Zenoh's, not the zeromq transport's"),
     (GOOD.replace("session: t1", "session: t1\nbus: {transport: zeromq, listen: [udp/127.0.0.1:0]}"), [], 2, "bus",
-     "bus.listen: the zeromq transport listens on exactly one tcp/HOST:PORT endpoint"),
+     "bus.listen: the zeromq transport takes tcp/HOST:PORT endpoints"),
     (GOOD, ["bus.transport=zmq"], "--set bus.transport=zmq", "bus.transport", "'zenoh' or 'zeromq'"),
     (GOOD.replace("learners: [classic]", "learners: [classic]\n      clamp: [2, -2]"), [], 11, "nodes.grid.config", "clamp must be"),
     (GOOD.replace("[classic]", "[classic"), [], None, None, "not valid YAML"),
