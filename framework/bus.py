@@ -208,8 +208,9 @@ class Bus:
     @staticmethod
     def router(listen: list[str], connect: list[str] = (), config_file: Path | None = None,
                auth: Credentials | None = None, tls: TlsFiles | None = None, acl: dict | None = None,
-               *, transport: str = "zenoh") -> Bus:
-        """The session's router (Zenoh) or proxy (ZeroMQ), and this process's connection to it."""
+               *, transport: str = "zenoh", encrypt: bool = False) -> Bus:
+        """The session's router (Zenoh) or proxy (ZeroMQ), and this process's connection to it; ``encrypt``:
+        ZeroMQ's CURVE (a session with an endpoint off loopback; Zenoh encrypts with tls/ endpoints)."""
         if transport == "zeromq":
             from irmap.framework.bus_zmq import ZmqBus
 
@@ -218,14 +219,14 @@ class Bus:
             if extra:
                 raise BusError(f"the zeromq transport has no {', '.join(extra)}",
                                ["they are Zenoh's (docs/interop.md, ZeroMQ): use transport zenoh, or drop them"])
-            return ZmqBus.open_router(list(listen), auth)
+            return ZmqBus.open_router(list(listen), auth, encrypt)
         _transport(transport)
         return ZenohBus.open_router(listen, connect, config_file, auth, tls, acl)
 
     @staticmethod
     def client(connect: list[str], config_file: Path | None = None, auth: Credentials | None = None,
                *, auth_from_env: bool = False, tls: TlsFiles | None = None,
-               connect_timeout_ms: int = CONNECT_TIMEOUT_MS, transport: str = "zenoh") -> Bus:
+               connect_timeout_ms: int = CONNECT_TIMEOUT_MS, transport: str = "zenoh", encrypt: bool = False) -> Bus:
         """A client of ``connect``, presenting ``auth`` (or, with ``auth_from_env``, what the launcher
         put in this process's environment: see :meth:`Credentials.take_from_env`) and, on ``tls/``
         links, ``tls``'s certificate; it gives up (BusError) when no router has taken it within
@@ -237,7 +238,7 @@ class Bus:
         if transport == "zeromq":
             from irmap.framework.bus_zmq import ZmqBus
 
-            return ZmqBus.open_client(list(connect), auth, hints, connect_timeout_ms)
+            return ZmqBus.open_client(list(connect), auth, encrypt, hints, connect_timeout_ms)
         _transport(transport)
         if any(ep.startswith("tls/") for ep in connect):
             hints.append("its tls/ links accept only a certificate of the session CA (bus.tls, irmap certs init)"

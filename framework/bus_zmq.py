@@ -18,12 +18,14 @@ means "subscribed", as on Zenoh. Every high-water mark is 0 (no limit): nothing
 is dropped by ZeroMQ, and the protocol's own flow control (docs/protocol.md,
 section 7) bounds what is in flight.
 
-Security: with credentials, every socket of the proxy is a CURVE server and every
-node's a CURVE client (encryption and authentication, ZeroMQ's RFC 26). The keys
-are derived from the session's :class:`~irmap.framework.bus.Credentials`, so the
-launcher hands them out exactly as for Zenoh; the proxy's ZAP handler accepts only
-the session's client key. Access control by key expression is Zenoh's and has no
-counterpart here (docs/interop.md).
+Security (:class:`Security`): a session whose endpoints are all loopback authenticates
+with ZeroMQ's PLAIN mechanism (the session's user and password, as Zenoh's usrpwd on
+``tcp/``: nothing leaves the machine). A session with an endpoint off loopback is
+encrypted and authenticated with CURVE (ZeroMQ's RFC 26), every proxy socket a CURVE
+server and every node's a client, with keys derived from the session's
+:class:`~irmap.framework.bus.Credentials`, so the launcher hands them out exactly as for
+Zenoh. Either way the proxy's ZAP handler lets in only the session's credentials.
+Access control by key expression is Zenoh's and has no counterpart here (docs/interop.md).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import queue
 import secrets
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -101,18 +103,45 @@ class CurveKeys:
         return cls(zmq.curve_public(server), server, zmq.curve_public(client), client)
 
 
-def _secure_server(sock: zmq.Socket, keys: CurveKeys | None) -> None:
-    if keys is not None:
-        sock.curve_secretkey = keys.server_secret
-        sock.curve_publickey = keys.server_public
-        sock.curve_server = True
+class Security:
+    """How a session's ZeroMQ links authenticate: none (no credentials), PLAIN (the credentials, in the clear,
+    as Zenoh's usrpwd on tcp/: a session whose every endpoint is loopback), or CURVE (keys derived from the
+    credentials: encrypted and authenticated, a session with an endpoint off loopback)."""
 
+    def __init__(self, auth: Credentials | None, encrypt: bool):
+        self.auth = auth
+        self.mechanism = "none" if auth is None else "curve" if encrypt else "plain"
+        self.keys = CurveKeys.of(auth) if self.mechanism == "curve" else None
 
-def _secure_client(sock: zmq.Socket, keys: CurveKeys | None) -> None:
-    if keys is not None:
-        sock.curve_serverkey = keys.server_public
-        sock.curve_publickey = keys.client_public
-        sock.curve_secretkey = keys.client_secret
+    def server(self, sock: zmq.Socket) -> None:
+        if self.mechanism == "curve":
+            sock.curve_secretkey = self.keys.server_secret
+            sock.curve_publickey = self.keys.server_public
+            sock.curve_server = True
+        elif self.mechanism == "plain":
+            sock.plain_server = True
+
+    def client(self, sock: zmq.Socket) -> None:
+        if self.mechanism == "curve":
+            sock.curve_serverkey = self.keys.server_public
+            sock.curve_publickey = self.keys.client_public
+            sock.curve_secretkey = self.keys.client_secret
+        elif self.mechanism == "plain":
+            sock.plain_username = self.auth.user.encode()
+            sock.plain_password = self.auth.password.encode()
+
+    def authenticator(self, ctx: zmq.Context) -> zmq.auth.thread.ThreadAuthenticator | None:
+        """The proxy's ZAP handler: only the session's node key (CURVE) or user and password (PLAIN)."""
+        if self.mechanism == "none":
+            return None
+        auth = zmq.auth.thread.ThreadAuthenticator(ctx, log=logging.getLogger(__name__ + ".zap"))
+        auth.start()
+        auth.log.setLevel(logging.WARNING)  # it logs every connection it lets in at DEBUG
+        if self.mechanism == "curve":
+            auth.configure_curve_callback("*", credentials_provider=_OnlySessionKey(self.keys.client_public))
+        else:
+            auth.configure_plain("*", {self.auth.user: self.auth.password})
+        return auth
 
 
 def _prepare(sock: zmq.Socket, ipv6: bool) -> zmq.Socket:
@@ -141,7 +170,7 @@ class _Handle:
 
 
 class _OnlySessionKey:
-    """The proxy's ZAP credentials provider: the session's node key, nothing else."""
+    """The proxy's ZAP credentials provider for CURVE: the session's node key, nothing else."""
 
     def __init__(self, client_public: bytes):
         self.client_public = client_public
@@ -169,17 +198,10 @@ class _Query:
 class ZmqProxy:
     """The launcher's proxy: XSUB -> XPUB in ZeroMQ's own proxy loop (C), and the control ROUTER in a thread."""
 
-    def __init__(self, endpoints: list[str], keys: CurveKeys | None):
+    def __init__(self, endpoints: list[str], security: Security):
         self.endpoints = list(endpoints)
         self._ctx = zmq.Context()
-        self._auth = None
-        self.provider = None
-        if keys is not None:
-            self._auth = zmq.auth.thread.ThreadAuthenticator(self._ctx, log=logging.getLogger(__name__ + ".zap"))
-            self._auth.start()
-            self.provider = _OnlySessionKey(keys.client_public)
-            self._auth.configure_curve_callback("*", credentials_provider=self.provider)
-            self._auth.log.setLevel(logging.WARNING)  # it logs every connection it lets in at DEBUG
+        self._auth = security.authenticator(self._ctx)
         addresses = [zmq_endpoints(ep) for ep in endpoints]  # per endpoint: (XSUB, XPUB, ROUTER)
         ipv6 = any(a.startswith("tcp://[") for trio in addresses for a in trio)
         self._xsub = _prepare(self._ctx.socket(zmq.XSUB), ipv6)
@@ -202,7 +224,7 @@ class ZmqProxy:
         self._woken.connect(f"inproc://irmap-proxy-wake-{id(self)}")
         try:
             for sock in (self._xsub, self._xpub, self._router):
-                _secure_server(sock, keys)
+                security.server(sock)
             for trio in addresses:  # every endpoint's three addresses: a host reached on several links
                 for sock, address in zip((self._xsub, self._xpub, self._router), trio):
                     sock.bind(address)
@@ -261,8 +283,8 @@ class ZmqProxy:
                     else:
                         self.denied += 1
                         if self.denied in (1, 10, 100) or self.denied % 1000 == 0:
-                            log.warning("zeromq proxy refused a connection: its CURVE handshake failed, not the "
-                                        "session's keys (%d refused)", self.denied)
+                            log.warning("zeromq proxy refused a connection: its handshake failed, not the "
+                                        "session's credentials (%d refused)", self.denied)
             if self._router in events:
                 for _ in range(1000):
                     try:
@@ -452,14 +474,13 @@ class ZmqBus(Bus):
 
     transport = "zeromq"
 
-    def __init__(self, connect: list[str], auth: Credentials | None, label: str, hints: list[str] = (),
+    def __init__(self, connect: list[str], security: Security, label: str, hints: list[str] = (),
                  connect_timeout_ms: int = 10_000, proxy: ZmqProxy | None = None):
         if not connect:
             raise BusError(f"cannot open the ZeroMQ session ({label})", ["no endpoint to connect to"])
         pub_in, pub_out, ctl = zmq_endpoints(connect[0])
         self.label = label
         self._proxy = proxy
-        self._keys = CurveKeys.of(auth) if auth is not None else None
         self._id = secrets.token_hex(8)
         self._ctx = zmq.Context()
         ipv6 = pub_in.startswith("tcp://[")
@@ -468,7 +489,7 @@ class ZmqBus(Bus):
         self._ctl = _prepare(self._ctx.socket(zmq.DEALER), ipv6)
         self._ctl.routing_id = self._id.encode()
         for sock, address in ((self._pub, pub_in), (self._sub, pub_out), (self._ctl, ctl)):
-            _secure_client(sock, self._keys)
+            security.client(sock)
             sock.connect(address)
         self._pipe_in = self._ctx.socket(zmq.PULL)
         self._pipe_in.bind(f"inproc://irmap-bus-{self._id}")
@@ -500,21 +521,23 @@ class ZmqBus(Bus):
                            [f"the proxy did not answer within {connect_timeout_ms / 1000:g} s", *hints])
 
     @classmethod
-    def open_router(cls, listen: list[str], auth: Credentials | None) -> ZmqBus:
+    def open_router(cls, listen: list[str], auth: Credentials | None, encrypt: bool) -> ZmqBus:
         if not listen:
             raise BusError("the zeromq proxy has no endpoint to listen on", ["give bus.listen one: tcp/127.0.0.1:0"])
-        proxy = ZmqProxy(listen, CurveKeys.of(auth) if auth is not None else None)
+        security = Security(auth, encrypt)
+        proxy = ZmqProxy(listen, security)
         connect = [listen[0].replace("0.0.0.0", "127.0.0.1")]
         try:
-            return cls(connect, auth, f"zeromq proxy on {', '.join(listen)}", proxy=proxy)
+            return cls(connect, security, f"zeromq proxy on {', '.join(listen)}", proxy=proxy)
         except BaseException:
             proxy.close()
             raise
 
     @classmethod
-    def open_client(cls, connect: list[str], auth: Credentials | None, hints: list[str],
+    def open_client(cls, connect: list[str], auth: Credentials | None, encrypt: bool, hints: list[str],
                     connect_timeout_ms: int) -> ZmqBus:
-        return cls(list(connect), auth, f"zeromq client of {', '.join(connect)}", hints, connect_timeout_ms)
+        return cls(list(connect), Security(auth, encrypt), f"zeromq client of {', '.join(connect)}", hints,
+                   connect_timeout_ms)
 
     @property
     def denied(self) -> int:
@@ -534,13 +557,30 @@ class ZmqBus(Bus):
         poller = zmq.Poller()
         for s in (self._sub, self._ctl, self._pipe_in):
             poller.register(s, zmq.POLLIN)
-        self._ctl.send_multipart([b"HELLO"])  # before anything else this process says to the proxy
+        # A DEALER with no connected proxy (not yet, or its handshake refused) would block a send: what the
+        # io thread says waits here, in order, until the proxy takes it; pings are not kept
+        backlog: deque[list[bytes]] = deque([[b"HELLO"]])  # before anything else this process says
+
+        def flush() -> None:
+            while backlog:
+                try:
+                    self._ctl.send_multipart(backlog[0], zmq.NOBLOCK)
+                except zmq.Again:
+                    return
+                backlog.popleft()
+
+        flush()
         last_ping = time.monotonic()
         while True:
             events = dict(poller.poll(int(PING_S * 1000 / 2)))
             now = time.monotonic()
+            flush()
             if now - last_ping >= PING_S:
-                self._ctl.send_multipart([b"PING"])
+                if not backlog:
+                    try:
+                        self._ctl.send_multipart([b"PING"], zmq.NOBLOCK)
+                    except zmq.Again:
+                        pass
                 last_ping = now
             if not self._proxy_lost and now - self._last_pong > PROXY_LOST_S:
                 self._lost_proxy()
@@ -554,7 +594,8 @@ class ZmqBus(Bus):
                     if op == b"X":
                         return
                     if op == b"C":
-                        self._ctl.send_multipart(frames[1:])
+                        backlog.append(frames[1:])
+                        flush()
                     elif op == b"S":
                         self._sub.subscribe(frames[1])
                     elif op == b"U":
@@ -830,6 +871,9 @@ class ZmqBus(Bus):
         if threading.current_thread() is not self._dispatcher:
             self._dispatcher.join(timeout=5)
         self._workers.shutdown(wait=False, cancel_futures=True)
+        if self._io.is_alive():  # its sockets are still in use: leave them to the process's end, never crash
+            log.warning("%s: the bus thread did not stop; its sockets are left open", self.label)
+            return
         with self._pipe_lock:  # a query worker still answering finds the bus closed, not a closed socket
             for s in (self._pub, self._sub, self._pipe_in, self._pipe_out):
                 s.close(linger=0)

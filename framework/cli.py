@@ -197,7 +197,8 @@ def session_client(name: str | None) -> tuple[Bus, SessionEntry]:
 
     entry = find(name)
     try:
-        return Bus.client(entry.endpoints, auth=entry.credentials, tls=entry.tls_files, transport=entry.transport), entry
+        return Bus.client(entry.endpoints, auth=entry.credentials, tls=entry.tls_files, transport=entry.transport,
+                          encrypt=entry.encrypt), entry
     except BusError as exc:
         if not pid_alive(entry.pid):
             raise LaunchError(f"session {entry.session!r} has ended",

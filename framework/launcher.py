@@ -387,7 +387,8 @@ class Launcher:
         deadline = time.monotonic() + JOIN_S
         while True:
             try:
-                return Bus.client(self.endpoints, zcfg, auth=self.auth, tls=tls, transport=self.m.bus.transport)
+                return Bus.client(self.endpoints, zcfg, auth=self.auth, tls=tls, transport=self.m.bus.transport,
+                                  encrypt=self.m.encrypted())
             except BusError as exc:
                 if time.monotonic() > deadline or self._signal is not None:
                     raise LaunchError(f"host {self.host}: the base host's router did not let it in within "
@@ -452,7 +453,8 @@ class Launcher:
         # not even the output folder that the running session may be using.
         entry_path = register(SessionEntry(m.session, self.endpoints, os.getpid(), str(self.out_dir), m.file,
                                            auth=self.auth.to_dict(), joined=joins,
-                                           tls=tls.to_dict() if tls else None, transport=m.bus.transport))
+                                           tls=tls.to_dict() if tls else None, transport=m.bus.transport,
+                                           encrypt=m.encrypted()))
         old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
         def on_signal(signum: int, _frame: object) -> None:
@@ -481,7 +483,7 @@ class Launcher:
                         f"    launch | WARNING access control refused host {host}: {message} on {key} "
                         f"(not its role's; each one counted in metrics.json bus.denied)")).start()
                 self.bus = Bus.router(self.endpoints, m.bus.connect, zcfg, auth=self.auth, tls=tls, acl=acl,
-                                      transport=m.bus.transport)
+                                      transport=m.bus.transport, encrypt=m.encrypted())
             else:  # another host of the session: a client of the base host's router, as its nodes are
                 self.bus = self._join(zcfg, tls)
         except BaseException:
@@ -502,7 +504,7 @@ class Launcher:
                 if self.only and name not in self.only:
                     continue
                 run = RunSpec(session=m.session, name=name, kind=spec.kind, config=m.configs[name].model_dump(mode="json"),
-                              connect=connect, transport=m.bus.transport, zenoh_config=str(zcfg) if zcfg else None,
+                              connect=connect, transport=m.bus.transport, encrypt=m.encrypted(), zenoh_config=str(zcfg) if zcfg else None,
                               tls=tls.to_dict() if tls else None,
                               out_dir=str(self.out_dir), log_level=self.log_level)
                 path = run_dir / f"{name}.json"

@@ -227,6 +227,14 @@ class Manifest(BaseModel):
                              "session.credentials): every host must present the same ones")
         return self
 
+    def encrypted(self) -> bool:
+        """Whether the bus encrypts on its own: ZeroMQ's CURVE, for a zeromq session with an endpoint off
+        loopback (a Zenoh session encrypts exactly its tls/ links, which the manifest names)."""
+        if self.bus.transport != "zeromq":
+            return False
+        eps = [*self.bus.listen, *(ep for h in self.hosts.values() for ep in (*h.listen, *h.connect))]
+        return any(ep.split("/", 1)[1].rsplit(":", 1)[0] not in LOOPBACK_HOSTS for ep in eps)
+
     def base_host(self) -> str | None:
         return next((h for h, s in self.hosts.items() if s.role == "base"), None)
     # filled by load_manifest, not part of the YAML

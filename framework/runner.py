@@ -138,7 +138,7 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
 
     tls = TlsFiles.from_dict(spec.tls) if spec.tls else None
     bus = Bus.client(spec.connect, Path(spec.zenoh_config) if spec.zenoh_config else None, auth_from_env=True,
-                     tls=tls, transport=spec.transport)
+                     tls=tls, transport=spec.transport, encrypt=spec.encrypt)
     ctx = NodeContext(session=spec.session, name=spec.name, kind=spec.kind, bus=bus, out_dir=out_dir, log=log,
                       stop_event=stop_event)
 

@@ -20,6 +20,8 @@ class RunSpec(pydantic.BaseModel):
     connect: list[str]
     #: the session's bus: ``zenoh`` or ``zeromq`` (framework/bus.py, TRANSPORTS)
     transport: str = "zenoh"
+    #: the bus encrypts on its own (ZeroMQ's CURVE: a zeromq session with an endpoint off loopback)
+    encrypt: bool = False
     zenoh_config: str | None = None
     #: the host's TLS files (paths only: framework/tls.py), for a session whose router listens on tls/
     tls: dict[str, str] | None = None

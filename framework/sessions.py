@@ -86,6 +86,8 @@ class SessionEntry:
     tls: dict[str, str] | None = None
     #: the session's bus transport (``bus.transport``): how a tool joins it
     transport: str = "zenoh"
+    #: whether its ZeroMQ links are CURVE-encrypted (Manifest.encrypted)
+    encrypt: bool = False
 
     @property
     def tls_files(self):

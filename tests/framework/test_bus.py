@@ -10,15 +10,17 @@ import pytest
 from irmap.framework.bus import TRANSPORTS, Bus, Credentials, resolve_listen
 
 
-@pytest.fixture(params=TRANSPORTS)
+@pytest.fixture(params=[(t, False) for t in TRANSPORTS] + [("zeromq", True)],
+                ids=lambda p: p[0] + ("-curve" if p[1] else ""))
 def net(request):
-    """A router (Zenoh) or proxy (ZeroMQ) on fresh loopback ports, with fresh credentials; yields a client factory."""
-    transport, creds = request.param, Credentials.fresh()
+    """A router (Zenoh) or proxy (ZeroMQ: PLAIN, or CURVE as off loopback) on fresh loopback ports, with fresh
+    credentials; yields a client factory."""
+    (transport, encrypt), creds = request.param, Credentials.fresh()
     endpoints = resolve_listen(["tcp/127.0.0.1:0"], transport)
-    router = Bus.router(endpoints, auth=creds, transport=transport)
+    router = Bus.router(endpoints, auth=creds, transport=transport, encrypt=encrypt)
 
     def client() -> Bus:
-        return Bus.client(endpoints, auth=creds, transport=transport)
+        return Bus.client(endpoints, auth=creds, transport=transport, encrypt=encrypt)
 
     client.transport = transport
     yield client

@@ -1,7 +1,8 @@
-"""What the ZeroMQ transport adds to the bus contract (framework/bus_zmq.py): real proxies and clients on loopback.
+"""What the ZeroMQ transport adds to the bus contract (framework/bus_zmq.py): real proxies and clients on loopback,
+PLAIN and CURVE.
 
 A subscription is in force when ``subscribe`` returns; a killed process's tokens vanish at once; the proxy
-lets in only the session's keys and says so; malformed frames are dropped and counted, not fatal; key
+lets in only the session's credentials and says so; CURVE is encrypted on the wire; malformed frames are dropped and counted, not fatal; key
 expressions follow Zenoh's rules (checked against zenoh.KeyExpr itself).
 """
 
@@ -24,22 +25,34 @@ from hypothesis import strategies as st
 
 from irmap.framework import keyexpr
 from irmap.framework.bus import Bus, Credentials, resolve_listen
-from irmap.framework.bus_zmq import CurveKeys, zmq_endpoints
+from irmap.framework.bus_zmq import CurveKeys, Security, zmq_endpoints
 from irmap.framework.errors import BusError
 
 
-@pytest.fixture
-def proxy():
+@pytest.fixture(params=[False, True], ids=["plain", "curve"])
+def proxy(request):
     creds = Credentials.fresh()
     endpoints = resolve_listen(["tcp/127.0.0.1:0"], "zeromq")
-    router = Bus.router(endpoints, auth=creds, transport="zeromq")
+    router = Bus.router(endpoints, auth=creds, transport="zeromq", encrypt=request.param)
+    router.encrypt = request.param
     yield endpoints, creds, router
     router.close()
 
 
 def client(proxy, **kw) -> Bus:
-    endpoints, creds, _ = proxy
-    return Bus.client(endpoints, auth=kw.pop("auth", creds), transport="zeromq", **kw)
+    endpoints, creds, router = proxy
+    return Bus.client(endpoints, auth=kw.pop("auth", creds), transport="zeromq",
+                      encrypt=kw.pop("encrypt", router.encrypt), **kw)
+
+
+def _raw(proxy, kind: int, which: int) -> zmq.Socket:
+    """A bare ZeroMQ socket with the session's credentials, on one of the proxy's three ports."""
+    endpoints, creds, router = proxy
+    sock = zmq.Context.instance().socket(kind)
+    sock.linger = 0
+    Security(creds, router.encrypt).client(sock)
+    sock.connect(zmq_endpoints(endpoints[0])[which])
+    return sock
 
 
 def test_a_subscription_is_in_force_when_subscribe_returns(proxy):
@@ -58,13 +71,15 @@ def test_a_killed_process_token_and_queryable_vanish_at_once(proxy, tmp_path):
     script = textwrap.dedent(f"""
         import time
         from irmap.framework.bus import Bus, Credentials
-        bus = Bus.client({endpoints!r}, auth=Credentials({creds.user!r}, {creds.password!r}), transport="zeromq")
+        bus = Bus.client({endpoints!r}, auth_from_env=True, transport="zeromq", encrypt={router.encrypt!r})
         bus.serve("irmap/s/slow", lambda k, p: time.sleep(60) or [])
         bus.declare_token("irmap/s/@node/victim")
         print("ready", flush=True)
         time.sleep(120)
     """)
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    # the credentials in its environment, as the launcher hands them (never on a command line: ps shows those)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, **creds.env()})
     try:
         assert proc.stdout.readline().strip() == "ready"
         wait_until(lambda: ("irmap/s/@node/victim", True) in events, 10, "the token")
@@ -83,35 +98,86 @@ def test_a_killed_process_token_and_queryable_vanish_at_once(proxy, tmp_path):
         proc.wait()
 
 
-def test_only_the_sessions_keys_get_in_and_refusals_are_counted(proxy, caplog):
+def test_only_the_sessions_credentials_get_in_and_refusals_are_counted(proxy, caplog):
     endpoints, creds, router = proxy
     with caplog.at_level(logging.WARNING):
         with pytest.raises(BusError, match="the proxy did not answer within 1 s"):
             client(proxy, auth=Credentials(creds.user, creds.password + "x"), connect_timeout_ms=1000)
         with pytest.raises(BusError, match="cannot open the ZeroMQ session"):
-            client(proxy, auth=None, connect_timeout_ms=1000)  # a plaintext client of a CURVE proxy
-    assert wait_until(lambda: router.denied >= 1, 5, "a counted refusal")
-    assert "its CURVE handshake failed" in caplog.text
+            client(proxy, auth=None, connect_timeout_ms=1000)  # no credentials at all
+        with pytest.raises(BusError, match="cannot open the ZeroMQ session"):
+            client(proxy, encrypt=not router.encrypt, connect_timeout_ms=1000)  # the other mechanism
+    assert wait_until(lambda: router.denied >= 2, 5, "counted refusals")
+    assert "its handshake failed, not the session's credentials" in caplog.text
     assert creds.password not in caplog.text
-    # the right client key with another server key (a proxy impostor's) is refused by the client's own handshake
     keys = CurveKeys.of(creds)
     assert keys.server_public != keys.client_public and "secret" not in repr(keys)
 
 
-def _raw_pub(proxy) -> zmq.Socket:
-    endpoints, creds, _ = proxy
-    keys = CurveKeys.of(creds)
-    sock = zmq.Context.instance().socket(zmq.PUB)
-    sock.linger = 0
-    sock.curve_serverkey, sock.curve_publickey, sock.curve_secretkey = (
-        keys.server_public, keys.client_public, keys.client_secret)
-    sock.connect(zmq_endpoints(endpoints[0])[0])
-    return sock
+class Tap:
+    """A TCP relay on loopback that keeps every byte a client sends to one of the proxy's ports."""
+
+    def __init__(self, target_port: int):
+        import socket
+        import threading
+
+        self.seen = bytearray()
+        self._srv = socket.create_server(("127.0.0.1", 0))
+        self.port = self._srv.getsockname()[1]
+
+        def pump(src, dst, keep):
+            try:
+                while data := src.recv(65536):
+                    if keep:
+                        self.seen += data
+                    dst.sendall(data)
+            except OSError:
+                pass
+
+        def accept():
+            try:
+                while True:
+                    c, _ = self._srv.accept()
+                    u = socket.create_connection(("127.0.0.1", target_port))
+                    threading.Thread(target=pump, args=(c, u, True), daemon=True).start()
+                    threading.Thread(target=pump, args=(u, c, False), daemon=True).start()
+            except OSError:
+                pass
+
+        threading.Thread(target=accept, daemon=True).start()
+
+    def close(self):
+        self._srv.close()
+
+
+def test_a_curve_session_is_encrypted_on_the_wire_and_a_plain_one_is_not(proxy):
+    endpoints, creds, router = proxy
+    tap = Tap(int(zmq_endpoints(endpoints[0])[0].rsplit(":", 1)[1]))
+    pub = zmq.Context.instance().socket(zmq.PUB)  # the publications' port, through the tap
+    pub.linger = 0
+    Security(creds, router.encrypt).client(pub)
+    pub.connect(f"tcp://127.0.0.1:{tap.port}")
+    secret = b"occupancy grid payload 0123456789"
+    with client(proxy) as sub:
+        got = []
+        sub.subscribe("irmap/s/k3/scan", lambda s: got.append(s.payload))
+        deadline = time.monotonic() + 10
+        while not got:
+            assert time.monotonic() < deadline, "nothing came through the tap"
+            pub.send_multipart([b"irmap/s/k3/scan", b"text/plain", secret])
+            time.sleep(0.05)
+    pub.close()
+    tap.close()
+    assert got[0] == secret
+    if router.encrypt:
+        assert secret not in tap.seen and b"irmap/s/k3/scan" not in tap.seen and creds.password.encode() not in tap.seen
+    else:  # PLAIN: authenticated, not encrypted, as Zenoh's usrpwd on tcp/ (loopback only)
+        assert secret in tap.seen
 
 
 def test_malformed_frames_are_dropped_and_the_bus_goes_on(proxy, caplog):
     endpoints, creds, _ = proxy
-    raw = _raw_pub(proxy)
+    raw = _raw(proxy, zmq.PUB, 0)
     with client(proxy) as b, caplog.at_level(logging.WARNING):
         got = []
         b.subscribe("irmap/s/**", lambda s: got.append(s.payload))
@@ -123,12 +189,7 @@ def test_malformed_frames_are_dropped_and_the_bus_goes_on(proxy, caplog):
             raw.send_multipart([b"irmap/s/k3/scan", b"text/plain", b"good"])
             time.sleep(0.05)
         # and the control socket: garbage to the proxy's ROUTER costs only itself
-        ctl = zmq.Context.instance().socket(zmq.DEALER)
-        ctl.linger = 0
-        keys = CurveKeys.of(creds)
-        ctl.curve_serverkey, ctl.curve_publickey, ctl.curve_secretkey = (
-            keys.server_public, keys.client_public, keys.client_secret)
-        ctl.connect(zmq_endpoints(endpoints[0])[2])
+        ctl = _raw(proxy, zmq.DEALER, 2)
         ctl.send_multipart([b"HELLO"])
         ctl.send_multipart([b"QUERY", b"1"])  # too few frames
         ctl.send_multipart([b"NONSENSE"])
@@ -154,9 +215,9 @@ def test_what_zeromq_has_not_is_refused_with_what_to_do():
 
 
 def test_a_busy_port_is_said_with_what_to_do(proxy):
-    endpoints, creds, _ = proxy
+    endpoints, creds, router = proxy
     with pytest.raises(BusError, match="the zeromq proxy cannot listen on") as err:
-        Bus.router(endpoints, auth=creds, transport="zeromq")
+        Bus.router(endpoints, auth=creds, transport="zeromq", encrypt=router.encrypt)
     assert "PORT+1 and PORT+2" in str(err.value)
 
 

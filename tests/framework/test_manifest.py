@@ -151,3 +151,15 @@ def test_world_files_named_in_a_manifest_get_the_same_limits(tmp_path):
         load_manifest(path)
     assert err.value.problems == [f"{path}:7 nodes.sim.config.world: world file {world} is invalid:\n"
                                   f"      {world}:4 obstacles.0.yaw_deg: must be a finite number"]
+
+
+@pytest.mark.parametrize("bus, encrypted", [
+    ("{transport: zeromq}", False),  # loopback: PLAIN, as Zenoh's usrpwd on tcp/
+    ("{transport: zeromq, listen: ['tcp/[::1]:0']}", False),
+    ("{transport: zeromq, listen: [tcp/0.0.0.0:7447]}", True),  # off loopback: CURVE, and no allow_plaintext needed
+    ("{transport: zeromq, listen: [tcp/127.0.0.1:0, tcp/192.168.1.5:7447]}", True),
+    ("{listen: [tcp/0.0.0.0:7447], allow_plaintext: true}", False),  # Zenoh encrypts only its tls/ links
+])
+def test_a_zeromq_session_off_loopback_is_encrypted(tmp_path, bus, encrypted):
+    m = load_manifest(write(tmp_path, GOOD.replace("session: t1", f"session: t1\nbus: {bus}")))
+    assert m.encrypted() is encrypted
