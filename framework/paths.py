@@ -49,7 +49,10 @@ def ValidFile(load: Callable[[Path], Any], what: str) -> Any:  # noqa: N802 (a t
         try:
             load(path)
         except ManifestError as exc:
-            raise ValueError("\n      ".join([f"{what} {path} is invalid:"] + exc.problems)) from None
+            head = exc.headline.removeprefix(f"{path}: ").removeprefix(f"{path}")
+            head = "" if head in ("invalid", f"invalid {what}") else head  # the problems say it all
+            raise ValueError("\n      ".join([f"{what} {path} is invalid:" + (f" {head}" if head else "")]
+                                             + exc.problems)) from None
         return path
 
     return Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(check)]

@@ -109,6 +109,23 @@ class StageConfig(BaseModel):
     every_s: Annotated[float, Field(gt=0, le=3600)] = 5.0
 
 
+def _load_prior(path) -> DenseMap:
+    from irmap.framework.mapping.ros_map import load_ros_map
+
+    return load_ros_map(path)[0]
+
+
+class PriorConfig(BaseModel):
+    """A map_server map (YAML + PGM/PNG, as nav2's map_saver writes it) that every stream's map starts from."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: the map's YAML file; its resolution must be the grid's, its origin on the grid's lattice
+    map: ValidFile(_load_prior, "prior map")
+    #: the largest log-odds a prior cell starts with, either way (a cell the map knows occupied starts at
+    #: +weight, free at -weight; scale-mode shades in between): how many scans it takes to overrule it
+    weight: Annotated[float, Field(gt=0)] = 1.0
+
+
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -145,6 +162,9 @@ class Config(BaseModel):
     #: (``maps/after_<N>/<learner>.npz``; with several robots each robot's, ``<learner>.<robot>.npz``):
     #: one run gives the maps of several drive lengths (irmap evaluate --worlds)
     maps_after: list[Annotated[int, Field(ge=1)]] = Field(default_factory=list)
+    #: a map to start from (ROS map_server files, e.g. an earlier session's ``maps/<learner>.yaml`` or a map
+    #: made elsewhere): each learner stream's grid holds it before its first patch
+    prior: PriorConfig | None = None
     #: map stages, each written, published and scored as a stream of its own named by its model's
     #: ``irmap.learner`` (``maps/<name>.npz``, ``maps/after_<N>/<name>.npz``, ``<robot>/map/<name>``)
     stages: list[StageConfig] = Field(default_factory=list)
@@ -165,6 +185,23 @@ class Config(BaseModel):
                 raise ValueError(f"stages[{k}] ({stage.name}) was trained at {stage.params.resolution} m cells, "
                                  f"the grid's resolution is {self.resolution}: give the stage's resolution")
             names.add(stage.name)
+        return self
+
+    @model_validator(mode="after")
+    def _prior_fits(self) -> Config:
+        if self.prior is None:
+            return self
+        if self.robots is not None:
+            raise ValueError("prior: a grid of several robots (robots) fuses their maps, and would count the prior "
+                             "once per robot: give it to a single-robot grid")
+        m = _load_prior(self.prior.map)
+        if abs(m.resolution - self.resolution) > 1e-12:
+            raise ValueError(f"prior: {self.prior.map} has {m.resolution} m cells, the grid {self.resolution} m: "
+                             f"give the grid its resolution, or resample the map")
+        cells = np.asarray(m.origin, np.float64) / self.resolution
+        if np.any(np.abs(cells - np.rint(cells)) > 1e-6):
+            raise ValueError(f"prior: {self.prior.map}'s origin {list(m.origin)} is not on the grid's "
+                             f"{self.resolution} m lattice: shift it by under a cell")
         return self
 
     @model_validator(mode="after")
@@ -253,6 +290,7 @@ class GridNode(Node):
 
             self.truth = ground_truth(load_world(cfg.world), cfg.resolution)
         self.bounds = self._bounds()
+        self.prior_cells = self._apply_prior() if cfg.prior is not None else 0  # a checkpoint, if any, replaces it
         self._progress_sent = {r: -1 for r in self.robots}
         self._ckpt_seq = -1  # the slowest stream's last seq in the last checkpoint
         self._ckpt_path = node_state_dir(self.ctx.out_dir, self.ctx.name) / "checkpoint.npz"
@@ -328,6 +366,24 @@ class GridNode(Node):
                 "(nodes.%s.config.learners) to map it. Its patches are dropped and counted (%s)",
                 sample.key.split("/", 2)[-1], learner, self.ctx.name, ", ".join(self.config.learners), self.ctx.name,
                 UNKNOWN_LEARNER)
+    def _apply_prior(self) -> int:
+        """Every stream's grid starts from the prior map's known cells (inside the extent), their log-odds cut
+        to +-weight; the cells it holds."""
+        cfg: Config = self.config
+        m = _load_prior(cfg.prior.map)
+        cells = dense_cells(m.observed, m.origin, cfg.resolution)
+        l = np.clip(m.logodds[m.observed], -cfg.prior.weight, cfg.prior.weight).astype(np.float32)
+        i0, j0, i1, j1 = self.bounds
+        inside = (cells[:, 0] >= i0) & (cells[:, 0] < i1) & (cells[:, 1] >= j0) & (cells[:, 1] < j1)
+        if not inside.all():
+            self.ctx.log.warning("prior %s: %d of its %d known cells lie outside the grid's extent and are left out",
+                                 cfg.prior.map, int((~inside).sum()), len(cells))
+        for s in self.streams.values():
+            s.grid.integrate(cells[inside], l[inside])
+        self.ctx.log.info("prior %s: every stream starts from its %d known cells (log-odds within +-%g)",
+                          cfg.prior.map, int(inside.sum()), cfg.prior.weight)
+        return int(inside.sum())
+
     def _bounds(self) -> tuple[int, int, int, int]:
         """Cells (i0, j0, i1, j1), end-exclusive, that a patch may touch; refused if its snapshot cannot fit."""
         cfg: Config = self.config
@@ -714,6 +770,9 @@ class GridNode(Node):
         refused = self._refused_copy() if hasattr(self, "refused") else {}
         grid = {"checkpoints": getattr(self, "checkpoints", 0), "map_write_errors": getattr(self, "map_write_errors", 0),
                 "restored_from_seq": getattr(self, "restored_from", None), "refused_streams": refused}
+        if self.config.prior is not None:
+            grid["prior"] = {"map": str(self.config.prior.map), "weight": self.config.prior.weight,
+                             "cells": getattr(self, "prior_cells", 0)}
         return {**({"stages": stages} if stages else {}), "streams": out, "grids": {self.ctx.name: grid}}
 
     def _refused_copy(self) -> dict[str, int]:

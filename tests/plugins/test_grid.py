@@ -222,3 +222,64 @@ def test_maps_after_n_scans_hold_exactly_the_scans_before_n_even_when_a_loss_cro
         assert tuple(got.origin) == tuple(want_origin)
     assert not (tmp_path / "maps" / "after_50").exists()  # the run never got there
     assert again.metrics()["grids"]["grid"]["map_write_errors"] == 0
+
+
+def _prior(tmp_path: Path, resolution: float = 0.025) -> Path:
+    """A map_server map of the demo arena's lower-left metre: a band known free, a row known occupied."""
+    from irmap.framework.mapping.occupancy import save_ros_map
+
+    n = int(round(1.0 / resolution))
+    l = np.zeros((n, n), np.float32)
+    known = np.zeros((n, n), bool)
+    l[:, : n // 2], known[:, : n // 2] = -3.0, True
+    l[n // 3, :], known[n // 3, :] = 3.0, True
+    save_ros_map(tmp_path / "prior", l, known, resolution, (0.0, 0.0))
+    return tmp_path / "prior.yaml"
+
+
+def test_a_prior_map_is_where_every_stream_starts_and_its_scans_build_on_it(tmp_path):
+    from irmap.framework.mapping.occupancy import load_npz, on_lattice, origin_cell
+    from irmap.framework.mapping.ros_map import load_ros_map
+
+    prior_yaml = _prior(tmp_path)
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(MANIFEST.format(session="prior", repo=REPO, duration=2))
+    runs = {}
+    for name, sets in (("plain", []), ("prior", ["--set", f"grid.prior.map={prior_yaml}",
+                                                  "--set", "grid.prior.weight=0.5"])):
+        out = tmp_path / name
+        proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "launch", str(manifest), "--out", str(out),
+                               "--set", "sim.realtime=false", *sets], capture_output=True, text=True, cwd=REPO,
+                              timeout=180)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        runs[name] = (load_npz(out / "maps/classic.npz"), json.loads((out / "metrics.json").read_text()))
+    (plain, _), (withp, metrics) = runs["plain"], runs["prior"]
+    prior = load_ros_map(prior_yaml)[0]
+    i0, j0 = origin_cell(withp.origin, withp.resolution)
+    pl, po = on_lattice(prior.logodds, prior.observed, prior.origin, prior.resolution, i0, j0, withp.observed.shape)
+    sl, so = on_lattice(plain.logodds, plain.observed, plain.origin, plain.resolution, i0, j0, withp.observed.shape)
+    only_prior, only_scans, both = po & ~so, so & ~po, po & so
+    assert only_prior.sum() > 100 and only_scans.sum() > 20 and both.sum() > 10
+    # where no scan reached, the prior as it started (cut to +-weight); where the prior knew nothing, the scans'
+    # map to the bit; where both, the two added up
+    assert np.array_equal(withp.logodds[only_prior], np.clip(pl[only_prior], -0.5, 0.5).astype(np.float32))
+    assert withp.observed[only_prior].all() and set(np.unique(withp.logodds[only_prior])) == {-0.5, 0.5}
+    assert np.array_equal(withp.logodds[only_scans], sl[only_scans].astype(np.float32))
+    assert not np.array_equal(withp.logodds[both], sl[both].astype(np.float32))
+    assert metrics["grids"]["grid"]["prior"] == {"map": str(prior_yaml), "weight": 0.5, "cells": int(po.sum())}
+
+
+def test_a_prior_that_does_not_fit_the_grid_is_refused_at_check_naming_the_field(tmp_path):
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(MANIFEST.format(session="prior", repo=REPO, duration=1))
+    coarse = _prior(tmp_path, resolution=0.05)
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "check", str(manifest),
+                           "--set", f"grid.prior.map={coarse}"], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 2
+    assert f"nodes.grid.config: prior: {coarse} has 0.05 m cells, the grid 0.025 m" in proc.stderr
+    (tmp_path / "broken.yaml").write_text("image: nothere.pgm\nresolution: 0.025\n")
+    proc = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "check", str(manifest),
+                           "--set", f"grid.prior.map={tmp_path / 'broken.yaml'}"], capture_output=True, text=True,
+                          cwd=REPO)
+    assert proc.returncode == 2 and "nodes.grid.config.prior.map: prior map" in proc.stderr
+    assert "missing origin, negate, occupied_thresh, free_thresh" in proc.stderr
