@@ -122,8 +122,9 @@ class PriorConfig(BaseModel):
     #: the map's YAML file; its resolution must be the grid's, its origin on the grid's lattice
     map: ValidFile(_load_prior, "prior map")
     #: the largest log-odds a prior cell starts with, either way (a cell the map knows occupied starts at
-    #: +weight, free at -weight; scale-mode shades in between): how many scans it takes to overrule it
-    weight: Annotated[float, Field(gt=0)] = 1.0
+    #: +weight, free at -weight; scale-mode shades in between): how many scans it takes to overrule it. The
+    #: default, p = 0.98, was the best of 1, 2 and 4 on the demo arena (docs/interop.md, "As the grid's prior")
+    weight: Annotated[float, Field(gt=0)] = 4.0
 
 
 class Config(BaseModel):
