@@ -36,6 +36,23 @@ import irmap.plugins.ros2_wire as wire
 
 #: the rosbag2 metadata version written (Humble's; every later rosbag2 reads it)
 METADATA_VERSION = 5
+#: rmw's infinite duration as rosbag2's metadata writes it (rosbags' converter writes the same)
+INFINITE = {"sec": 2147483647, "nsec": 4294967295}
+#: the depth of a volatile topic's offered QoS: rclcpp's default (rmw_qos_profile_default)
+DEFAULT_DEPTH = 10
+
+
+def offered_qos(latched: bool) -> str:
+    """A topic's ``offered_qos_profiles`` as rosbag2 (metadata versions 4 to 8) writes it: a YAML list, enums as
+    integers (rmw's): reliable, keep last, automatic liveliness, infinite deadline, lifespan and lease; the maps
+    and ``/tf_static`` transient local with depth 1 (a late subscriber of ``ros2 bag play`` gets the last one, as
+    from nav2's map_server), every other topic volatile with rclcpp's default depth."""
+    import yaml
+
+    profile = {"history": 1, "depth": 1 if latched else DEFAULT_DEPTH, "reliability": 1,
+               "durability": 1 if latched else 2, "deadline": INFINITE, "lifespan": INFINITE, "liveliness": 1,
+               "liveliness_lease_duration": INFINITE, "avoid_ros_namespace_conventions": False}
+    return yaml.safe_dump([profile], sort_keys=False).strip()
 ODOMETRY, TF, RANGE, GRID = ("nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/Range",
                              "nav_msgs/msg/OccupancyGrid")
 
@@ -128,11 +145,13 @@ def export_rosbag(folder: Path, bag: Path, *, robot_file: str | None = None, qui
         schemas = {t: w.register_schema(name=t, encoding="ros2msg", data=wire.msgdef(t).encode())
                    for t in (ODOMETRY, TF, RANGE, GRID)}
         channels: dict[str, int] = {}
+        qos: dict[str, str] = {}
 
         def put(topic: str, ros_type: str, t_s: float, data: bytes) -> None:
             if topic not in channels:
+                qos[topic] = offered_qos(ros_type == GRID or topic.endswith("/tf_static"))
                 channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[ros_type],
-                                                     metadata={"offered_qos_profiles": ""})
+                                                     metadata={"offered_qos_profiles": qos[topic]})
                 types[topic] = ros_type
             ns = int(round(t_s * 1e9))
             counts[topic] = counts.get(topic, 0) + 1
@@ -173,11 +192,12 @@ def export_rosbag(folder: Path, bag: Path, *, robot_file: str | None = None, qui
                 t_s=t, frame_id="map", resolution=m.resolution, origin_xy=(m.origin[0], m.origin[1]),
                 data=wire.occupancy_values(m.logodds, m.observed)))
         w.finish()
-    _write_metadata(bag, mcap_path, counts, types, start_ns=0, end_ns=int(round(last_t * 1e9)))
+    _write_metadata(bag, mcap_path, counts, types, qos, start_ns=0, end_ns=int(round(last_t * 1e9)))
     return counts
 
 
-def _write_metadata(bag: Path, mcap_path: Path, counts: dict[str, int], types: dict[str, str], *, start_ns: int,
+def _write_metadata(bag: Path, mcap_path: Path, counts: dict[str, int], types: dict[str, str], qos: dict[str, str],
+                    *, start_ns: int,
                     end_ns: int) -> None:
     """``metadata.yaml`` as rosbag2 writes it (version 5)."""
     import yaml
@@ -188,7 +208,8 @@ def _write_metadata(bag: Path, mcap_path: Path, counts: dict[str, int], types: d
         "duration": {"nanoseconds": end_ns - start_ns}, "starting_time": {"nanoseconds_since_epoch": start_ns},
         "message_count": total,
         "topics_with_message_count": [
-            {"topic_metadata": {"name": t, "type": types[t], "serialization_format": "cdr", "offered_qos_profiles": ""},
+            {"topic_metadata": {"name": t, "type": types[t], "serialization_format": "cdr",
+                                "offered_qos_profiles": qos[t]},
              "message_count": n} for t, n in counts.items()],
         "compression_format": "", "compression_mode": "",
         "relative_file_paths": [mcap_path.name],

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 from rosbags.rosbag2 import Reader
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.typesys import Stores, get_typestore
 
 from irmap.framework.cli import main
@@ -54,6 +55,15 @@ def test_a_session_exported_is_every_scan_and_map_as_ros2_reads_them(session, tm
     got: dict[str, list] = {}
     with Reader(bag) as reader:  # rosbags: metadata.yaml, the MCAP's records and the CDR, read its own way
         assert {c.topic: c.msgtype for c in reader.connections}["/ir/ds0"] == "sensor_msgs/msg/Range"
+        # the offered QoS, parsed by rosbags: the map and /tf_static latched (transient local, depth 1), the rest
+        # volatile at rclcpp's default depth; reliable, automatic liveliness, no deadline or lifespan
+        forever = QosTime(2147483647, 4294967295)
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        for topic, profiles in qos.items():
+            latched = topic in ("/irmap/classic/map", "/tf_static")
+            assert profiles == [Qos(QosHistory.KEEP_LAST, 1 if latched else 10, QosReliability.RELIABLE,
+                                    QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE, forever,
+                                    forever, QosLiveliness.AUTOMATIC, forever, False)], topic
         for conn, t_ns, raw in reader.messages():
             got.setdefault(conn.topic, []).append((t_ns, STORE.deserialize_cdr(raw, conn.msgtype)))
         assert reader.message_count == sum(counts.values())
