@@ -109,6 +109,9 @@ class Security:
     credentials: encrypted and authenticated, a session with an endpoint off loopback)."""
 
     def __init__(self, auth: Credentials | None, encrypt: bool):
+        if auth is None and encrypt:
+            raise BusError("the zeromq transport cannot encrypt without credentials",
+                           ["CURVE's keys come from the session's credentials: give them (the launcher does)"])
         self.auth = auth
         self.mechanism = "none" if auth is None else "curve" if encrypt else "plain"
         self.keys = CurveKeys.of(auth) if self.mechanism == "curve" else None
@@ -238,6 +241,7 @@ class ZmqProxy:
         self._ident_at: dict[int, bytes] = {}
         self._stale_fds: Counter = Counter()  # disconnections already acted on (the descriptor was reused first)
         self._alive: Counter = Counter()
+        self._rereg_sent: set[bytes] = set()
         self._queries: dict[bytes, _Query] = {}
         self._qids = itertools.count(1)
         self._stop = False
@@ -262,6 +266,14 @@ class ZmqProxy:
             log.debug("zeromq proxy: cannot send to a client", exc_info=True)
 
     def _control_loop(self) -> None:
+        while not self._stop:
+            try:
+                self._control_until_stopped()
+                return
+            except Exception:  # the proxy outlives any one bug: the session depends on it
+                log.exception("zeromq proxy: the control loop failed; it goes on")
+
+    def _control_until_stopped(self) -> None:
         poller = zmq.Poller()
         for s in (self._router, self._woken, self._monitor):
             poller.register(s, zmq.POLLIN)
@@ -291,11 +303,10 @@ class ZmqProxy:
                         frames = self._router.recv_multipart(zmq.NOBLOCK, copy=False)
                     except zmq.Again:
                         break
-                    ident, fd = frames[0].bytes, frames[0].get(zmq.SRCFD)
-                    self._connected(ident, fd)
-                    last_seen[ident] = time.monotonic()
+                    ident = frames[0].bytes
                     try:
-                        self._on_control([f.bytes for f in frames])
+                        if self._on_message(frames[0].get(zmq.SRCFD), [f.bytes for f in frames]):
+                            last_seen[ident] = time.monotonic()
                     except Exception:  # a malformed control message costs only itself
                         log.warning("zeromq proxy dropped a malformed control message from %r", ident, exc_info=True)
             now = time.monotonic()
@@ -308,6 +319,15 @@ class ZmqProxy:
                     if ident in self._clients:
                         log.warning("zeromq proxy: client %r silent for %g s: dropped", ident, LEASE_S)
                         self._drop(ident)
+
+    def _on_message(self, fd: int, frames: list[bytes]) -> bool:
+        """One control message, read from descriptor ``fd``; whether its sender is a client the proxy holds."""
+        ident, verb = frames[0], frames[1] if len(frames) > 1 else b""
+        known = ident in self._clients or verb == b"HELLO"
+        if known:  # a dropped client's last messages must not claim its descriptor's next owner
+            self._connected(ident, fd)
+        self._on_control(frames)
+        return known
 
     def _connected(self, ident: bytes, fd: int) -> None:
         if self._fd_of.get(ident) == fd:
@@ -334,11 +354,16 @@ class ZmqProxy:
     def _on_control(self, frames: list[bytes]) -> None:
         ident, verb, args = frames[0], frames[1], frames[2:]
         if verb == b"HELLO":
-            self._clients.setdefault(ident, _Client())
+            self._rereg_sent.discard(ident)
+            if ident in self._clients:  # a client declaring everything again: its old state goes first
+                self._drop(ident)
+            self._clients[ident] = _Client()
             return
         client = self._clients.get(ident)
         if client is None:  # not (or no longer) known: it must say HELLO and all it had declared again
-            self._send(ident, b"REREG")
+            if ident not in self._rereg_sent:  # once: its HELLO answers every message it sent meanwhile
+                self._rereg_sent.add(ident)
+                self._send(ident, b"REREG")
             if verb == b"SYNC":  # what it waits for comes after its declarations, which it now sends again
                 self._send(ident, b"F", args[0])
             return
@@ -410,10 +435,11 @@ class ZmqProxy:
 
     def _token(self, key: str, delta: int) -> None:
         before = self._alive[key]
-        self._alive[key] = before + delta
-        if self._alive[key] <= 0:
+        after = before + delta
+        self._alive[key] = after
+        if after <= 0:
             del self._alive[key]
-        if (before == 0) == (delta > 0):  # 0 -> 1 or 1 -> 0: watchers are told
+        if (before > 0) != (after > 0):  # the first token on the key, or the last gone: watchers are told
             flag = b"1" if delta > 0 else b"0"
             for ident, c in list(self._clients.items()):
                 for wid, pattern in c.watches.items():
@@ -488,6 +514,7 @@ class ZmqBus(Bus):
         self._sub = _prepare(self._ctx.socket(zmq.SUB), ipv6)
         self._ctl = _prepare(self._ctx.socket(zmq.DEALER), ipv6)
         self._ctl.routing_id = self._id.encode()
+        self._ctl.immediate = True  # no queue for a proxy not yet connected: the io thread's backlog holds it
         for sock, address in ((self._pub, pub_in), (self._sub, pub_out), (self._ctl, ctl)):
             security.client(sock)
             sock.connect(address)
@@ -606,7 +633,10 @@ class ZmqBus(Bus):
                         frames = self._sub.recv_multipart(zmq.NOBLOCK)
                     except zmq.Again:
                         break
-                    self._on_publication(frames)
+                    try:
+                        self._on_publication(frames)
+                    except Exception:  # one bad publication (a key of a thousand chunks) costs only itself
+                        log.warning("zeromq bus dropped a publication it could not route", exc_info=True)
             if self._ctl in events:
                 for _ in range(10_000):
                     try:
@@ -731,6 +761,8 @@ class ZmqBus(Bus):
         try:
             while not self._closed:
                 with self._pub_lock:
+                    if self._closed:
+                        return False
                     self._pub.send_multipart([key.encode(), b"", b""])
                 if ev.wait(PROBE_EVERY_S):
                     return True
@@ -744,9 +776,9 @@ class ZmqBus(Bus):
     # -- the five verbs -------------------------------------------------------------------------------------------
     def publish(self, key: str, payload: bytes, encoding: str, *, lossless: bool = True) -> None:
         """Put one sample (ZeroMQ's queues have no limit here: ``lossless`` or not, nothing is dropped)."""
-        if self._closed:
-            raise BusError(f"publishing on {key!r} failed", ["the bus is closed"])
         with self._pub_lock:
+            if self._closed:
+                raise BusError(f"publishing on {key!r} failed", ["the bus is closed"])
             self._pub.send_multipart([key.encode(), encoding.encode(), payload], copy=len(payload) < 65536)
 
     def subscribe(self, key: str, callback: Callable[[Received], None]) -> object:
@@ -755,15 +787,17 @@ class ZmqBus(Bus):
             self._subs.append(entry)
         prefix = keyexpr.literal_prefix(key).encode()
         self._to_io(b"S", prefix)
-        if not self._probe(SUBSCRIBE_TIMEOUT_S):
-            raise BusError(f"subscribing to {key!r} failed",
-                           [f"the proxy did not confirm it within {SUBSCRIBE_TIMEOUT_S:g} s: is the session running?"])
 
         def undo() -> None:
             with self._lock:
                 if entry in self._subs:
                     self._subs.remove(entry)
             self._to_io(b"U", prefix)
+
+        if not self._probe(SUBSCRIBE_TIMEOUT_S):
+            undo()
+            raise BusError(f"subscribing to {key!r} failed",
+                           [f"the proxy did not confirm it within {SUBSCRIBE_TIMEOUT_S:g} s: is the session running?"])
 
         return _Handle(undo)
 
@@ -864,8 +898,13 @@ class ZmqBus(Bus):
         if self._closed:
             return
         self._send_ctl(b"BYE")
-        self._closed = True
+        with self._pub_lock:
+            self._closed = True
         self._to_io(b"X")
+        for p in list(self._pending.values()):  # nobody waits for an answer that cannot come
+            p.done.set()
+        for ev in list(self._probes.values()):
+            ev.set()
         self._io.join(timeout=5)
         self._inbox.put(None)
         if threading.current_thread() is not self._dispatcher:
@@ -874,7 +913,7 @@ class ZmqBus(Bus):
         if self._io.is_alive():  # its sockets are still in use: leave them to the process's end, never crash
             log.warning("%s: the bus thread did not stop; its sockets are left open", self.label)
             return
-        with self._pipe_lock:  # a query worker still answering finds the bus closed, not a closed socket
+        with self._pipe_lock, self._pub_lock:  # a worker still answering finds the bus closed, not a closed socket
             for s in (self._pub, self._sub, self._pipe_in, self._pipe_out):
                 s.close(linger=0)
         self._ctl.close(linger=200)  # the BYE goes out: the proxy drops this process's tokens at once

@@ -25,7 +25,8 @@ def literal_prefix(key: str) -> str:
     out = []
     for c in chunks(key):
         if any(w in c for w in WILD_CHARS):
-            return "/".join(out) + "/" if out else ""
+            # ``a/**`` matches ``a`` itself: no separator after it; ``a/*`` needs one more chunk
+            return "/".join(out) + ("" if c == "**" or not out else "/")
         out.append(c)
     return "/".join(out)
 

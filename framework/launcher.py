@@ -400,6 +400,10 @@ class Launcher:
         m = self.m
         if self.host is None:
             return None
+        if m.bus.transport == "zeromq":
+            say("launch", "WARNING no access control by role: that is the Zenoh router's; on zeromq every host with "
+                          "the credentials may publish any key (docs/interop.md, ZeroMQ)")
+            return None
         if any(h.tls is None for h in m.hosts.values()):
             say("launch", "WARNING no access control: a host without bus TLS files cannot be told apart")
             return None

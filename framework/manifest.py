@@ -115,7 +115,7 @@ class BusSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     #: the bus: ``zenoh`` (a router in the launcher), or ``zeromq`` (a proxy in the launcher, three
-    #: consecutive ports from its one ``listen`` endpoint's; CURVE-encrypted; docs/interop.md)
+    #: consecutive ports of each ``listen`` endpoint; PLAIN on loopback, CURVE-encrypted off it; docs/interop.md)
     transport: Literal["zenoh", "zeromq"] = "zenoh"
     #: where the launcher's router listens; a ``:0`` port means "pick a free one"
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
@@ -145,7 +145,7 @@ class BusSpec(BaseModel):
             if zenoh_only:
                 raise ValueError(f"bus.{', bus.'.join(zenoh_only)}: Zenoh's, not the zeromq transport's "
                                  f"(docs/interop.md, ZeroMQ): drop them, or use transport: zenoh")
-            return self  # every zeromq link is CURVE-encrypted: no plaintext to refuse
+            return self  # off loopback every zeromq link is CURVE-encrypted (Manifest.encrypted): no plaintext to refuse
         _check_endpoints([*self.listen, *self.connect], self.tls, self.allow_plaintext, "bus.tls")
         return self
 

@@ -103,8 +103,9 @@ def test_only_the_sessions_credentials_get_in_and_refusals_are_counted(proxy, ca
     with caplog.at_level(logging.WARNING):
         with pytest.raises(BusError, match="the proxy did not answer within 1 s"):
             client(proxy, auth=Credentials(creds.user, creds.password + "x"), connect_timeout_ms=1000)
-        with pytest.raises(BusError, match="cannot open the ZeroMQ session"):
-            client(proxy, auth=None, connect_timeout_ms=1000)  # no credentials at all
+        # no credentials at all: refused by the proxy (PLAIN), or not even made (CURVE's keys come from them)
+        with pytest.raises(BusError, match="cannot open the ZeroMQ session|cannot encrypt without credentials"):
+            client(proxy, auth=None, connect_timeout_ms=1000)
         with pytest.raises(BusError, match="cannot open the ZeroMQ session"):
             client(proxy, encrypt=not router.encrypt, connect_timeout_ms=1000)  # the other mechanism
     assert wait_until(lambda: router.denied >= 2, 5, "counted refusals")
@@ -241,5 +242,46 @@ def test_key_expressions_intersect_exactly_as_zenoh_says(a, b):
 def test_a_subscription_prefix_is_the_literal_head():
     assert keyexpr.literal_prefix("irmap/s/k3/scan") == "irmap/s/k3/scan"
     assert keyexpr.literal_prefix("irmap/s/*/progress/*") == "irmap/s/"
+    assert keyexpr.literal_prefix("irmap/s/**") == "irmap/s"  # it matches irmap/s itself
     assert keyexpr.literal_prefix("**") == ""
     assert keyexpr.literal_prefix("irmap/s/k3/map/a$*") == "irmap/s/k3/map/"
+
+
+def test_the_proxys_liveliness_counts_and_reregistration_add_up(proxy):
+    """The proxy's own bookkeeping, driven frame by frame: a key is gone only when its last token is; a client the
+    proxy forgot gets one REREG however much it says, and declaring everything again counts each thing once; a
+    dropped client's late messages do not take its descriptor's next owner."""
+    router = proxy[2]._proxy
+    sent = []
+    router._send = lambda ident, *frames: sent.append((ident, frames))
+    ctl = router._on_control
+    ctl([b"w", b"HELLO"])
+    ctl([b"w", b"WATCH", b"1", b"k/*"])
+    for who in (b"a", b"b"):
+        ctl([who, b"HELLO"])
+        ctl([who, b"TOKEN", b"k/x"])
+    ctl([b"a", b"UNTOKEN", b"k/x"])
+    live = [f for i, f in sent if i == b"w" and f[0] == b"LIVE"]
+    assert live == [(b"LIVE", b"1", b"k/x", b"1")] and router._alive["k/x"] == 1  # b still holds it
+    ctl([b"b", b"BYE"])
+    assert [f for i, f in sent if i == b"w" and f[0] == b"LIVE"][-1] == (b"LIVE", b"1", b"k/x", b"0")
+    sent.clear()
+    for _ in range(3):  # a client the proxy no longer knows: one REREG, however much it says meanwhile
+        ctl([b"c", b"PING"])
+        ctl([b"c", b"TOKEN", b"k/y"])
+    assert [f for i, f in sent if i == b"c"] == [(b"REREG",)]
+    ctl([b"c", b"HELLO"])
+    ctl([b"c", b"TOKEN", b"k/y"])
+    ctl([b"c", b"UNTOKEN", b"k/y"])
+    assert "k/y" not in router._alive
+    # a descriptor: client d closes on fd 12, its last PING is read after the disconnection, e takes fd 12
+    msg = router._on_message
+    msg(12, [b"d", b"HELLO"])
+    msg(12, [b"d", b"TOKEN", b"k/d"])
+    router._disconnected(12)
+    assert "k/d" not in router._alive and b"d" not in router._clients
+    assert msg(12, [b"d", b"PING"]) is False  # late: answered REREG, and it claims no descriptor
+    msg(12, [b"e", b"HELLO"])
+    msg(12, [b"e", b"TOKEN", b"k/e"])
+    router._disconnected(12)  # e killed: its token goes at once
+    assert "k/e" not in router._alive and b"e" not in router._clients
