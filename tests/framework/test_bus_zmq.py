@@ -8,6 +8,7 @@ expressions follow Zenoh's rules (checked against zenoh.KeyExpr itself).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -15,6 +16,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -285,3 +287,33 @@ def test_the_proxys_liveliness_counts_and_reregistration_add_up(proxy):
     msg(12, [b"e", b"TOKEN", b"k/e"])
     router._disconnected(12)  # e killed: its token goes at once
     assert "k/e" not in router._alive and b"e" not in router._clients
+
+
+def test_a_client_written_from_the_protocol_page_alone_joins_a_session(proxy):
+    """tests/framework/zmq_foreign_client.py imports nothing of irmap: docs/protocol.md section 1b (the keys'
+    derivation, the probe, the verbs) is enough to subscribe, declare and watch tokens, ask and answer queries."""
+    endpoints, creds, router = proxy
+    with client(proxy) as node:
+        node.serve("irmap/s/served", lambda k, p: [(k, b"answer:" + p, "text/plain")])
+        node.declare_token("irmap/s/@node/grid")
+        foreign = subprocess.Popen(
+            [sys.executable, str(Path(__file__).parent / "zmq_foreign_client.py"), endpoints[0],
+             "curve" if router.encrypt else "plain", "irmap/s", "3"],
+            stdout=subprocess.PIPE, text=True, env={**os.environ, **creds.env()})
+        try:
+            assert json.loads(foreign.stdout.readline()) == {"ready": True}
+            events = []
+            node.watch("irmap/s/@node/*", lambda k, up: events.append((k, up)))
+            assert node.alive("irmap/s/@node/*") == ["irmap/s/@node/foreign", "irmap/s/@node/grid"]
+            for i in range(3):
+                node.publish(f"irmap/s/k3/item{i}", bytes([i]), "application/octet-stream")
+            node.publish("irmap/t/k3/scan", b"other session", "text/plain")
+            assert [r.payload for r in node.query("irmap/s/foreign/answer", b"ping")] == [b"foreign:ping"]
+            seen = json.loads(foreign.stdout.readline())
+            assert foreign.wait(timeout=30) == 0
+        finally:
+            foreign.kill()
+        assert seen["got"] == [[f"irmap/s/k3/item{i}", "application/octet-stream", f"{i:02x}"] for i in range(3)]
+        assert seen["replies"] == [["R", "irmap/s/served", "text/plain", "answer:hello"], "F"]
+        assert ["irmap/s/@node/grid", "1"] in seen["live"] and seen["answered"] == 1
+        assert wait_until(lambda: ("irmap/s/@node/foreign", False) in events, 5, "the foreign token gone at BYE")
