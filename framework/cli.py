@@ -97,10 +97,12 @@ def cmd_check(args: argparse.Namespace) -> int:
     m = load_manifest(args.manifest, args.overrides)
     if args.json:
         print(json.dumps({"manifest": str(args.manifest), "ok": True, "session": m.session,
+                          "bus": {"transport": m.bus.transport, "encrypted": m.encrypted()},
                           "nodes": {n: {"kind": s.kind, "config": m.configs[n].model_dump(mode="json")}
                                     for n, s in m.nodes.items()}}, indent=2))
         return 0
-    print(f"{args.manifest}: ok: session {m.session!r}, nodes: "
+    bus = "" if m.bus.transport == "zenoh" else f" on zeromq ({'CURVE' if m.encrypted() else 'PLAIN'})"
+    print(f"{args.manifest}: ok: session {m.session!r}{bus}, nodes: "
           + ", ".join(f"{n} ({s.kind})" for n, s in m.nodes.items()))
     return 0
 

@@ -43,6 +43,10 @@ def test_a_shipped_manifest_is_found_by_name_and_checked_with_absolute_paths_fro
     checked = json.loads(out.stdout)
     world = Path(checked["nodes"]["sim"]["config"]["world"])
     assert checked["ok"] and world.is_absolute() and world.is_file() and world.name == "demo.yaml"
+    assert checked["bus"] == {"transport": "zenoh", "encrypted": False}
+    on_zmq = irmap("check", "demo", "--set", "bus.transport=zeromq", "--set", "bus.listen=[tcp/0.0.0.0:0]",
+                   cwd=tmp_path)
+    assert on_zmq.returncode == 0 and "ok: session 'demo' on zeromq (CURVE), nodes:" in on_zmq.stdout
     model = Path(checked["nodes"]["nn"]["config"]["model"])
     assert model.is_file() and model.parent.name == "models"
     missing = irmap("check", "no_such_session", "--json", cwd=tmp_path)
