@@ -146,7 +146,9 @@ class Launcher:
         with self._alive_lock:
             self.progress.pop(child.name, None)  # a restarted process has caught up with nothing yet
         child.proc = subprocess.Popen(
-            [sys.executable, "-m", "irmap.framework.runner", str(child.spec_path)],
+            # -P: the working folder is not put on the node's import path, so nothing in it (a stray module, a
+            # source tree's irmap.egg-info being rewritten by a build) shadows the installed package and its kinds
+            [sys.executable, "-P", "-m", "irmap.framework.runner", str(child.spec_path)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=env, start_new_session=True, text=True, errors="replace",
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -27,9 +28,20 @@ def sources(*folders: str) -> list[Path]:
     return sorted(p for f in folders for p in (REPO / f).rglob("*.py") if "node_modules" not in p.parts)
 
 
+def source_copy(tmp_path: Path) -> Path:
+    """The repository's sources in a folder of the test's own: a build writes its egg-info and build folder there,
+    not into the repository, where a session of another test (its cwd on the import path) would read them
+    half-written."""
+    dst = tmp_path / "src"
+    shutil.copytree(REPO, dst, ignore=shutil.ignore_patterns(".git", ".venv", "out", "build", "*.egg-info",
+                                                             "node_modules", "__pycache__", ".pytest_cache"))
+    return dst
+
+
 def test_the_wheel_holds_one_import_package_named_irmap(tmp_path):
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                            "-w", str(tmp_path), str(REPO)], capture_output=True, text=True, timeout=300)
+                            "-w", str(tmp_path), str(source_copy(tmp_path))], capture_output=True, text=True,
+                           timeout=300)
     assert built.returncode == 0, built.stderr
     [wheel] = tmp_path.glob("irmap-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
@@ -71,7 +83,8 @@ def test_the_wheel_alone_runs_the_demo_from_an_empty_folder(tmp_path):
 
     wheels = tmp_path / "wheels"
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                            "-w", str(wheels), str(REPO)], capture_output=True, text=True, timeout=300)
+                            "-w", str(wheels), str(source_copy(tmp_path))], capture_output=True, text=True,
+                           timeout=300)
     assert built.returncode == 0, built.stderr
     env_dir = tmp_path / "fresh"
     venv.create(env_dir, with_pip=True)
