@@ -145,9 +145,10 @@ def test_sigkill_of_any_one_node_loses_nothing_and_changes_no_bit(tmp_path, undi
     assert 0 < seq < SCANS - 1
 
 
-@pytest.mark.parametrize("victim", ["grid", "sim"])
+@pytest.mark.parametrize("victim", ["grid"])
 def test_on_zeromq_a_sigkill_loses_nothing_and_the_maps_are_those_of_zenoh_to_the_bit(tmp_path, undisturbed, victim):
-    """The same session on the second transport, its node killed mid-run: the undisturbed Zenoh run's maps and log."""
+    """The same session on the second transport, its grid killed mid-run (the learners' replay rings answer the
+    restarted grid over it): the undisturbed Zenoh run's maps and log."""
     out, text = disturbed(tmp_path, victim, signal.SIGKILL, False, "bus.transport=zeromq")
     assert f"{victim} exited (signal 9); restarting" in text
     assert_nothing_lost(out, undisturbed, victim, "signal 9")

@@ -88,6 +88,10 @@ def test_same_seed_same_map_whatever_the_pacing_and_the_bus(tmp_path):
             assert np.array_equal(ma.logodds, mb.logodds) and np.array_equal(ma.observed, mb.observed), (learner, other)
             assert np.array_equal(ma.origin, mb.origin)
     assert json.loads((tmp_path / "z/metrics.json").read_text())["bus"]["transport"] == "zeromq"
+    # the Rerun logger on ZeroMQ: its recording verifies (the blueprint's every entity: test_rerun_logger.py)
+    verify = subprocess.run([str(RERUN), "rrd", "verify", str(tmp_path / "z/session.rrd")], capture_output=True,
+                            text=True, timeout=120)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
     ma = load_npz(tmp_path / "a/maps/classic.npz")
     c = run_demo(tmp_path / "c", "sim.duration_s=8", "sim.seed=2", session="det-c")
     assert c.returncode == 0

@@ -23,7 +23,7 @@ import pytest
 import rerun_cli
 from fakebus import FakeBus, deliver as _deliver
 
-from irmap.framework.bus import TRANSPORTS, free_port
+from irmap.framework.bus import free_port
 from irmap.framework.messages import IsmPatch, MapQuality, MapSnapshot, Scan
 from irmap.framework.node import NodeContext
 from irmap.plugins.rerun_logger import Config, RerunLoggerNode
@@ -200,13 +200,12 @@ def test_a_stream_is_shown_serving_once_a_grid_maps_it_and_refused_once_a_grid_r
     assert node.metrics()["rerun"]["refused_streams"] == {"rogue": ["grid"]}
 
 
-@pytest.mark.parametrize("transport", TRANSPORTS)
-def test_a_real_session_records_every_entity_of_the_blueprint_and_serves_it(tmp_path: Path, transport: str) -> None:
+def test_a_real_session_records_every_entity_of_the_blueprint_and_serves_it(tmp_path: Path) -> None:
     out = tmp_path / "out"
     done = subprocess.run(
         [sys.executable, "-m", "irmap.framework.cli", "launch", str(REPO / "deploy/demo.yaml"), "--out", str(out),
          "--session", "rerun-logger", "--set", "sim.duration_s=12", "--set", "rerun.serve=true",
-         "--set", "rerun.grpc_port=0", "--set", "rerun.web_port=0", "--set", f"bus.transport={transport}"],
+         "--set", "rerun.grpc_port=0", "--set", "rerun.web_port=0"],
         cwd=REPO, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stdout + done.stderr
     metrics = json.loads((out / "metrics.json").read_text())["rerun"]
