@@ -90,15 +90,22 @@ def session_stages(given: list[str] | None, models: list[str]):
     return out
 
 
-def build_manifest(world: str, duration: float, seed: int, models: list[str], stages: list[str] = ()) -> dict:
+#: streams of the classic model's halves of evidence (plugins/classic.py, ``evidence``), by stream name
+CLASSIC_HALVES = {"classic_hits": "hits", "classic_free": "free"}
+
+
+def build_manifest(world: str, duration: float, seed: int, models: list[str], stages: list[str] = (),
+                   halves: list[str] = ()) -> dict:
     world = str(Path(world).resolve())  # the manifest lives in the output folder: its paths must not be relative
-    learners = ["classic", *models]
+    learners = ["classic", *halves, *models]
     nodes: dict = {
         "sim": {"kind": "sim", "ends_session": True,
                 "config": {"world": world, "duration_s": duration, "seed": seed,
                            "consumers": [*learners, "grid"]}},
         "classic": {"kind": "classic", "config": {"range_model": RANGE_MODEL}},
     }
+    for h in halves:
+        nodes[h] = {"kind": "classic", "config": {"range_model": RANGE_MODEL, "evidence": CLASSIC_HALVES[h]}}
     for m in models:
         nodes[m] = {"kind": "onnx_learner", "config": {"model": str((MODELS_DIR / f"{m}.onnx").resolve())}}
     nodes["grid"] = {"kind": "grid", "config": {"learners": learners, "world": world}}

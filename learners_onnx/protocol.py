@@ -190,10 +190,10 @@ def check_unseen(arenas: list[Arena], models: dict[str, object], *, quiet: bool 
 
 
 def run_manifest(arena: Arena, duration: float, sim_seed: int, models: list[str], lengths: list[float],
-                 stages: list[str] = ()) -> dict:
+                 stages: list[str] = (), halves: list[str] = ()) -> dict:
     from irmap.learners_onnx.evaluate import build_manifest
 
-    manifest = build_manifest(str(arena.path), duration, sim_seed, models, stages)
+    manifest = build_manifest(str(arena.path), duration, sim_seed, models, stages, halves)
     manifest["session"] = "protocol"
     manifest["nodes"]["grid"]["config"]["maps_after"] = [scans_of(t) for t in lengths]
     return manifest

@@ -188,7 +188,10 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError(f"--name {args.name!r}: a stream name is lower-case letters, digits, _ and - "
                             "(64 at most), e.g. refined_plus") from None
     inputs = list(dict.fromkeys(args.inputs))
-    models = [m for m in inputs if m != "classic"]
+    from irmap.learners_onnx.evaluate import CLASSIC_HALVES
+
+    halves = [m for m in inputs if m in CLASSIC_HALVES]
+    models = [m for m in inputs if m != "classic" and m not in CLASSIC_HALVES]
     served = {m: load_model(MODELS_DIR / f"{m}.onnx") for m in models}
     lengths = sorted({float(t) for t in args.lengths})
     if not lengths or lengths[0] <= 0:
@@ -216,7 +219,7 @@ def cmd_train_stage(args) -> int:
         for k, arena in enumerate(arenas):
             sim_seed = STAGE_SIM_SEED + k
             run_dir = args.runs / "runs" / f"{arena.name}_s{sim_seed}"
-            manifest = run_manifest(arena, max(lengths), sim_seed, models, lengths)
+            manifest = run_manifest(arena, max(lengths), sim_seed, models, lengths, halves=halves)
             manifest["session"] = "train-stage"
             # what the drive's maps depend on beyond its manifest's paths: a retrained model, an edited world
             run_inputs = {"models": {m: served[m].hash for m in models},
@@ -288,8 +291,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=TRAIN_STAGE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--name", default=DEFAULT_NAME, help=f"the stage's stream name (default {DEFAULT_NAME})")
     p.add_argument("--inputs", nargs="+", default=list(DEFAULT_INPUTS), metavar="STREAM",
-                   help=f"the learner streams it reads: shipped models' names and classic "
-                        f"(default {' '.join(DEFAULT_INPUTS)})")
+                   help=f"the learner streams it reads: shipped models' names, classic, and the classic "
+                        f"model's halves classic_hits and classic_free (default {' '.join(DEFAULT_INPUTS)})")
     p.add_argument("--world", type=Path, default=shipped("worlds/train_square.yaml"),
                    help="the first training arena (default the shipped train_square)")
     p.add_argument("--random-worlds", type=int, default=DEFAULT_RANDOM_WORLDS, metavar="N",

@@ -40,6 +40,9 @@ class Config(BaseModel):
     pose: Literal["true", "odom"] = "true"
     #: range model JSON of ``irmap calibrate`` (docs/calibration.md); None: invert the lookup table
     range_model: RangeModelFile | None = None
+    #: which cells its patches hold: ``both`` (the model), or one half of its evidence, ``hits`` (the cells
+    #: where a beam ended) or ``free`` (those it crossed): inputs for a map stage that reads them apart
+    evidence: Literal["both", "hits", "free"] = "both"
 
 
 def build_ism(cfg: Config, robot: RobotDescription | None = None):
@@ -48,9 +51,10 @@ def build_ism(cfg: Config, robot: RobotDescription | None = None):
     from irmap.plugins.classic_ism import ClassicISM
 
     if cfg.range_model is None:
-        ism = ClassicISM(resolution=cfg.resolution, robot=robot)
+        ism = ClassicISM(resolution=cfg.resolution, robot=robot, evidence=cfg.evidence)
     else:
-        ism = ClassicISM.from_range_model(cfg.range_model, resolution=cfg.resolution, robot=robot)
+        ism = ClassicISM.from_range_model(cfg.range_model, resolution=cfg.resolution, robot=robot,
+                                          evidence=cfg.evidence)
     fields = {"model": "classic", "resolution": cfg.resolution, **ism.params()}
     if ism.robot.name != "khepera3":  # the Khepera III's hash is the one it had before robots were data
         fields["robot"] = ism.robot.content_hash

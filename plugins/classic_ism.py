@@ -87,6 +87,9 @@ _MIN_SEGMENT = 1e-9
 _MIN_HIT = 1e-6
 
 
+#: the halves of the evidence a classic node may publish (its config's ``evidence``): map stages read them apart
+EVIDENCE = ("both", "hits", "free")
+
 class ClassicISM:
     """Inverse sensor model of a robot's IR beams (its description's), one ray each.
 
@@ -104,6 +107,7 @@ class ClassicISM:
         range_model: RangeModel | None = None,
         max_sigma: float = MAX_RANGE_SIGMA,
         robot: RobotDescription | None = None,
+        evidence: str = "both",
     ):
         """Without ``range_model``, ranges invert the robot's table and the two ranges default to
         :func:`table_informative_range` and :func:`table_clear_range` of it (INFORMATIVE_RANGE and CLEAR_RANGE for
@@ -111,6 +115,10 @@ class ClassicISM:
         sigma(v) < ``max_sigma`` for all v > v*, clear where a white plate reads above v* at
         _CLEAR_SIGMAS below its mean. ``robot`` defaults to the shipped Khepera III; a range model
         calibrated for another robot is refused."""
+        if evidence not in EVIDENCE:
+            raise ValueError(f"evidence must be one of {', '.join(EVIDENCE)}, got {evidence!r}")
+        #: which cells a patch holds: both (the model), hits (only where a beam ended), free (only those it crossed)
+        self.evidence = evidence
         self.robot = robot = robot or shipped_robot()
         if range_model is not None and range_model.robot != robot.name:
             raise ValueError(f"the range model was calibrated for the {range_model.robot}, not the {robot.name}: "
@@ -163,6 +171,8 @@ class ClassicISM:
             out["range_model"] = self.range_model_sha256 or hashlib.sha256(
                 self.range_model.model_dump_json().encode()).hexdigest()
             out["max_sigma"] = self.max_sigma
+        if self.evidence != "both":  # the model's own hash stays what it was
+            out["evidence"] = self.evidence
         return out
 
     def ranges(self, ir) -> np.ndarray:
@@ -205,7 +215,11 @@ class ClassicISM:
         order = np.lexsort((-l, cells[:, 1], cells[:, 0]))
         cs, ls = cells[order], l[order]
         first = np.r_[True, np.any(cs[1:] != cs[:-1], axis=1)]
-        return cs[first].astype(np.int32), ls[first].astype(np.float32)
+        cs, ls = cs[first], ls[first]
+        if self.evidence != "both":  # one half of the evidence: a map of hits, or of the cells crossed
+            keep = ls > 0 if self.evidence == "hits" else ls < 0
+            cs, ls = cs[keep], ls[keep]
+        return cs.astype(np.int32), ls.astype(np.float32)
 
     def _traverse(self, start, u, length):
         """Exact grid traversal of rays start + t u, t in [0, length], all beams at once.

@@ -209,3 +209,22 @@ def test_broken_range_model_is_a_config_error(tmp_path):
         Config(range_model=bad)
     with pytest.raises(pydantic.ValidationError):
         Config(range_model=tmp_path / "missing.json")
+
+
+def test_the_halves_of_the_evidence_split_the_patch_and_leave_the_models_hash(tmp_path):
+    """``evidence: hits`` and ``free`` (inputs a map stage can read apart) are the model's patch split by sign: the
+    same cells and log-odds, each in exactly one half; ``both``'s model hash is the one it always had."""
+    ir = np.full(9, FAR, np.float32)
+    ir[[2, 3, 6]] = [value_at(0.04), value_at(0.05), value_at(0.03)]
+    whole = as_dict(*ClassicISM().patch(ir, POSE))
+    hits = as_dict(*ClassicISM(evidence="hits").patch(ir, POSE))
+    free = as_dict(*ClassicISM(evidence="free").patch(ir, POSE))
+    assert hits and free and not set(hits) & set(free) and {**hits, **free} == whole
+    assert all(v > 0 for v in hits.values()) and all(v < 0 for v in free.values())
+    cfg = {"range_model": str(Path(__file__).resolve().parents[2] / "deploy/range_model.json")}
+    (_, h_both), (_, h_hits) = build_ism(Config(**cfg)), build_ism(Config(**cfg, evidence="hits"))
+    assert h_both != h_hits
+    assert json.loads(json.dumps(ClassicISM().params())).keys() == {"l_occ", "l_free", "informative_range",
+                                                                      "clear_range"}
+    with pytest.raises(pydantic.ValidationError, match="'both', 'hits' or 'free'"):
+        Config(evidence="all")
