@@ -100,14 +100,14 @@ def check_rows_and_text(f: dict) -> None:
             f"{x('query_median', z)} the round trips).") in curve
 
 
-def test_three_columns_deliver_everything_in_turns_and_the_table_is_their_figures(capsys):
-    f = run(capsys, "--repeats", "2", "--no-session")
+def test_three_columns_and_the_demo_deliver_everything_and_the_table_is_their_figures(capsys):
+    # one run for the whole contract (the suite's time): the bus, and the demo on zenoh and zeromq
+    f = run(capsys, "--repeats", "1", "--session-duration", "0.2")
     assert (f["benchmark"], f["columns"], f["reference"], f["ratios"], f["repeats"], f["messages"], f["pings"],
-            f["queries"]) == ("bus", COLUMNS, "zenoh", RATIOS, 2, 60, 8, 6)
-    assert f["session"] is None and f["pinned_cpu"] is None and f["peer_cpu"] is None
+            f["queries"]) == ("bus", COLUMNS, "zenoh", RATIOS, 1, 60, 8, 6)
+    assert f["pinned_cpu"] is None and f["peer_cpu"] is None
     assert f["session_columns"] == ["zenoh", "zeromq"]
-    assert all(f["results"][t]["session"] is None for t in COLUMNS)
-    assert [row["row"] for row in f["rows"]] == [rid for rid, *_ in bus.ROWS]
+    assert [row["row"] for row in f["rows"]][:len(bus.ROWS)] == [rid for rid, *_ in bus.ROWS]
     # the payloads are real encoded messages: a scan's and a learner's patch
     sizes = bus.payloads()
     assert {s: f["sizes"][s]["bytes"] for s in bus.SIZES} == {s: len(sizes[s]["body"]) for s in bus.SIZES}
@@ -116,7 +116,7 @@ def test_three_columns_deliver_everything_in_turns_and_the_table_is_their_figure
     assert f["sizes"]["patch"]["bytes"] > 10 * f["sizes"]["scan"]["bytes"]
     check_counts(f)
     check_rows_and_text(f)
-    assert len(f["summary"]) == 2 and bus.failure(f) is None
+    assert len(f["summary"]) == 3 and bus.failure(f) is None
     # a check that fails on any column is named; a measure without a figure gives no comparison, not a crash
     bad = copy.deepcopy(f)
     bad["results"]["zeromq+curve"]["check"]["delivered"]["messages"] -= 3
@@ -128,13 +128,8 @@ def test_three_columns_deliver_everything_in_turns_and_the_table_is_their_figure
     rows[0]["ratios"].update({"zeromq+curve/zenoh": None, "zeromq+curve/zeromq": None})
     got = bus.sentences(rows)
     assert got[0] == f["summary"][0] and got[1].endswith("no comparison of CURVE with PLAIN.")
-
-
-def test_the_demo_runs_on_zenoh_and_on_zeromq_plain_only(capsys):
-    f = run(capsys, "--repeats", "1", "--session-duration", "0.2")
+    # the demo: on zenoh and on zeromq (PLAIN: a session on loopback) only
     assert f["session"] == {"manifest": "demo", "world": "demo", "seed": 1, "duration_s": 0.2}
-    check_counts(f)
-    check_rows_and_text(f)
     for t in ("zenoh", "zeromq"):
         sess = f["results"][t]["session"]
         (one,) = sess["runs"]

@@ -78,15 +78,15 @@ def test_same_seed_same_map_whatever_the_pacing_and_the_bus(tmp_path):
     """Flow control makes the map independent of timing: a window of 1 scan vs 64 gives the same bytes, on Zenoh
     or on ZeroMQ."""
     a = run_demo(tmp_path / "a", "sim.duration_s=8", "sim.window=64", session="det-a")
-    b = run_demo(tmp_path / "b", "sim.duration_s=8", "sim.window=1", "rerun.scan_every=5", session="det-b")
-    z = run_demo(tmp_path / "z", "sim.duration_s=8", "sim.window=1", "bus.transport=zeromq", session="det-z")
-    assert a.returncode == 0 and b.returncode == 0 and z.returncode == 0, a.stdout + b.stdout + z.stdout
+    # the other pacing and the other bus in one run (the suite's time): a window of 1, the logger at every fifth
+    # scan, on ZeroMQ
+    z = run_demo(tmp_path / "z", "sim.duration_s=8", "sim.window=1", "rerun.scan_every=5", "bus.transport=zeromq",
+                 session="det-z")
+    assert a.returncode == 0 and z.returncode == 0, a.stdout + z.stdout
     for learner in ("classic", "nn", "nn_plus", "refined_plus"):
-        ma = load_npz(tmp_path / f"a/maps/{learner}.npz")
-        for other in ("b", "z"):
-            mb = load_npz(tmp_path / f"{other}/maps/{learner}.npz")
-            assert np.array_equal(ma.logodds, mb.logodds) and np.array_equal(ma.observed, mb.observed), (learner, other)
-            assert np.array_equal(ma.origin, mb.origin)
+        ma, mb = load_npz(tmp_path / f"a/maps/{learner}.npz"), load_npz(tmp_path / f"z/maps/{learner}.npz")
+        assert np.array_equal(ma.logodds, mb.logodds) and np.array_equal(ma.observed, mb.observed), learner
+        assert np.array_equal(ma.origin, mb.origin)
     assert json.loads((tmp_path / "z/metrics.json").read_text())["bus"]["transport"] == "zeromq"
     # the Rerun logger on ZeroMQ: its recording verifies (the blueprint's every entity: test_rerun_logger.py)
     verify = subprocess.run([str(RERUN), "rrd", "verify", str(tmp_path / "z/session.rrd")], capture_output=True,
