@@ -215,7 +215,8 @@ class ZmqProxy:
         # so the proxy keeps each client's file descriptor (SRCFD) and watches the ROUTER's disconnections
         # and counts the connections whose CURVE handshake failed (not the session's keys)
         self._monitor = self._router.get_monitor_socket(
-            zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL)
+            zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+            | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
         self.denied = 0
         self._steer = self._ctx.socket(zmq.PAIR)
         self._steer.bind(f"inproc://irmap-proxy-steer-{id(self)}")

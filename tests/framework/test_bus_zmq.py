@@ -31,14 +31,28 @@ from irmap.framework.bus_zmq import CurveKeys, Security, zmq_endpoints
 from irmap.framework.errors import BusError
 
 
-@pytest.fixture(params=[False, True], ids=["plain", "curve"])
-def proxy(request):
+def _proxy(encrypt: bool):
     creds = Credentials.fresh()
     endpoints = resolve_listen(["tcp/127.0.0.1:0"], "zeromq")
-    router = Bus.router(endpoints, auth=creds, transport="zeromq", encrypt=request.param)
-    router.encrypt = request.param
-    yield endpoints, creds, router
-    router.close()
+    router = Bus.router(endpoints, auth=creds, transport="zeromq", encrypt=encrypt)
+    router.encrypt = encrypt
+    return endpoints, creds, router
+
+
+@pytest.fixture(params=[False, True], ids=["plain", "curve"])
+def proxy(request):
+    """A proxy of each mechanism: for what the mechanism changes (who gets in, the wire, a foreign client)."""
+    p = _proxy(request.param)
+    yield p
+    p[2].close()
+
+
+@pytest.fixture
+def plain_proxy():
+    """A PLAIN proxy: for what the mechanism does not change (test_bus.py runs the contract on CURVE too)."""
+    p = _proxy(False)
+    yield p
+    p[2].close()
 
 
 def client(proxy, **kw) -> Bus:
@@ -57,8 +71,8 @@ def _raw(proxy, kind: int, which: int) -> zmq.Socket:
     return sock
 
 
-def test_a_subscription_is_in_force_when_subscribe_returns(proxy):
-    with client(proxy) as a, client(proxy) as b:
+def test_a_subscription_is_in_force_when_subscribe_returns(plain_proxy):
+    with client(plain_proxy) as a, client(plain_proxy) as b:
         for i in range(20):  # no sleep anywhere: the first sample after subscribe() is never missed
             got = []
             b.subscribe(f"irmap/s/k3/probe{i}", lambda s, got=got: got.append(s.payload))
@@ -66,8 +80,8 @@ def test_a_subscription_is_in_force_when_subscribe_returns(proxy):
             assert wait_until(lambda got=got: got, 5, "the first sample") == [b"first"]
 
 
-def test_a_killed_process_token_and_queryable_vanish_at_once(proxy, tmp_path):
-    endpoints, creds, router = proxy
+def test_a_killed_process_token_and_queryable_vanish_at_once(plain_proxy, tmp_path):
+    endpoints, creds, router = plain_proxy
     events = []
     router.watch("irmap/s/@node/*", lambda k, up: events.append((k, up)))
     script = textwrap.dedent(f"""
@@ -85,7 +99,7 @@ def test_a_killed_process_token_and_queryable_vanish_at_once(proxy, tmp_path):
     try:
         assert proc.stdout.readline().strip() == "ready"
         wait_until(lambda: ("irmap/s/@node/victim", True) in events, 10, "the token")
-        with client(proxy) as asker:
+        with client(plain_proxy) as asker:
             os.kill(proc.pid, signal.SIGKILL)
             t0 = time.monotonic()
             wait_until(lambda: ("irmap/s/@node/victim", False) in events, 10, "the token gone")
@@ -103,14 +117,18 @@ def test_a_killed_process_token_and_queryable_vanish_at_once(proxy, tmp_path):
 def test_only_the_sessions_credentials_get_in_and_refusals_are_counted(proxy, caplog):
     endpoints, creds, router = proxy
     with caplog.at_level(logging.WARNING):
+        # each kind of refusal is counted: a wrong password, no credentials at all (PLAIN; CURVE's keys come from
+        # them, so a CURVE client without them is not even made), the other mechanism
         with pytest.raises(BusError, match="the proxy did not answer within 1 s"):
             client(proxy, auth=Credentials(creds.user, creds.password + "x"), connect_timeout_ms=1000)
-        # no credentials at all: refused by the proxy (PLAIN), or not even made (CURVE's keys come from them)
+        n = wait_until(lambda: router.denied, 5, "the wrong password's refusal counted")
         with pytest.raises(BusError, match="cannot open the ZeroMQ session|cannot encrypt without credentials"):
             client(proxy, auth=None, connect_timeout_ms=1000)
+        if not router.encrypt:
+            n = wait_until(lambda: router.denied > n and router.denied, 5, "no credentials' refusal counted")
         with pytest.raises(BusError, match="cannot open the ZeroMQ session"):
             client(proxy, encrypt=not router.encrypt, connect_timeout_ms=1000)  # the other mechanism
-    assert wait_until(lambda: router.denied >= 2, 5, "counted refusals")
+        wait_until(lambda: router.denied > n, 5, "the other mechanism's refusal counted")
     assert "its handshake failed, not the session's credentials" in caplog.text
     assert creds.password not in caplog.text
     keys = CurveKeys.of(creds)
@@ -178,10 +196,10 @@ def test_a_curve_session_is_encrypted_on_the_wire_and_a_plain_one_is_not(proxy):
         assert secret in tap.seen
 
 
-def test_malformed_frames_are_dropped_and_the_bus_goes_on(proxy, caplog):
-    endpoints, creds, _ = proxy
-    raw = _raw(proxy, zmq.PUB, 0)
-    with client(proxy) as b, caplog.at_level(logging.WARNING):
+def test_malformed_frames_are_dropped_and_the_bus_goes_on(plain_proxy, caplog):
+    endpoints, creds, _ = plain_proxy
+    raw = _raw(plain_proxy, zmq.PUB, 0)
+    with client(plain_proxy) as b, caplog.at_level(logging.WARNING):
         got = []
         b.subscribe("irmap/s/**", lambda s: got.append(s.payload))
         deadline = time.monotonic() + 10
@@ -192,14 +210,14 @@ def test_malformed_frames_are_dropped_and_the_bus_goes_on(proxy, caplog):
             raw.send_multipart([b"irmap/s/k3/scan", b"text/plain", b"good"])
             time.sleep(0.05)
         # and the control socket: garbage to the proxy's ROUTER costs only itself
-        ctl = _raw(proxy, zmq.DEALER, 2)
+        ctl = _raw(plain_proxy, zmq.DEALER, 2)
         ctl.send_multipart([b"HELLO"])
         ctl.send_multipart([b"QUERY", b"1"])  # too few frames
         ctl.send_multipart([b"NONSENSE"])
         ctl.send_multipart([b"PING"])
         assert ctl.poll(5000) and ctl.recv_multipart() == [b"PONG"]
         ctl.close()
-        with client(proxy) as c:
+        with client(plain_proxy) as c:
             c.serve("irmap/s/q", lambda k, p: [(k, b"still answering", "text/plain")])
             assert [r.payload for r in b.query("irmap/s/q")] == [b"still answering"]
     raw.close()
@@ -217,8 +235,8 @@ def test_what_zeromq_has_not_is_refused_with_what_to_do():
         Bus.client(["tcp/127.0.0.1:7447"], transport="mqtt")
 
 
-def test_a_busy_port_is_said_with_what_to_do(proxy):
-    endpoints, creds, router = proxy
+def test_a_busy_port_is_said_with_what_to_do(plain_proxy):
+    endpoints, creds, router = plain_proxy
     with pytest.raises(BusError, match="the zeromq proxy cannot listen on") as err:
         Bus.router(endpoints, auth=creds, transport="zeromq", encrypt=router.encrypt)
     assert "PORT+1 and PORT+2" in str(err.value)
@@ -249,11 +267,11 @@ def test_a_subscription_prefix_is_the_literal_head():
     assert keyexpr.literal_prefix("irmap/s/k3/map/a$*") == "irmap/s/k3/map/"
 
 
-def test_the_proxys_liveliness_counts_and_reregistration_add_up(proxy):
+def test_the_proxys_liveliness_counts_and_reregistration_add_up(plain_proxy):
     """The proxy's own bookkeeping, driven frame by frame: a key is gone only when its last token is; a client the
     proxy forgot gets one REREG however much it says, and declaring everything again counts each thing once; a
     dropped client's late messages do not take its descriptor's next owner."""
-    router = proxy[2]._proxy
+    router = plain_proxy[2]._proxy
     sent = []
     router._send = lambda ident, *frames: sent.append((ident, frames))
     ctl = router._on_control
