@@ -160,6 +160,19 @@ def _prepare(sock: zmq.Socket, ipv6: bool) -> zmq.Socket:
     return sock
 
 
+def _drain(sock: zmq.Socket, handle: Callable[[list[bytes]], None], what: str, most: int = 10_000) -> None:
+    """Hand what ``sock`` holds now (``most`` messages at most) to ``handle``; one that fails costs only itself."""
+    for _ in range(most):
+        try:
+            frames = sock.recv_multipart(zmq.NOBLOCK)
+        except zmq.Again:
+            return
+        try:
+            handle(frames)
+        except Exception:  # a bad message (a key of a thousand chunks, too few frames) costs only itself
+            log.warning("zeromq bus dropped %s", what, exc_info=True)
+
+
 class _Handle:
     """What subscribe/serve/declare_token/watch return: ``undeclare()`` ends it."""
 
@@ -629,25 +642,9 @@ class ZmqBus(Bus):
                     elif op == b"U":
                         self._sub.unsubscribe(frames[1])
             if self._sub in events:
-                for _ in range(10_000):
-                    try:
-                        frames = self._sub.recv_multipart(zmq.NOBLOCK)
-                    except zmq.Again:
-                        break
-                    try:
-                        self._on_publication(frames)
-                    except Exception:  # one bad publication (a key of a thousand chunks) costs only itself
-                        log.warning("zeromq bus dropped a publication it could not route", exc_info=True)
+                _drain(self._sub, self._on_publication, "a publication it could not route")
             if self._ctl in events:
-                for _ in range(10_000):
-                    try:
-                        frames = self._ctl.recv_multipart(zmq.NOBLOCK)
-                    except zmq.Again:
-                        break
-                    try:
-                        self._on_control(frames)
-                    except Exception:
-                        log.warning("zeromq bus dropped a malformed control message %r", frames[:1], exc_info=True)
+                _drain(self._ctl, self._on_control, "a malformed control message")
 
     def _on_publication(self, frames: list[bytes]) -> None:
         if len(frames) != 3:
@@ -731,13 +728,19 @@ class ZmqBus(Bus):
         for wid, p in watches:
             self._send_ctl(b"WATCH", wid, p.encode())
 
+    def _ask(self, verb: bytes, key: str, timeout: float, *args: bytes) -> tuple[_Pending, bool]:
+        """Send ``verb, qid, *args`` to the proxy and wait up to ``timeout`` for its answer to that qid (``F`` or
+        ``ALIVE_R``): what came, and whether it ended."""
+        qid = str(next(self._ids)).encode()
+        p = self._pending[qid] = _Pending(key)
+        self._send_ctl(verb, qid, *args)
+        ok = p.done.wait(timeout)
+        self._pending.pop(qid, None)
+        return p, ok
+
     def _sync(self, what: str) -> None:
         """Return once the proxy has acted on everything this process told it before (one round trip)."""
-        qid = str(next(self._ids)).encode()
-        p = self._pending[qid] = _Pending(what)
-        self._send_ctl(b"SYNC", qid)
-        ok = p.done.wait(SUBSCRIBE_TIMEOUT_S)
-        self._pending.pop(qid, None)
+        _, ok = self._ask(b"SYNC", what, SUBSCRIBE_TIMEOUT_S)
         if not ok and not self._closed:
             raise BusError(f"{what} failed", [f"the proxy did not confirm it within {SUBSCRIBE_TIMEOUT_S:g} s: "
                                               "is the session running?"])
@@ -842,11 +845,7 @@ class ZmqBus(Bus):
         (Zenoh's default consolidation), in the order the keys first answered."""
         if self._closed:
             raise BusError(f"querying {key!r} failed", ["the bus is closed"])
-        qid = str(next(self._ids)).encode()
-        p = self._pending[qid] = _Pending(key)
-        self._send_ctl(b"QUERY", qid, key.encode(), payload or b"", str(int(timeout * 1000)).encode())
-        p.done.wait(timeout + 1.0)
-        self._pending.pop(qid, None)
+        p, _ = self._ask(b"QUERY", key, timeout + 1.0, key.encode(), payload or b"", str(int(timeout * 1000)).encode())
         replies = list(p.replies)
         if every_reply:
             return replies
@@ -874,11 +873,7 @@ class ZmqBus(Bus):
         return _Handle(undo)
 
     def alive(self, pattern: str, timeout: float = 2.0) -> list[str]:
-        qid = str(next(self._ids)).encode()
-        p = self._pending[qid] = _Pending(pattern)
-        self._send_ctl(b"ALIVE", qid, pattern.encode())
-        p.done.wait(timeout)
-        self._pending.pop(qid, None)
+        p, _ = self._ask(b"ALIVE", pattern, timeout, pattern.encode())
         return sorted(p.keys)
 
     def watch(self, pattern: str, callback: Callable[[str, bool], None]) -> object:

@@ -62,10 +62,15 @@ class TlsSpec(BaseModel):
     key: Annotated[pydantic.FilePath, InFile, pydantic.AfterValidator(_private_key)]
 
 
+def _endpoint_host(ep: str) -> str:
+    """The host of ``proto/HOST:PORT[#options]`` (``[::1]`` with its brackets)."""
+    return ep.split("/", 1)[1].rsplit(":", 1)[0].split("#")[0]
+
+
 def _check_endpoints(endpoints: list[str], tls: TlsSpec | None, allow_plaintext: bool, tls_field: str) -> None:
     """No plaintext endpoint off loopback unless allowed; a tls/ endpoint only with TLS files."""
     plain = [ep for ep in endpoints if ep.split("/", 1)[0] in ("tcp", "udp", "ws")
-             and ep.split("/", 1)[1].rsplit(":", 1)[0].split("#")[0] not in LOOPBACK_HOSTS]
+             and _endpoint_host(ep) not in LOOPBACK_HOSTS]
     if plain and not allow_plaintext:
         raise ValueError(f"plaintext endpoint(s) off loopback: {', '.join(plain)}: use tls/ with {tls_field} "
                          f"(irmap certs init), or set bus.allow_plaintext: true to accept that anyone on "
@@ -233,7 +238,7 @@ class Manifest(BaseModel):
         if self.bus.transport != "zeromq":
             return False
         eps = [*self.bus.listen, *(ep for h in self.hosts.values() for ep in (*h.listen, *h.connect))]
-        return any(ep.split("/", 1)[1].rsplit(":", 1)[0] not in LOOPBACK_HOSTS for ep in eps)
+        return any(_endpoint_host(ep) not in LOOPBACK_HOSTS for ep in eps)
 
     def base_host(self) -> str | None:
         return next((h for h, s in self.hosts.items() if s.role == "base"), None)
