@@ -83,6 +83,8 @@ test: install-test browser
 # Last, the map stage refined_plus (`irmap train-stage`): a learned model over nn_plus's
 # and classic's maps, trained on maps of the square and 24 generated arenas (learners_onnx/stage.py), its
 # threshold chosen for the largest lead over classic in both columns at every length (--objective lead).
+# Then refined_halves: the same recipe over nn_plus's, classic's and the classic model's evidence in two
+# halves (classic_hits, classic_free: where beams ended, where they crossed), on drives of its own.
 IRMAP := $(BIN)/irmap
 SQUARE := deploy/worlds/train_square.yaml
 NN_PLUS_ARGS ?=
@@ -105,6 +107,9 @@ models: install-test
 	done
 	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 24 --seed 0 \
 	  --lengths 60 120 300 --runs out/models/stage --quiet --out learners_onnx/stages/refined_plus.onnx
+	$(IRMAP) train-stage --name refined_halves --inputs nn_plus classic classic_hits classic_free --world $(SQUARE) \
+	  --random-worlds 24 --seed 0 --lengths 60 120 300 --runs out/models/stage_split --quiet \
+	  --out learners_onnx/stages/refined_halves.onnx
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -23,13 +23,21 @@ nodes:
       duration_s: 120
       seed: 1
       realtime: false
-      consumers: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus, grid]
+      consumers: [classic, classic_hits, classic_free, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus, grid]
       wait_for: [rerun]
   classic:
     kind: classic
     restart: {policy: on-failure}
     config:
       range_model: range_model.json
+  classic_hits:                 # the classic model's evidence in two halves, kept apart for refined_halves
+    kind: classic
+    restart: {policy: on-failure}
+    config: {range_model: range_model.json, evidence: hits}   # the cells where a beam ended
+  classic_free:
+    kind: classic
+    restart: {policy: on-failure}
+    config: {range_model: range_model.json, evidence: free}   # the cells a beam crossed
   nb:
     kind: onnx_learner
     restart: {policy: on-failure}
@@ -66,13 +74,14 @@ nodes:
     kind: grid
     restart: {policy: on-failure}   # checkpointed: a restarted grid resumes, nothing lost
     config:
-      learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
+      learners: [classic, classic_hits, classic_free, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus]
       world: worlds/test_unstructured.yaml
-      stages:                   # a learned model over nn_plus's and classic's maps: its own map, refined_plus
-        - model: ../learners_onnx/stages/refined_plus.onnx   # learners_onnx/stages/README.md
+      stages:                   # learned models over the maps, each a map of its own (learners_onnx/stages/README.md)
+        - model: ../learners_onnx/stages/refined_plus.onnx     # over nn_plus's and classic's
+        - model: ../learners_onnx/stages/refined_halves.onnx   # and the classic model's two halves
   rerun:
     kind: rerun
     restart: {policy: on-failure}
     config:
-      learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus, refined_plus]
+      learners: [classic, nb, dt, ada, nn, nb_plus, dt_plus, ada_plus, nn_plus, refined_plus, refined_halves]
       world: worlds/test_unstructured.yaml

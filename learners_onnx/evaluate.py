@@ -55,7 +55,7 @@ DEFAULT_MODELS = ["nb", "dt", "ada", "nn", "nb_plus", "dt_plus", "ada_plus", "nn
 MODELS_DIR = Path(__file__).resolve().parent / "models"  # the shipped models, in the source tree or the wheel
 #: the shipped map stages (learners_onnx/stage.py), served by default where their inputs are in the session
 STAGES_DIR = Path(__file__).resolve().parent / "stages"
-DEFAULT_STAGES = ["refined_plus"]
+DEFAULT_STAGES = ["refined_plus", "refined_halves"]
 RANGE_MODEL = str(shipped("range_model.json"))
 #: Figure 9 panels per row.
 FIGURE_COLUMNS = 5
@@ -65,12 +65,13 @@ _HARD = 100.0
 
 def session_stages(given: list[str] | None, models: list[str]):
     """The stages to serve, loaded: those given (each must find its inputs among the streams), or by default the
-    shipped ones whose inputs are all there."""
+    shipped ones whose inputs are all there. The classic model's halves are always there: the session gets the
+    nodes of those its stages read (:func:`stage_halves`)."""
     from irmap.framework.errors import ModelError
     from irmap.learners_onnx.stage import load_stage
 
     names = [n for n in DEFAULT_STAGES if (STAGES_DIR / f"{n}.onnx").exists()] if given is None else given
-    streams = {"classic", *models}
+    streams = {"classic", *CLASSIC_HALVES, *models}
     out = {}
     for name in dict.fromkeys(names):
         path = STAGES_DIR / f"{name}.onnx"
@@ -92,6 +93,13 @@ def session_stages(given: list[str] | None, models: list[str]):
 
 #: streams of the classic model's halves of evidence (plugins/classic.py, ``evidence``), by stream name
 CLASSIC_HALVES = {"classic_hits": "hits", "classic_free": "free"}
+
+
+def stage_halves(stages) -> list[str]:
+    """The classic model's halves that ``stages`` (loaded, :func:`session_stages`) read: the session's extra
+    classic nodes. They feed the stages only; nothing scores them."""
+    wanted = {i for st in stages for i in st.inputs}
+    return [h for h in CLASSIC_HALVES if h in wanted]
 
 
 def build_manifest(world: str, duration: float, seed: int, models: list[str], stages: list[str] = (),
@@ -306,7 +314,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     stages = session_stages(args.stages, models)
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.yaml"
-    manifest_path.write_text(yaml.safe_dump(build_manifest(args.world, args.duration, args.seed, models, list(stages)),
+    manifest_path.write_text(yaml.safe_dump(build_manifest(args.world, args.duration, args.seed, models, list(stages),
+                                                           stage_halves(stages.values())),
                                             sort_keys=False))
     # the session's log is how far it is, not the result: stderr (nowhere with --quiet); DIR/logs keeps it
     with stdout_elsewhere(quiet=args.quiet):

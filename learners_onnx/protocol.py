@@ -456,7 +456,7 @@ def run_protocol(args) -> int:
 
     from irmap.framework.progress import bar
     from irmap.learners_onnx.contract import load_model
-    from irmap.learners_onnx.evaluate import MODELS_DIR, session_stages
+    from irmap.learners_onnx.evaluate import MODELS_DIR, session_stages, stage_halves
 
     out: Path = args.out
     models = list(dict.fromkeys(args.models))
@@ -482,7 +482,8 @@ def run_protocol(args) -> int:
         for k, arena, j in jobs:
             sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + (k if arena.index is None else arena.index)
             run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
-            manifest = run_manifest(arena, duration, sim_seed, models, lengths, list(stages))
+            manifest = run_manifest(arena, duration, sim_seed, models, lengths, list(stages),
+                                    stage_halves(stages.values()))
             # what the run's maps depend on beyond the manifest's paths: a retrained model, an edited world
             inputs = {"models": {m: served[m].hash for m in served},
                       "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}

@@ -25,6 +25,8 @@ REPO = Path(__file__).resolve().parents[2]
 MANIFEST = REPO / "deploy" / "two_robots.yaml"
 ROBOTS = ("k3a", "k3b")
 LEARNERS = ("classic", "nn_plus")
+#: simulated seconds of each run: enough for the fused map to cover more than either robot's
+DURATION_S = 10
 
 
 def launch(out: Path, *sets: str) -> subprocess.CompletedProcess:
@@ -61,12 +63,12 @@ def _fused_by_hand(parts: list[Path], resolution: float) -> tuple[np.ndarray, np
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The shipped manifest, 15 simulated s, twice: the second with a window of one scan (other interleavings)."""
+    """The shipped manifest, DURATION_S simulated s, twice: the second with a window of one scan (other interleavings)."""
     base = tmp_path_factory.mktemp("two")
     done = {}
     for name, sets in (("wide", ()), ("narrow", ("sim.window=1",))):
         out = base / name
-        proc = launch(out, "sim.duration_s=15", *sets)
+        proc = launch(out, f"sim.duration_s={DURATION_S}", *sets)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         done[name] = (out, proc.stdout + proc.stderr)
     return done
@@ -76,7 +78,7 @@ def test_every_scan_of_each_robot_is_integrated_once_into_one_fused_map_per_lear
     out, output = runs["wide"]
     m = json.loads((out / "metrics.json").read_text())
     n = m["scans_published"]
-    assert n == round(15 / 0.016) and m["sim"]["robots"] == list(ROBOTS)
+    assert n == round(DURATION_S / 0.016) and m["sim"]["robots"] == list(ROBOTS)
     assert f"scans published {n} by each of 2 robots" in output
     for learner in LEARNERS:
         s = m["streams"][learner]

@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
@@ -290,14 +289,16 @@ def test_cli_nodes_and_echo_find_the_running_session(tmp_path):
         lines = echo.stdout.splitlines()
         assert len(lines) == 3 and all(l.startswith("irmap/intro/t/progress/ticker Progress robot='t'") for l in lines)
         endless = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "echo", "t/progress/ticker"],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env())
-        time.sleep(1.0)
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+        # its first line: it has found the session and is subscribed (on a loaded machine that takes seconds)
+        assert endless.stdout.readline().startswith("irmap/intro/t/progress/ticker Progress"), endless.stderr.read()
     finally:
         w.close()
         assert stop(proc) == 0, log.read_text()
     # an echo with neither --count nor --timeout ends with its session
-    assert endless.wait(timeout=30) == 0
-    assert "session intro has ended" in endless.stderr.read()
+    _rest, err = endless.communicate(timeout=30)
+    assert endless.returncode == 0, err
+    assert "session intro has ended" in err
     none = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "nodes"], capture_output=True, text=True,
                           timeout=60, env=env())
     assert none.returncode == 2 and "no irmap session is running" in none.stderr

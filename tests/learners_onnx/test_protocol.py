@@ -29,7 +29,8 @@ def training_seeds() -> tuple[set[int], set[int]]:
     """The arena seeds (random_world) and simulator seeds of every `irmap dataset` in the Makefile's models
     target: world k of a dataset is driven with seed + k, its k-th generated arena is random_world(seed + k)."""
     arenas, sims = set(), set()
-    lines = [ln for ln in (REPO / "Makefile").read_text().splitlines() if " dataset " in ln]
+    recipe = (REPO / "Makefile").read_text().replace("\\\n", " ").splitlines()  # continued lines joined
+    lines = [ln for ln in recipe if " dataset " in ln]
     assert len(lines) >= 4, "the Makefile's models target records its datasets with `irmap dataset`"
     for line in lines:
         args = shlex.split(line.replace("$(IRMAP)", "irmap").replace("$(SQUARE)", "square.yaml"))
@@ -38,10 +39,10 @@ def training_seeds() -> tuple[set[int], set[int]]:
         generated = int(args[args.index("--random-worlds") + 1]) if "--random-worlds" in args else 0
         arenas |= {seed + files + k for k in range(generated)}
         sims |= set(range(seed, seed + files + generated))
-    stage = [ln for ln in (REPO / "Makefile").read_text().splitlines() if " train-stage " in ln]
-    assert stage, "the Makefile's models target trains the map stage with `irmap train-stage`"
+    stage = [ln for ln in recipe if " train-stage " in ln]
+    assert len(stage) >= 2, "the Makefile's models target trains the map stages with `irmap train-stage`"
     for line in stage:  # the square and random_world(seed + k), k = 1..N, driven with STAGE_SIM_SEED + k
-        args = shlex.split(line.rstrip("\\").replace("$(IRMAP)", "irmap").replace("$(SQUARE)", "square.yaml"))
+        args = shlex.split(line.replace("$(IRMAP)", "irmap").replace("$(SQUARE)", "square.yaml"))
         seed, n = int(args[args.index("--seed") + 1]), int(args[args.index("--random-worlds") + 1])
         arenas |= {seed + k for k in range(1, n + 1)}
         sims |= {STAGE_SIM_SEED + k for k in range(n + 1)}
@@ -56,7 +57,7 @@ def test_the_evaluation_arenas_and_seeds_are_disjoint_from_every_training_and_tu
     # and by what the shipped models say of themselves: every arena they name is a training square or one of those
     models = {p.stem: load_model(p) for p in sorted(MODELS_DIR.glob("*.onnx"))}
     models.update({p.stem: load_stage(p) for p in sorted(STAGES_DIR.glob("*.onnx"))})  # a stage names its arenas too
-    assert "refined_plus" in models
+    assert {"refined_plus", "refined_halves"} <= set(models)
     named = set().union(*(seen_arenas(m) for m in models.values()))
     assert {f"random_{k}" for k in arenas} <= named
     assert all(n in {"train_square"} or (n.startswith("random_") and int(n[7:]) in arenas) for n in named), named

@@ -186,3 +186,30 @@ def test_a_stage_whose_inputs_the_grid_does_not_map_is_refused_before_anything_s
         load_manifest(path)
     text = str(err.value)
     assert "grid" in text and "stages" in text and "reads the maps of ['nn_plus']" in text and "add them" in text
+
+
+def test_a_session_serving_a_stage_that_reads_the_classic_halves_gets_their_nodes(tmp_path):
+    from irmap.learners_onnx.evaluate import CLASSIC_HALVES, session_stages, stage_halves
+
+    stages = session_stages(None, ["nn_plus"])  # the shipped ones: both find their inputs
+    assert list(stages) == ["refined_plus", "refined_halves"]
+    assert stages["refined_halves"].inputs == ["nn_plus", "classic", "classic_hits", "classic_free"]
+    halves = stage_halves(stages.values())
+    assert halves == ["classic_hits", "classic_free"]
+    assert stage_halves([stages["refined_plus"]]) == []  # a stage that reads no half adds no node
+    manifest = build_manifest(str(REPO / "deploy" / "worlds" / "demo.yaml"), 1.0, 1, ["nn_plus"], list(stages), halves)
+    nodes = manifest["nodes"]
+    for h in halves:
+        assert nodes[h]["kind"] == "classic" and nodes[h]["config"]["evidence"] == CLASSIC_HALVES[h]
+    assert set(halves) <= set(nodes["sim"]["config"]["consumers"]) and set(halves) <= set(nodes["grid"]["config"]["learners"])
+    path = tmp_path / "manifest.yaml"
+    path.write_text(yaml.safe_dump(manifest))
+    load_manifest(path)  # the grid's check of each stage's inputs passes: nothing is missing
+    # without the halves' nodes the same manifest is refused, naming them
+    from irmap.framework.errors import ManifestError
+
+    bare = build_manifest(str(REPO / "deploy" / "worlds" / "demo.yaml"), 1.0, 1, ["nn_plus"], list(stages))
+    path.write_text(yaml.safe_dump(bare))
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path)
+    assert "classic_hits" in str(err.value) and "classic_free" in str(err.value)
