@@ -62,9 +62,12 @@ DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
 #: where "all" loses, per map (``error_split``): 1 - fitness_all = free_error + occupied_error
 DIAGNOSTICS = ("free_error", "occupied_error", "boundary_error", "free_called_occupied", "occupied_called_free",
-               "coverage")
+               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied")
+#: an occupied cell a surface covers less than this fraction of is "grazed" (``error_split``): the truth calls it
+#: occupied (any positive overlap), and the surface lies less than 2.5 mm into a 25 mm cell
+GRAZED = 0.10
 #: the version of the scores a run's scores.json holds: a run scored by another is scored again from its maps
-SCORER_VERSION = 3
+SCORER_VERSION = 4
 #: the issue's goals (#13) the table is checked against: at GOAL_LENGTH_S, in-world and arena-wide
 GOAL_LENGTH_S = 300.0
 GOALS = {"fitness_all": 0.98, "fitness_occupied": 0.97, "arena_all": 0.96}
@@ -212,12 +215,14 @@ def arena_scores(dense, truth) -> dict[str, float]:
     return {"arena_all": m["fitness_all"], "arena_occupied": m["fitness_occupied"]}
 
 
-def error_split(dense, truth) -> dict[str, float]:
+def error_split(dense, truth, cover: np.ndarray | None = None) -> dict[str, float]:
     """Where a map's "all" loses: the error on the free and on the occupied observed cells inside the world (each
     over every such cell, so that they add up to 1 - fitness_all), the part of it on the boundary cells (a free
     cell next to an occupied one or the other way round, 8-neighbours: where the surface lies is ambiguous by a
     cell), the share of free ones it calls occupied (p > 0.5) and of occupied ones it calls free, and the share
-    of the world's cells it observed."""
+    of the world's cells it observed. With ``cover`` (:func:`~framework.mapping.world.cell_coverage` of the
+    truth): where "occupied" loses, the share of its observed occupied cells that are grazed (covered under
+    ``GRAZED``), the share of its "occupied" error on them, and the share of them it calls occupied."""
     from scipy.ndimage import binary_dilation
 
     from irmap.framework.mapping.occupancy import dense_cells, probability
@@ -238,21 +243,28 @@ def error_split(dense, truth) -> dict[str, float]:
     def share(k, of):
         return float(k / of) if of else float("nan")
 
-    return {"free_error": share(prob[~occ].sum(), n), "occupied_error": share((1.0 - prob[occ]).sum(), n),
-            "boundary_error": share(err[on_boundary].sum(), n),
-            "free_called_occupied": share(int((prob[~occ] > 0.5).sum()), int((~occ).sum())),
-            "occupied_called_free": share(int((prob[occ] < 0.5).sum()), int(occ.sum())),
-            "coverage": share(n, world_cells)}
+    out = {"free_error": share(prob[~occ].sum(), n), "occupied_error": share((1.0 - prob[occ]).sum(), n),
+           "boundary_error": share(err[on_boundary].sum(), n),
+           "free_called_occupied": share(int((prob[~occ] > 0.5).sum()), int((~occ).sum())),
+           "occupied_called_free": share(int((prob[occ] < 0.5).sum()), int(occ.sum())),
+           "coverage": share(n, world_cells)}
+    if cover is not None:
+        occ_cells, p_occ = cells[occ], prob[occ]
+        grazed = cover[occ_cells[:, 0] - truth.i0, occ_cells[:, 1] - truth.j0] < GRAZED
+        out.update({"grazed_share": share(int(grazed.sum()), len(p_occ)),
+                    "grazed_error": share((1.0 - p_occ[grazed]).sum(), (1.0 - p_occ).sum()),
+                    "grazed_called_occupied": share(int((p_occ[grazed] > 0.5).sum()), int(grazed.sum()))})
+    return out
 
 
 def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list[float]) -> dict:
     """Every stream's scores at every length: {stream: {"<length>": {column: value}}}. Each map is read once,
     the world's ground truth made once."""
     from irmap.framework.mapping.occupancy import load_npz, map_fitness
-    from irmap.framework.mapping.world import ground_truth, load_world
+    from irmap.framework.mapping.world import cell_coverage, ground_truth, load_world
 
     world = load_world(world_path)
-    truth = None
+    truth = cover = None
     out: dict = {}
     for stream in streams:
         out[stream] = {}
@@ -263,9 +275,10 @@ def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list
             dense = load_npz(npz)
             if truth is None:
                 truth = ground_truth(world, dense.resolution)
+                cover = cell_coverage(world, truth)
             s = map_fitness(dense.logodds, dense.observed, dense.origin, dense.resolution, truth.lookup, truth.inside)
             s.update(arena_scores(dense, truth))
-            s.update(error_split(dense, truth))
+            s.update(error_split(dense, truth, cover))
             out[stream][f"{t:g}"] = {k: s[k] for k in (*COLUMNS, *DIAGNOSTICS, "cells_scored")}
     return out
 
@@ -349,9 +362,12 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
              "1 - all = free error + occupied error: the error on the observed free and occupied cells, over all "
              "observed cells; \"boundary\": the part of it on the cells next to a cell of the other kind. \"free "
              "called occupied\": the share of observed free cells at p > 0.5; \"occupied called free\": of observed "
-             "occupied cells at p < 0.5; coverage: the share of the world observed.\n",
+             "occupied cells at p < 0.5; coverage: the share of the world observed. Where \"occupied\" loses: "
+             f"\"grazed\" are the observed occupied cells a surface covers less than {GRAZED:.0%} of; their share of "
+             "those cells, their share of the \"occupied\" error, and the share of them at p > 0.5.\n",
              "| stream | length s | free error | occupied error | boundary | free called occupied | "
-             "occupied called free | coverage |", "|---|---|---|---|---|---|---|---|"]
+             "occupied called free | coverage | grazed | grazed's error | grazed called occupied |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in streams:
         for t in lengths:
             c = agg[s][f"{t:g}"]

@@ -392,6 +392,35 @@ def ground_truth(world: World, resolution: float) -> GroundTruth:
     return GroundTruth(occ, (j0 * res, i0 * res), res, i0, j0)
 
 
+#: vertices of the polygon that stands in for a cylinder's circle in :func:`cell_coverage` (area error < 1e-4)
+_CIRCLE_VERTICES = 256
+
+
+def cell_coverage(world: World, truth: GroundTruth) -> np.ndarray:
+    """The fraction of each occupied cell of ``truth`` that walls and obstacles cover, float[H, W] on its
+    lattice (0 on free cells): each shape's area inside the cell, exact for polygons (a cylinder is a
+    256-gon), summed over the shapes and capped at 1. A cell the ground truth calls occupied may hold a
+    sliver of a surface only; this says how much (the protocol's ``grazed_*`` scores)."""
+    from irmap.framework.mapping.geometry import clip_area
+
+    res = truth.resolution
+    cover = np.zeros(truth.occupied.shape)
+    angles = np.linspace(0.0, 2 * np.pi, _CIRCLE_VERTICES, endpoint=False)
+    for sh in world.footprints():
+        if sh.circle is not None:
+            (cx, cy), r = sh.circle
+            poly = np.stack([cx + r * np.cos(angles), cy + r * np.sin(angles)], 1)
+        else:
+            poly = sh.polygon
+        x0, y0, x1, y1 = sh.bounds()
+        for i in range(math.floor(y0 / res), math.ceil(y1 / res)):
+            for j in range(math.floor(x0 / res), math.ceil(x1 / res)):
+                r_, c_ = i - truth.i0, j - truth.j0
+                if 0 <= r_ < cover.shape[0] and 0 <= c_ < cover.shape[1] and truth.occupied[r_, c_]:
+                    cover[r_, c_] += clip_area(poly, j * res, i * res, (j + 1) * res, (i + 1) * res) / res ** 2
+    return np.minimum(cover, 1.0)
+
+
 def random_world(seed: int, size: Vec2 = (1.6, 1.2), n: int = 8, name: str | None = None) -> World:
     """A random valid arena of ``n`` obstacles (boxes, cylinders, star polygons), deterministic per seed."""
     rng = np.random.default_rng(seed)

@@ -15,7 +15,8 @@ import pytest
 
 from irmap.framework.errors import ManifestError
 from irmap.framework.mapping import world as world_mod
-from irmap.framework.mapping.world import Arena, Box, Start, World, ground_truth, load_world, random_world
+from irmap.framework.mapping.world import (Arena, Box, Start, World, cell_coverage, ground_truth, load_world,
+                                          random_world)
 
 REPO = Path(__file__).resolve().parents[2]
 WORLDS = REPO / "deploy" / "worlds"
@@ -67,6 +68,26 @@ def test_ground_truth_touching_edges_and_circle():
     assert not occ(4, 2) and not occ(6, 2)
     assert [occ(i, j) for i, j in [(1, 3), (1, 4), (2, 3), (2, 4)]] == [True] * 4
     assert not occ(1, 2) and not occ(0, 3) and not occ(3, 3)
+
+
+def test_cell_coverage_is_each_occupied_cells_covered_area():
+    # a box from x 0.05 to 0.0875, y 0.1 to 0.1025: columns 2 (whole) and 3 (half) of row 4, 10 % high;
+    # a cylinder of r = 0.01 centred on a lattice corner: a quarter disc in each of its 4 cells
+    w = _world([{"type": "box", "center": [0.06875, 0.10125], "size": [0.0375, 0.0025]},
+                {"type": "cylinder", "center": [0.2, 0.2], "radius": 0.01}],
+               size=(0.4, 0.4), start=(0.3, 0.3, 0))
+    g = ground_truth(w, 0.025)
+    cover = cell_coverage(w, g)
+    at = lambda i, j: cover[i - g.i0, j - g.j0]  # noqa: E731
+    assert at(4, 2) == pytest.approx(0.1) and at(4, 3) == pytest.approx(0.05) and at(4, 4) == 0.0
+    quarter = math.pi * 0.01 ** 2 / 4 / 0.025 ** 2
+    assert all(at(i, j) == pytest.approx(quarter, rel=1e-3) for i, j in [(7, 7), (7, 8), (8, 7), (8, 8)])
+    assert at(-1, 5) == pytest.approx(1.0) and at(0, 5) == 0.0  # a wall cell (the walls are a cell thick here)
+    # positive exactly where the truth says occupied, in a generated arena too
+    for world in (w, random_world(3)):
+        truth = ground_truth(world, 0.025)
+        c = cell_coverage(world, truth)
+        assert ((c > 0) == truth.occupied).all() and c.max() <= 1.0
 
 
 def test_ground_truth_concave_polygon_keeps_its_notch():

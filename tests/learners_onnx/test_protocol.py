@@ -125,6 +125,8 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
                 assert s["free_error"] + s["occupied_error"] == pytest.approx(1 - s["fitness_all"])
                 assert 0 <= s["boundary_error"] <= 1 - s["fitness_all"] + 1e-12
                 assert 0 < s["coverage"] < 1 and s["cells_scored"] == pytest.approx(s["coverage"] * world_cells(run))
+                if s["fitness_occupied"] is not None:  # where "occupied" loses: the grazed cells' part of it
+                    assert 0 <= s["grazed_share"] <= 1 and 0 <= s["grazed_error"] <= 1
     for stream in ("classic", "nn"):
         c = report["summary"][stream]["2"]["arena_all"]
         vals = [r["scores"][stream]["2"]["arena_all"] for r in report["runs"]]
