@@ -62,12 +62,12 @@ DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
 #: where "all" loses, per map (``error_split``): 1 - fitness_all = free_error + occupied_error
 DIAGNOSTICS = ("free_error", "occupied_error", "boundary_error", "free_called_occupied", "occupied_called_free",
-               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied")
+               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied", "same_cells_all")
 #: an occupied cell a surface covers less than this fraction of is "grazed" (``error_split``): the truth calls it
 #: occupied (any positive overlap), and the surface lies less than 2.5 mm into a 25 mm cell
 GRAZED = 0.10
 #: the version of the scores a run's scores.json holds: a run scored by another is scored again from its maps
-SCORER_VERSION = 4
+SCORER_VERSION = 5
 #: the issue's goals (#13) the table is checked against: at GOAL_LENGTH_S, in-world and arena-wide
 GOAL_LENGTH_S = 300.0
 GOALS = {"fitness_all": 0.98, "fitness_occupied": 0.97, "arena_all": 0.96}
@@ -257,10 +257,20 @@ def error_split(dense, truth, cover: np.ndarray | None = None) -> dict[str, floa
     return out
 
 
+def same_cells_all(dense, first: np.ndarray, truth) -> float:
+    """Equation (10) "all" of ``dense`` over the global cells ``first`` (those the stream had observed, inside the
+    world, at the shortest length: observed cells stay observed, so a later map holds them all). Beside "all",
+    which a longer drive also scores on the cells it adds, this says whether the map got worse where it was."""
+    from irmap.framework.mapping.occupancy import fitness, origin_cell, probability
+
+    i0, j0 = origin_cell(dense.origin, dense.resolution)
+    return fitness(probability(np.asarray(dense.logodds)[first[:, 0] - i0, first[:, 1] - j0]), truth.lookup(first))
+
+
 def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list[float]) -> dict:
     """Every stream's scores at every length: {stream: {"<length>": {column: value}}}. Each map is read once,
     the world's ground truth made once."""
-    from irmap.framework.mapping.occupancy import load_npz, map_fitness
+    from irmap.framework.mapping.occupancy import dense_cells, load_npz, map_fitness
     from irmap.framework.mapping.world import cell_coverage, ground_truth, load_world
 
     world = load_world(world_path)
@@ -268,6 +278,7 @@ def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list
     out: dict = {}
     for stream in streams:
         out[stream] = {}
+        first = None
         for t in lengths:
             npz = run_dir / "maps" / f"after_{scans_of(t)}" / f"{stream}.npz"
             if not npz.exists():
@@ -279,6 +290,10 @@ def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list
             s = map_fitness(dense.logodds, dense.observed, dense.origin, dense.resolution, truth.lookup, truth.inside)
             s.update(arena_scores(dense, truth))
             s.update(error_split(dense, truth, cover))
+            if first is None:  # lengths are sorted: this is the shortest
+                cells = dense_cells(dense.observed, dense.origin, dense.resolution)
+                first = cells[np.asarray(truth.inside(cells), dtype=bool).reshape(-1)]
+            s["same_cells_all"] = same_cells_all(dense, first, truth)
             out[stream][f"{t:g}"] = {k: s[k] for k in (*COLUMNS, *DIAGNOSTICS, "cells_scored")}
     return out
 
@@ -364,10 +379,11 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
              "called occupied\": the share of observed free cells at p > 0.5; \"occupied called free\": of observed "
              "occupied cells at p < 0.5; coverage: the share of the world observed. Where \"occupied\" loses: "
              f"\"grazed\" are the observed occupied cells a surface covers less than {GRAZED:.0%} of; their share of "
-             "those cells, their share of the \"occupied\" error, and the share of them at p > 0.5.\n",
+             "those cells, their share of the \"occupied\" error, and the share of them at p > 0.5. \"Same cells\": \"all\" "
+             "over the cells the map had observed at the shortest length (did it get worse where it was?).\n",
              "| stream | length s | free error | occupied error | boundary | free called occupied | "
-             "occupied called free | coverage | grazed | grazed's error | grazed called occupied |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "occupied called free | coverage | grazed | grazed's error | grazed called occupied | all, same cells |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in streams:
         for t in lengths:
             c = agg[s][f"{t:g}"]

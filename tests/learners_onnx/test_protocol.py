@@ -127,6 +127,10 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
                 assert 0 < s["coverage"] < 1 and s["cells_scored"] == pytest.approx(s["coverage"] * world_cells(run))
                 if s["fitness_occupied"] is not None:  # where "occupied" loses: the grazed cells' part of it
                     assert 0 <= s["grazed_share"] <= 1 and 0 <= s["grazed_error"] <= 1
+            # the shortest length's cells: "all" over them is that length's "all"; later, it is over fewer cells
+            first = run["scores"][stream]["1"]
+            assert first["same_cells_all"] == pytest.approx(first["fitness_all"])
+            assert 0 < run["scores"][stream]["2"]["same_cells_all"] <= 1
     for stream in ("classic", "nn"):
         c = report["summary"][stream]["2"]["arena_all"]
         vals = [r["scores"][stream]["2"]["arena_all"] for r in report["runs"]]
