@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -290,13 +291,16 @@ def test_cli_nodes_and_echo_find_the_running_session(tmp_path):
         assert len(lines) == 3 and all(l.startswith("irmap/intro/t/progress/ticker Progress robot='t'") for l in lines)
         endless = subprocess.Popen([sys.executable, "-m", "irmap.framework.cli", "echo", "t/progress/ticker"],
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
-        # its first line: it has found the session and is subscribed (on a loaded machine that takes seconds)
-        assert endless.stdout.readline().startswith("irmap/intro/t/progress/ticker Progress"), endless.stderr.read()
+        # its first line: it has found the session and is subscribed (on a loaded machine that takes seconds);
+        # read with a deadline, and judged once the session is stopped (its stderr is complete only then)
+        ready, _, _ = select.select([endless.stdout], [], [], 60)
+        first = endless.stdout.readline() if ready else ""
     finally:
         w.close()
         assert stop(proc) == 0, log.read_text()
     # an echo with neither --count nor --timeout ends with its session
     _rest, err = endless.communicate(timeout=30)
+    assert first.startswith("irmap/intro/t/progress/ticker Progress"), (first, err)
     assert endless.returncode == 0, err
     assert "session intro has ended" in err
     none = subprocess.run([sys.executable, "-m", "irmap.framework.cli", "nodes"], capture_output=True, text=True,

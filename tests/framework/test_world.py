@@ -83,7 +83,8 @@ def test_cell_coverage_is_each_occupied_cells_covered_area():
     quarter = math.pi * 0.01 ** 2 / 4 / 0.025 ** 2
     assert all(at(i, j) == pytest.approx(quarter, rel=1e-3) for i, j in [(7, 7), (7, 8), (8, 7), (8, 8)])
     assert at(-1, 5) == pytest.approx(1.0) and at(0, 5) == 0.0  # a wall cell (the walls are a cell thick here)
-    # positive exactly where the truth says occupied, in a generated arena too
+    # positive exactly where the truth says occupied, in a generated arena too (not in every world: a cylinder
+    # tangent to a lattice line marks the cell beyond it, hypot < r by float error, and there coverage says 0)
     for world in (w, random_world(3)):
         truth = ground_truth(world, 0.025)
         c = cell_coverage(world, truth)

@@ -141,6 +141,19 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
 
     # the map after 1 s of the 2 s drive is, bit for bit, the map of a 1 s drive: one run gives every length
     run = out / "runs" / f"random_{EVAL_WORLD_SEED}_s{EVAL_SIM_SEED}"
+    # same_cells_all after 2 s, from the files by another road: the 1 s map's observed cells as a mask on the
+    # 2 s map's lattice, scored by the grid's own map_fitness
+    from irmap.framework.mapping.occupancy import load_npz, map_fitness, origin_cell
+    from irmap.framework.mapping.world import ground_truth, load_world
+
+    truth = ground_truth(load_world(report["runs"][0]["world"]), 0.025)
+    a, b = (load_npz(run / "maps" / f"after_{scans_of(t)}" / "nn.npz") for t in (1, 2))
+    (ia, ja), (ib, jb) = origin_cell(a.origin, 0.025), origin_cell(b.origin, 0.025)
+    mask = np.zeros_like(b.observed)
+    mask[ia - ib:ia - ib + a.observed.shape[0], ja - jb:ja - jb + a.observed.shape[1]] = a.observed
+    want = map_fitness(b.logodds, mask, b.origin, 0.025, truth.lookup, truth.inside)["fitness_all"]
+    assert report["runs"][0]["scores"]["nn"]["2"]["same_cells_all"] == pytest.approx(want, abs=1e-12)
+    assert want != pytest.approx(report["runs"][0]["scores"]["nn"]["2"]["fitness_all"], abs=1e-6)  # other cells
     short = yaml.safe_load((run / "manifest.yaml").read_text())
     short["nodes"]["sim"]["config"]["duration_s"] = 1.0
     short["nodes"]["grid"]["config"]["maps_after"] = []

@@ -321,7 +321,7 @@ def test_refused_models_and_an_expired_token_change_nothing_and_say_why(tmp_path
     st = metrics["streams"]["nn"]
     # the stream paused for the swaps: the grid's idle fetch (framework/replay.py, IDLE_FETCH_S) may meet the
     # second hundred's first scans live as well, and such a copy is counted duplicated and dropped, never integrated
-    assert (st["scans_integrated"], st["scans_lost"]) == (200, 0), st
+    assert (st["scans_integrated"], st["scans_lost"]) == (200, 0) and st["scans_duplicated"] <= 100, st
     assert st["models"] == spans((hash_of(A), 0, 199))
     lm = metrics["learners"]["nn"]
     assert lm["swaps"] == [] and lm["model"] == hash_of(A)
