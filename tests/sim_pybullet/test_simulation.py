@@ -348,3 +348,16 @@ def test_the_robots_urdf_file_is_removed_once_loaded(tmp_path):
     assert done.returncode == 0, done.stderr
     assert done.stdout.split()[-1] == "0"  # gone while the simulation runs
     assert list(tmp_path.glob("*")) == []
+
+
+@pytest.mark.xfail(strict=True, reason="known bug (docs/results.md, arenas 20 to 29): between obstacles ahead and "
+                   "behind, the wanderer's back-off cuts every turn short and the robot stays pinned; strict: "
+                   "the fix makes this pass, and then this mark must go")
+def test_a_robot_pinned_between_obstacles_gets_free():
+    from irmap.framework.mapping.world import random_world
+
+    # protocol arena 26's drive: pinned at (0.451, 0.459) from about 100 s on
+    with Simulation(random_world(100026), seed=200026) as sim:
+        poses = [sim.step().pose_true[:2].copy() for _ in range(int(round(160 / STEP_S)))]
+    at_110, at_160 = poses[int(110 / STEP_S)], poses[-1]
+    assert np.hypot(*(at_160 - at_110)) > 0.05, (at_110, at_160)
