@@ -11,7 +11,13 @@ proximity, come from the robot's description (its ``wanderer`` section). Four be
 - follow: keep a wall at a few centimetres on one side for a random time, so
   edges and corners get seen from close by;
 - turn: a spin in place by a random angle at random times (exponential
-  intervals), so the path does not settle into a loop.
+  intervals), so the path does not settle into a loop;
+- escape: when something ahead cuts ``PINNED_CUTS`` turns in a row short at
+  their first step (something behind too: backing off moves nothing), a spin by a random
+  90 to 180 degrees that no reading interrupts. Without it such a robot
+  backed off and turned one step for ever (docs/results.md, "The robot gets
+  pinned"). A drive that is never pinned draws nothing for it, so it is the
+  same as before bit for bit.
 
 All randomness comes from the controller's own seeded generator, drawn only
 from its inputs, so a run is reproducible.
@@ -28,6 +34,8 @@ from irmap.sim_pybullet.sensors import IRModel
 
 #: Something this close ahead (proximity; about 3.5 cm for the Khepera III) makes the robot back off.
 _BACKOFF = 0.77
+#: back-offs in a row that each cut a turn short at its first step: the robot is pinned, and escapes
+PINNED_CUTS = 6
 
 
 class Wanderer:
@@ -52,6 +60,8 @@ class Wanderer:
         self.state, self.until, self.side = "cruise", 0.0, 1.0
         self.next_turn = self._draw_turn_time(0.0)
         self.next_follow = float(self.rng.uniform(2.0, 6.0))
+        self.cuts = 0  # back-offs in a row that cut a turn short at its first step
+        self.turn_started = -math.inf
         self.last_t: float | None = None
         self.cmd = [0.0, 0.0]
 
@@ -63,19 +73,27 @@ class Wanderer:
         return t + float(self.rng.exponential(self.mean_turn_interval)) + 1.0
 
     def _start_turn(self, t: float, side: float | None = None) -> None:
-        self.state = "turn"
+        self.state, self.turn_started = "turn", t
         self.side = side if side is not None else float(self.rng.choice([-1.0, 1.0]))
         angle = float(self.rng.uniform(0.4, math.pi))
         self.until = t + angle / self._spin_rate
 
     def _wheels(self, a: np.ndarray, t: float) -> tuple[float, float]:
         front = float(a[self._front].max())
-        if self.state != "back" and front > _BACKOFF:
-            self.state = "back"
-            # Turn away from the nearer side; a head-on obstacle gets a random side.
-            bias = float(a[self._left].sum() - a[self._right].sum())
-            self.side = -math.copysign(1.0, bias) if abs(bias) > 0.1 else float(self.rng.choice([-1.0, 1.0]))
-            self.until = t + float(self.rng.uniform(0.3, 0.7))
+        if self.state not in ("back", "escape") and front > _BACKOFF:
+            # a turn cut short at its first step: the front did not clear at all since the back-off began
+            self.cuts = self.cuts + 1 if self.state == "turn" and t - self.turn_started < 1.5 * STEP_S else 0
+            if self.cuts >= PINNED_CUTS:  # pinned: backing off moves nothing, so spin clear of it whatever is read
+                self.cuts = 0
+                self.state = "escape"
+                self.side = float(self.rng.choice([-1.0, 1.0]))
+                self.until = t + float(self.rng.uniform(0.5 * math.pi, math.pi)) / self._spin_rate
+            else:
+                self.state = "back"
+                # Turn away from the nearer side; a head-on obstacle gets a random side.
+                bias = float(a[self._left].sum() - a[self._right].sum())
+                self.side = -math.copysign(1.0, bias) if abs(bias) > 0.1 else float(self.rng.choice([-1.0, 1.0]))
+                self.until = t + float(self.rng.uniform(0.3, 0.7))
         if self.state != "cruise" and t >= self.until:
             if self.state == "back":
                 self._start_turn(t, self.side)
@@ -86,7 +104,7 @@ class Wanderer:
             v = -0.4 * self.vmax
             u = self.side * 0.25 * self.vmax
             return v - u, v + u
-        if self.state == "turn":
+        if self.state in ("turn", "escape"):
             u = self.side * 0.5 * self.vmax
             return -u, u
         if self.state == "follow":

@@ -350,13 +350,11 @@ def test_the_robots_urdf_file_is_removed_once_loaded(tmp_path):
     assert list(tmp_path.glob("*")) == []
 
 
-@pytest.mark.xfail(strict=True, reason="known bug (docs/results.md, arenas 20 to 29): between obstacles ahead and "
-                   "behind, the wanderer's back-off cuts every turn short and the robot stays pinned; strict: "
-                   "the fix makes this pass, and then this mark must go")
 def test_a_robot_pinned_between_obstacles_gets_free():
     from irmap.framework.mapping.world import random_world
 
-    # protocol arena 26's drive: pinned at (0.451, 0.459) from about 100 s on
+    # protocol arena 26's drive, where the wanderer pinned the robot at (0.451, 0.459) from about 100 s on,
+    # backing off into an obstacle behind and cutting every turn short, until its escape (controller.py)
     with Simulation(random_world(100026), seed=200026) as sim:
         poses = [sim.step().pose_true[:2].copy() for _ in range(int(round(160 / STEP_S)))]
     at_110, at_160 = poses[int(110 / STEP_S)], poses[-1]
