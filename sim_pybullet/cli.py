@@ -3,6 +3,7 @@
     irmap world random --seed 7 --out deploy/worlds/random_7.yaml
     irmap world check deploy/worlds/test_unstructured.yaml
     irmap world show deploy/worlds/test_unstructured.yaml --out world.png
+    irmap world drive deploy/worlds/test_unstructured.yaml --seed 1 --duration 600
 """
 
 from __future__ import annotations
@@ -60,11 +61,65 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+#: a robot that moves less than this (m) and turns less than STILL_RAD between two windows stands still
+STILL_M, STILL_RAD = 0.002, 0.05
+
+
+def still_stretches(poses: np.ndarray, step_s: float, window_s: float = 2.0) -> tuple[float, float, float]:
+    """From true poses float[N, 3] (x, y, yaw) one per step: the seconds the robot stood still in all (windows of
+    ``window_s`` whose mean position moved under STILL_M and mean heading under STILL_RAD since the last one),
+    the longest such stretch and when it began."""
+    w = max(1, int(round(window_s / step_s)))
+    n = len(poses) // w
+    if n < 2:
+        return 0.0, 0.0, 0.0
+    xy = poses[:n * w, :2].reshape(n, w, 2).mean(1)
+    yaw = np.unwrap(poses[:n * w, 2]).reshape(n, w).mean(1)
+    still = (np.hypot(*(xy[1:] - xy[:-1]).T) < STILL_M) & (np.abs(yaw[1:] - yaw[:-1]) < STILL_RAD)
+    best, at, run = 0, 0, 0
+    for k, s in enumerate(still):
+        run = run + 1 if s else 0
+        if run > best:
+            best, at = run, k - run + 1
+    per = w * step_s
+    return float(still.sum() * per), float(best * per), float((at + 1) * per if best else 0.0)
+
+
+def cmd_drive(args: argparse.Namespace) -> int:
+    import json
+
+    from irmap.framework.mapping.robot import STEP_S
+    from irmap.framework.progress import bar
+    from irmap.sim_pybullet.simulation import Simulation
+
+    world = load_world(args.file)
+    steps = int(round(args.duration / STEP_S))
+    poses = np.empty((steps, 3))
+    with Simulation(world, seed=args.seed) as sim, bar(total=steps, desc="drive", unit="step",
+                                                          quiet=args.quiet or args.json) as progress:
+        for k in range(steps):
+            poses[k] = sim.step().pose_true[:3]
+            if k % 625 == 624:
+                progress.update(625)
+    total, longest, since = still_stretches(poses, STEP_S)
+    report = {"world": str(args.file), "seed": args.seed, "duration_s": args.duration, "still_s": round(total, 3),
+              "longest_still_s": round(longest, 3), "longest_still_from_s": round(since, 3),
+              "final_pose": [round(float(v), 4) for v in poses[-1]]}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"{args.file}, seed {args.seed}, {args.duration:g} simulated s: the robot stood still {total:g} s in "
+              f"all, {longest:g} s at most" + (f" (from {since:g} s)" if longest else "")
+              + f"; it ended at ({poses[-1][0]:.3f}, {poses[-1][1]:.3f})")
+    return 0
+
+
 WORLD_EPILOG = """\
 examples:
   irmap world random --seed 7 --out my_arena.yaml
   irmap world check my_arena.yaml
   irmap world show my_arena.yaml --out my_arena.png
+  irmap world drive my_arena.yaml --seed 1 --duration 600
 """
 
 
@@ -105,3 +160,19 @@ def register_world(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", type=Path, help="PNG to write (default: beside the world file)")
     s.add_argument("--resolution", type=float, default=PAPER_RESOLUTION, help="cell size in metres (default 0.025)")
     s.set_defaults(func=cmd_show)
+
+    d = ws.add_parser("drive", help="drive a world with the simulator's wanderer and say where the robot stood still",
+                      description="Drive the world as a session's simulator would (the same physics, wanderer and\n"
+                                  "seed, no bus, no learners) and report how long the robot stood still: 2 s\n"
+                                  f"windows whose mean position moved under {STILL_M * 1000:g} mm and heading under "
+                                  f"{STILL_RAD:g} rad.\nA long stretch is a pinned robot (docs/results.md, \"The "
+                                  "robot gets pinned\"):\nits later maps are its earlier ones.",
+                      epilog="example:\n  irmap world random --seed 100037 --out arena37.yaml\n"
+                             "  irmap world drive arena37.yaml --seed 200037 --duration 600",
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    d.add_argument("file", type=Path, metavar="FILE", help="the world file (YAML)")
+    d.add_argument("--seed", type=int, default=1, help="the simulator's seed, as sim.seed (default 1)")
+    d.add_argument("--duration", type=float, default=600.0, metavar="S", help="simulated seconds (default 600)")
+    d.add_argument("--json", action="store_true", help="print the result as JSON")
+    d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=cmd_drive)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from irmap.framework.cli import main
 from irmap.framework.mapping.world import ground_truth, load_world
 
@@ -32,3 +34,33 @@ def test_show_writes_a_png(tmp_path):
     assert main(["world", "show", "deploy/worlds/demo.yaml", "--out", str(out)]) == 0
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 200
+
+
+def test_still_stretches_finds_where_the_robot_stood():
+    from irmap.sim_pybullet.cli import still_stretches
+
+    step = 0.016
+    t = np.arange(int(20 / step)) * step
+    x = np.where(t < 10, 0.05 * t, np.where(t < 16, 0.5, 0.5 + 0.05 * (t - 16)))  # moves, stands 6 s, moves
+    poses = np.stack([x, np.zeros_like(t), np.zeros_like(t)], 1)
+    total, longest, since = still_stretches(poses, step)
+    assert total == longest and 4.0 <= longest <= 6.0 and 10.0 <= since <= 12.0
+    spin = poses.copy()
+    spin[:, 2] = t  # turning in place is not standing still
+    spin[:, 0] = 0.0
+    assert still_stretches(spin, step)[0] == 0.0
+
+
+def test_world_drive_drives_as_the_simulator_and_reports_stillness(capsys):
+    import json
+
+    from irmap.framework.mapping.robot import STEP_S
+    from irmap.sim_pybullet.simulation import Simulation
+
+    assert main(["world", "drive", "deploy/worlds/demo.yaml", "--seed", "1", "--duration", "20", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["duration_s"] == 20.0 and 0 <= report["longest_still_s"] <= report["still_s"] < 20
+    with Simulation(load_world("deploy/worlds/demo.yaml"), seed=1) as sim:
+        for _ in range(int(round(20 / STEP_S))):
+            pose = sim.step().pose_true
+    assert report["final_pose"] == [round(float(v), 4) for v in pose[:3]]  # the session's drive, not another
