@@ -2,7 +2,7 @@
 
 Pure (no PyBullet): ``Wanderer(seed, robot)(ir, t) -> (left, right)`` wheel speeds in
 rad/s. Which sensors look ahead and to each side, and how a reading maps to a
-proximity, come from the robot's description (its ``wanderer`` section). Four behaviours, switched by a small state machine:
+proximity, come from the robot's description (its ``wanderer`` section). Five behaviours, switched by a small state machine:
 
 - cruise: Braitenberg-style avoidance (an obstacle seen on one side slows the
   wheel on the other side, as the Webots Khepera III demo does);
@@ -72,10 +72,12 @@ class Wanderer:
     def _draw_turn_time(self, t: float) -> float:
         return t + float(self.rng.exponential(self.mean_turn_interval)) + 1.0
 
-    def _start_turn(self, t: float, side: float | None = None) -> None:
-        self.state, self.turn_started = "turn", t
+    def _start_turn(self, t: float, side: float | None = None, state: str = "turn",
+                    angles: tuple[float, float] = (0.4, math.pi)) -> None:
+        """A spin in place by a random angle in ``angles`` (rad); ``escape`` is one no reading interrupts."""
+        self.state, self.turn_started = state, t
         self.side = side if side is not None else float(self.rng.choice([-1.0, 1.0]))
-        angle = float(self.rng.uniform(0.4, math.pi))
+        angle = float(self.rng.uniform(*angles))
         self.until = t + angle / self._spin_rate
 
     def _wheels(self, a: np.ndarray, t: float) -> tuple[float, float]:
@@ -85,9 +87,7 @@ class Wanderer:
             self.cuts = self.cuts + 1 if self.state == "turn" and t - self.turn_started < 1.5 * STEP_S else 0
             if self.cuts >= PINNED_CUTS:  # pinned: backing off moves nothing, so spin clear of it whatever is read
                 self.cuts = 0
-                self.state = "escape"
-                self.side = float(self.rng.choice([-1.0, 1.0]))
-                self.until = t + float(self.rng.uniform(0.5 * math.pi, math.pi)) / self._spin_rate
+                self._start_turn(t, state="escape", angles=(0.5 * math.pi, math.pi))
             else:
                 self.state = "back"
                 # Turn away from the nearer side; a head-on obstacle gets a random side.

@@ -26,7 +26,8 @@ from irmap.framework.errors import ManifestError
 from irmap.framework.messages import Name
 from irmap.framework.paths import ValidFile
 from irmap.framework.yamlconf import SourceMap, load_model, validate
-from irmap.framework.mapping.geometry import cells_overlapping_polygon, disc_polygon_distance, is_simple, rect, signed_area
+from irmap.framework.mapping.geometry import (cells_overlapping_polygon, clip_area, disc_polygon_distance, is_simple,
+                                             rect, signed_area)
 from irmap.framework.mapping.robot import shipped_robot
 
 #: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
@@ -401,8 +402,6 @@ def cell_coverage(world: World, truth: GroundTruth) -> np.ndarray:
     lattice (0 on free cells): each shape's area inside the cell, exact for polygons (a cylinder is a
     256-gon), summed over the shapes and capped at 1. A cell the ground truth calls occupied may hold a
     sliver of a surface only; this says how much (the protocol's ``grazed_*`` scores)."""
-    from irmap.framework.mapping.geometry import clip_area
-
     res = truth.resolution
     cover = np.zeros(truth.occupied.shape)
     angles = np.linspace(0.0, 2 * np.pi, _CIRCLE_VERTICES, endpoint=False)
