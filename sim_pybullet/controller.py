@@ -13,7 +13,9 @@ proximity, come from the robot's description (its ``wanderer`` section). Five be
 - turn: a spin in place by a random angle at random times (exponential
   intervals), so the path does not settle into a loop;
 - escape: when something ahead cuts ``PINNED_CUTS`` turns in a row short at
-  their first step (something behind too: backing off moves nothing), a spin by a random
+  their first step (something behind too: backing off moves nothing), or
+  ``LOOSE_PINNED_CUTS`` in a row within ``LOOSE_CUT_S`` of their start (the
+  front clears for two or three steps of each turn), a spin by a random
   90 to 180 degrees that no reading interrupts. Without it such a robot
   backed off and turned one step for ever (docs/results.md, "The robot gets
   pinned"). A drive that is never pinned draws nothing for it, so it is the
@@ -36,6 +38,10 @@ from irmap.sim_pybullet.sensors import IRModel
 _BACKOFF = 0.77
 #: back-offs in a row that each cut a turn short at its first step: the robot is pinned, and escapes
 PINNED_CUTS = 6
+#: ... or back-offs in a row that each cut a turn short within LOOSE_CUT_S of its start (a looser pin:
+#: the front clears for two or three steps of each turn, then cuts it)
+LOOSE_PINNED_CUTS = 12
+LOOSE_CUT_S = 0.1
 
 
 class Wanderer:
@@ -61,6 +67,7 @@ class Wanderer:
         self.next_turn = self._draw_turn_time(0.0)
         self.next_follow = float(self.rng.uniform(2.0, 6.0))
         self.cuts = 0  # back-offs in a row that cut a turn short at its first step
+        self.loose_cuts = 0  # back-offs in a row that cut a turn short within LOOSE_CUT_S
         self.turn_started = -math.inf
         self.last_t: float | None = None
         self.cmd = [0.0, 0.0]
@@ -84,9 +91,12 @@ class Wanderer:
         front = float(a[self._front].max())
         if self.state not in ("back", "escape") and front > _BACKOFF:
             # a turn cut short at its first step: the front did not clear at all since the back-off began
-            self.cuts = self.cuts + 1 if self.state == "turn" and t - self.turn_started < 1.5 * STEP_S else 0
-            if self.cuts >= PINNED_CUTS:  # pinned: backing off moves nothing, so spin clear of it whatever is read
-                self.cuts = 0
+            turned = t - self.turn_started if self.state == "turn" else math.inf
+            self.cuts = self.cuts + 1 if turned < 1.5 * STEP_S else 0
+            self.loose_cuts = self.loose_cuts + 1 if turned < LOOSE_CUT_S else 0
+            if self.cuts >= PINNED_CUTS or self.loose_cuts >= LOOSE_PINNED_CUTS:
+                # pinned: backing off moves nothing, so spin clear of it whatever is read
+                self.cuts = self.loose_cuts = 0
                 self._start_turn(t, state="escape", angles=(0.5 * math.pi, math.pi))
             else:
                 self.state = "back"

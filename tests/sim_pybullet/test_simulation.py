@@ -359,3 +359,25 @@ def test_a_robot_pinned_between_obstacles_gets_free():
         poses = [sim.step().pose_true[:2].copy() for _ in range(int(round(160 / STEP_S)))]
     at_110, at_160 = poses[int(110 / STEP_S)], poses[-1]
     assert np.hypot(*(at_160 - at_110)) > 0.05, (at_110, at_160)
+
+
+@pytest.mark.parametrize("loose", [True, False])
+def test_a_robot_pinned_loosely_gets_free_only_by_the_loose_count(tmp_path, monkeypatch, loose):
+    """Protocol arena 37's drive (its world file, as ``irmap world random --seed 100037`` writes it): from about
+    348 s the front cut each turn two or three steps in, so the first-step count never fired and the robot stood
+    still for 188 s. The loose count (``LOOSE_PINNED_CUTS`` turns cut within ``LOOSE_CUT_S``) frees it."""
+    from irmap.framework.mapping.world import dump_world, load_world, random_world
+    from irmap.sim_pybullet import controller
+    from irmap.sim_pybullet.cli import still_stretches
+
+    if not loose:
+        monkeypatch.setattr(controller, "LOOSE_PINNED_CUTS", 10**9)
+    path = tmp_path / "random_100037.yaml"
+    path.write_text(dump_world(random_world(100037)))
+    with Simulation(load_world(path), seed=200037) as sim:
+        poses = np.array([sim.step().pose_true[:3].copy() for _ in range(int(round(420 / STEP_S)))])
+    _, longest, since = still_stretches(poses, STEP_S)
+    if loose:
+        assert longest < 20, (longest, since)
+    else:  # without it, the pin this test is about (and the test would not see a regression)
+        assert longest >= 60 and 340 <= since <= 360, (longest, since)
