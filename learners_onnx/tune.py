@@ -16,7 +16,9 @@ with the best mean of "fitness all" plus "fitness occupied" over the worlds
 (ties: the first in the search order). The winner goes into the model's
 ``irmap.ism`` metadata with where it was tuned; the node then serves the model
 with it (``plugins/onnx_learner.py``: ``dead_zone``, ``gain`` and
-``max_abs_logodds`` default to ``"model"``).
+``max_abs_logodds`` default to ``"model"``). ``--lengths 60 120 300`` scores
+the maps after those simulated seconds of each drive instead (the first part
+of each, as a shorter drive makes it) and maximises the mean over them.
 
 Tune on training arenas only, never on the arena you report: the fitness is
 what the search maximises. ``make models`` tunes each shipped model on the
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +40,7 @@ from irmap.learners_onnx.dataset import Dataset, run_standalone
 from irmap.learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
 from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, add_logodds, fitness, probability
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
+from irmap.framework.mapping.robot import STEP_S
 
 #: The search: free_below as a multiple of the model's class prior, occupied_above, gain.
 FREE_BELOW_X_PRIOR = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -76,23 +80,41 @@ class _Fusion:
             truth = np.zeros(len(uniq), bool)
             truth[inv] = ds.labels[rows].astype(bool)
             blocks = [(a, b) for a, b in self.blocks if row_world[a] == k]
-            self.worlds.append((k, flat, truth, blocks))
+            # each block's scan, counted from the world's first: scan n was recorded after n + 1 control steps
+            first = int(np.flatnonzero(ds.world == k)[0])
+            ordinals = np.array([ds.scan_index[a] - first for a, _ in blocks], np.int64)
+            self.worlds.append((k, flat, truth, blocks, ordinals))
 
     def score(self, l: np.ndarray, keep: np.ndarray) -> list[tuple[float, float]]:
         """(fitness all, fitness occupied) per world for per-row log-odds ``l`` (only ``keep`` rows sent)."""
+        return [per[-1] for per in self.score_after(l, keep, [math.inf])]
+
+    def score_after(self, l: np.ndarray, keep: np.ndarray, lengths_s) -> list[list[tuple[float, float]]]:
+        """Per world, per length in ``lengths_s`` (ascending): the scores of the map after that many simulated seconds
+        (the scans of the world's first ``round(S / STEP_S)`` control steps; the dataset must be ``--every 1``)."""
+        limits = [math.inf if not math.isfinite(s) else int(round(s / STEP_S)) for s in lengths_s]
         out = []
-        for _, flat, truth, blocks in self.worlds:
+        for _, flat, truth, blocks, ordinals in self.worlds:
             acc = np.zeros(len(truth), np.float32)
             seen = np.zeros(len(truth), bool)
-            for a, b in blocks:
+            per, at = [], 0
+            for (a, b), n in zip(blocks, ordinals):
+                while at < len(limits) and n >= limits[at]:
+                    per.append(self._scores(acc, seen, truth))
+                    at += 1
                 k = keep[a:b]
                 idx = flat[a:b][k]
                 if len(idx):
                     add_logodds(acc, idx, l[a:b][k], self.clamp)
                     seen[idx] = True
-            p, t = probability(acc[seen]), truth[seen]
-            out.append((fitness(p, t), fitness(p[t], t[t])))
+            per += [self._scores(acc, seen, truth)] * (len(limits) - at)
+            out.append(per)
         return out
+
+    @staticmethod
+    def _scores(acc: np.ndarray, seen: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+        p, t = probability(acc[seen]), truth[seen]
+        return fitness(p, t), fitness(p[t], t[t])
 
 
 def _finite_mean(values: list[float]) -> float:
@@ -115,8 +137,14 @@ def candidates(prior: float) -> list[IsmParams]:
     return out
 
 
-def tune(model_path: Path, ds: Dataset, *, progress: bool = False) -> tuple[IsmParams, list[dict]]:
-    """The best candidate for the model on the dataset, and every candidate's scores (best first)."""
+def tune(model_path: Path, ds: Dataset, *, progress: bool = False,
+         lengths_s: list[float] | None = None) -> tuple[IsmParams, list[dict]]:
+    """The best candidate for the model on the dataset, and every candidate's scores (best first).
+
+    ``lengths_s``: score the map after each of these simulated seconds of every drive, and maximise the mean over
+    the lengths (each row's ``by_length``: ``[(S, fitness all, fitness occupied), ...]``; its ``fitness_all`` and
+    ``fitness_occupied`` are then the means over the lengths). None: the map at the end of the drives only.
+    """
     from tqdm import tqdm
 
     from irmap.learners_onnx.contract import load_model
@@ -132,10 +160,17 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False) -> tuple[IsmP
     rows = []
     for c in tqdm(candidates(m.class_prior), desc=f"tune {model_path.name}", unit="candidate", disable=not progress):
         l, keep, _ = scan_logodds(p, m.class_prior, c)
-        per_world = fusion.score(l, keep)
-        fa, fo = (_finite_mean([w[k] for w in per_world]) for k in (0, 1))
+        if lengths_s is None:
+            per_world = fusion.score(l, keep)
+            fa, fo = (_finite_mean([w[k] for w in per_world]) for k in (0, 1))
+            score = fa + fo if np.isfinite(fa + fo) else -np.inf
+            rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo})
+            continue
+        per_world = fusion.score_after(l, keep, lengths_s)
+        by_length = [(s, *(_finite_mean([w[j][k] for w in per_world]) for k in (0, 1))) for j, s in enumerate(lengths_s)]
+        fa, fo = (float(np.mean([b[k] for b in by_length])) for k in (1, 2))
         score = fa + fo if np.isfinite(fa + fo) else -np.inf
-        rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo})
+        rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo, "by_length": by_length})
     order = sorted(range(len(rows)), key=lambda i: (-rows[i]["score"], i))  # stable: ties keep search order
     rows = [rows[i] for i in order]
     return rows[0]["params"], rows
@@ -165,13 +200,22 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if int(ds.meta.get("every", 1)) != 1:
         raise TuneError(f"{args.data} records every {ds.meta['every']}th scan: the gain weighs scans 16 ms apart, "
                         f"so record the tuning data with `irmap dataset ... --every 1`")
+    lengths = sorted(set(args.lengths)) if args.lengths else None
+    duration = float(ds.meta.get("duration_s", math.inf))
+    if lengths and not (lengths[0] > 0 and lengths[-1] <= duration):
+        raise TuneError(f"--lengths {' '.join(f'{x:g}' for x in args.lengths)}: give lengths in (0, {duration:g}] s, "
+                        f"the drives of {args.data} (or record longer ones with `irmap dataset --duration`)")
     from irmap.framework.progress import enabled
 
-    best, rows = tune(args.model, ds, progress=enabled(args.quiet))
+    best, rows = tune(args.model, ds, progress=enabled(args.quiet), lengths_s=lengths)
     top = rows[0]
     worlds = ",".join(w["name"] for w in ds.meta.get("worlds", []))
+    objective = "mean over worlds of fitness_all + fitness_occupied"
+    if lengths:
+        objective = f"mean over the maps after {', '.join(f'{x:g}' for x in lengths)} s and the worlds of " \
+                    "fitness_all + fitness_occupied"
     ism = {**best.as_dict(), "tuned_on": worlds, "dataset_sha256": hashlib.sha256(raw).hexdigest(),
-           "objective": "mean over worlds of fitness_all + fitness_occupied",
+           "objective": objective,
            "fitness_all": round(top["fitness_all"], 6), "fitness_occupied": round(top["fitness_occupied"], 6)}
     out = args.out or args.model
     out.write_bytes(with_ism(args.model.read_bytes(), ism))
@@ -181,11 +225,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
           f"fitness all {top['fitness_all']:.4f}, occupied "
           f"{top['fitness_occupied']:.4f} (untuned: {untuned['fitness_all']:.4f}, {untuned['fitness_occupied']:.4f})")
     if args.show:
-        print(f"{'gain':>6} {'free_below':>10} {'occ_above':>9} {'all':>7} {'occupied':>8}")
+        per = "".join(f" {f'all {x:g} s':>10}" for x in lengths or [])
+        print(f"{'gain':>6} {'free_below':>10} {'occ_above':>9} {'all':>7} {'occupied':>8}{per}")
         for r in rows[:args.show]:
             c = r["params"]
             zone = ("-", "-") if c.free_below is None else (f"{c.free_below:.4f}", f"{c.occupied_above:g}")
-            print(f"{c.gain:>6g} {zone[0]:>10} {zone[1]:>9} {r['fitness_all']:>7.4f} {r['fitness_occupied']:>8.4f}")
+            per = "".join(f" {fa:>10.4f}" for _, fa, _ in r.get("by_length", []))
+            print(f"{c.gain:>6g} {zone[0]:>10} {zone[1]:>9} {r['fitness_all']:>7.4f} {r['fitness_occupied']:>8.4f}{per}")
     return 0
 
 
@@ -199,7 +245,9 @@ is unsure. This command runs the model on every scan of the dataset, fuses
 each candidate gain and dead zone exactly as the grid does (equation 8,
 clamped after every scan), scores each world's map with equation (10), and
 keeps the candidate with the best mean of "fitness all" plus "fitness
-occupied" over the worlds (ties: the first in the search order)."""
+occupied" over the worlds (ties: the first in the search order). With
+--lengths, the maps after each of those simulated seconds are scored and the
+mean over the lengths is maximised (and --show prints "all" at each)."""
 
 TUNE_EPILOG = """\
 Record the data with --every 1: the gain weighs scans one control step
@@ -223,6 +271,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, help="npz from `irmap dataset ... --every 1` (training arenas)")
     p.add_argument("--out", type=Path, help="where to write the tuned model (default: over --model)")
     p.add_argument("--show", type=int, default=0, metavar="N", help="print the N best candidates")
+    p.add_argument("--lengths", type=float, nargs="+", metavar="S",
+                   help="score the map after each of these simulated seconds of every drive and maximise the mean "
+                        "over them (default: the map at the end of the drives only)")
     p.set_defaults(func=cmd_tune)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 
