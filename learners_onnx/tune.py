@@ -149,6 +149,12 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False,
 
     from irmap.learners_onnx.contract import load_model
 
+    if lengths_s is not None:
+        lengths_s = sorted(set(float(x) for x in lengths_s))
+        if int(ds.meta.get("every", 1)) != 1:
+            raise TuneError("lengths count control steps: record the tuning data with `irmap dataset ... --every 1`")
+        if not lengths_s or int(round(lengths_s[0] / STEP_S)) < 1:
+            raise TuneError(f"lengths {lengths_s}: give at least one, each at least one control step ({STEP_S:g} s)")
     res = float(ds.meta.get("resolution", PAPER_RESOLUTION))
     m = load_model(model_path, resolution=res)
     p = np.empty(len(ds.cells), np.float32)
@@ -173,6 +179,10 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False,
         rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo, "by_length": by_length})
     order = sorted(range(len(rows)), key=lambda i: (-rows[i]["score"], i))  # stable: ties keep search order
     rows = [rows[i] for i in order]
+    if not np.isfinite(rows[0]["score"]):
+        raise TuneError("no candidate has a score: no world's map had both free and occupied cells"
+                        + (f" after {lengths_s[0]:g} s (give longer --lengths)" if lengths_s else
+                           " (record longer drives with `irmap dataset --duration`)"))
     return rows[0]["params"], rows
 
 

@@ -138,11 +138,14 @@ def test_lengths_score_the_first_part_of_each_drive_as_a_shorter_drive_would(dat
     """The map after S s of a drive, as ``--lengths`` scores it, is the map of a drive of S s: the 1.5 s dataset
     with the same seed gives every candidate the same fitness, and the full length gives the scores without
     lengths. The mean over the lengths is what is maximised."""
-    d, ds = data
-    short = make_dataset([SQUARE], duration_s=1.5, seed=0, every=1)
+    d, _ = data
+    # two worlds (the square driven with seeds 0 and 1): each world's part is counted from its own first scan
+    ds = make_dataset([SQUARE, SQUARE], duration_s=3.0, seed=0, every=1)
+    ds.save(d / "tune2.npz")
+    short = make_dataset([SQUARE, SQUARE], duration_s=1.5, seed=0, every=1)
     _, alone = tune(d / "m.onnx", short)
     _, whole = tune(d / "m.onnx", ds)
-    best, rows = tune(d / "m.onnx", ds, lengths_s=[1.5, 3.0])
+    best, rows = tune(d / "m.onnx", ds, lengths_s=[3.0, 1.5, 1.5])  # sorted and counted once
     by_params = {r["params"]: r for r in rows}
     for r in alone:
         (_, fa, fo), _ = by_params[r["params"]]["by_length"]
@@ -154,11 +157,14 @@ def test_lengths_score_the_first_part_of_each_drive_as_a_shorter_drive_would(dat
     top = rows[0]
     assert top["params"] == best
     assert top["fitness_all"] == pytest.approx(np.mean([b[1] for b in top["by_length"]]))
-    assert len({r["fitness_all"] for r in alone}) > 1  # the candidates differ at 1.5 s: the check above can fail
-    assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(tmp_path / "t.onnx"),
+    # the candidates differ at 1.5 s, so the checks above can fail
+    assert len(np.unique([r["fitness_all"] for r in alone if np.isfinite(r["fitness_all"])])) > 1
+    assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune2.npz"), "--out", str(tmp_path / "t.onnx"),
                 "--lengths", "3", "1.5", "--show", "2", "--quiet") == 0
     assert "all 1.5 s" in capsys.readouterr().out
     ism = json.loads({p.key: p.value for p in onnx.load(tmp_path / "t.onnx").metadata_props}[ISM_KEY])
     assert ism["objective"].startswith("mean over the maps after 1.5, 3 s") and load_model(tmp_path / "t.onnx").ism == best
     with pytest.raises(TuneError, match=r"--lengths 9: give lengths in \(0, 3\] s"):
         _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--lengths", "9", "--quiet")
+    with pytest.raises(TuneError, match="at least one control step"):
+        tune(d / "m.onnx", ds, lengths_s=[0.004])

@@ -381,3 +381,32 @@ def test_a_robot_pinned_loosely_gets_free_only_by_the_loose_count(tmp_path, monk
         assert longest < 20, (longest, since)
     else:  # without it, the pin this test is about (and the test would not see a regression)
         assert longest >= 60 and 340 <= since <= 360, (longest, since)
+
+
+def test_the_loose_count_leaves_a_drive_it_never_fires_in_the_same_pose_by_pose(tmp_path, monkeypatch):
+    """Map-stage arena ``random_10``'s drive (its world file, seed 300010): the first count frees its robot from
+    about 182 s on and the loose count never fires, so the drive is the one the shipped stages were trained on,
+    pose by pose, with the loose count and without it."""
+    from irmap.framework.mapping.world import dump_world, load_world, random_world
+    from irmap.sim_pybullet import controller
+
+    path = tmp_path / "random_10.yaml"
+    path.write_text(dump_world(random_world(10)))
+    world = load_world(path)
+
+    def drive() -> tuple[np.ndarray, int]:
+        escapes, last = 0, None
+        poses = []
+        with Simulation(world, seed=300010) as sim:
+            for _ in range(int(round(240 / STEP_S))):
+                poses.append(sim.step().pose_true[:3].copy())
+                state = sim.controller.state
+                escapes += state == "escape" and last != "escape"
+                last = state
+        return np.array(poses), escapes
+
+    with_loose, escapes = drive()
+    monkeypatch.setattr(controller, "LOOSE_PINNED_CUTS", 10**9)
+    without, escapes_without = drive()
+    assert escapes == escapes_without >= 1  # the first count fired: the drive is one the counts touch
+    assert np.array_equal(with_loose, without)
