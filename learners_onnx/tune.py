@@ -166,17 +166,13 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False,
     rows = []
     for c in tqdm(candidates(m.class_prior), desc=f"tune {model_path.name}", unit="candidate", disable=not progress):
         l, keep, _ = scan_logodds(p, m.class_prior, c)
-        if lengths_s is None:
-            per_world = fusion.score(l, keep)
-            fa, fo = (_finite_mean([w[k] for w in per_world]) for k in (0, 1))
-            score = fa + fo if np.isfinite(fa + fo) else -np.inf
-            rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo})
-            continue
-        per_world = fusion.score_after(l, keep, lengths_s)
-        by_length = [(s, *(_finite_mean([w[j][k] for w in per_world]) for k in (0, 1))) for j, s in enumerate(lengths_s)]
+        at = lengths_s or [math.inf]  # none: the map at the end of the drives only
+        per_world = fusion.score_after(l, keep, at)
+        by_length = [(s, *(_finite_mean([w[j][k] for w in per_world]) for k in (0, 1))) for j, s in enumerate(at)]
         fa, fo = (float(np.mean([b[k] for b in by_length])) for k in (1, 2))
         score = fa + fo if np.isfinite(fa + fo) else -np.inf
-        rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo, "by_length": by_length})
+        rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo,
+                     **({"by_length": by_length} if lengths_s else {})})
     order = sorted(range(len(rows)), key=lambda i: (-rows[i]["score"], i))  # stable: ties keep search order
     rows = [rows[i] for i in order]
     if not np.isfinite(rows[0]["score"]):

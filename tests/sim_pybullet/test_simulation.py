@@ -361,20 +361,27 @@ def test_a_robot_pinned_between_obstacles_gets_free():
     assert np.hypot(*(at_160 - at_110)) > 0.05, (at_110, at_160)
 
 
+def _written(tmp_path: Path, seed: int) -> World:
+    """``random_world(seed)`` written to a file and read back, as the protocol and the stage drives load it (a
+    world read back drives differently from the one in memory)."""
+    from irmap.framework.mapping.world import dump_world, random_world
+
+    path = tmp_path / f"random_{seed}.yaml"
+    path.write_text(dump_world(random_world(seed)))
+    return load_world(path)
+
+
 @pytest.mark.parametrize("loose", [True, False])
 def test_a_robot_pinned_loosely_gets_free_only_by_the_loose_count(tmp_path, monkeypatch, loose):
     """Protocol arena 37's drive (its world file, as ``irmap world random --seed 100037`` writes it): from about
     348 s the front cut each turn two or three steps in, so the first-step count never fired and the robot stood
     still for 188 s. The loose count (``LOOSE_PINNED_CUTS`` turns cut within ``LOOSE_CUT_S``) frees it."""
-    from irmap.framework.mapping.world import dump_world, load_world, random_world
     from irmap.sim_pybullet import controller
     from irmap.sim_pybullet.cli import still_stretches
 
     if not loose:
         monkeypatch.setattr(controller, "LOOSE_PINNED_CUTS", 10**9)
-    path = tmp_path / "random_100037.yaml"
-    path.write_text(dump_world(random_world(100037)))
-    with Simulation(load_world(path), seed=200037) as sim:
+    with Simulation(_written(tmp_path, 100037), seed=200037) as sim:
         poses = np.array([sim.step().pose_true[:3].copy() for _ in range(int(round(420 / STEP_S)))])
     _, longest, since = still_stretches(poses, STEP_S)
     if loose:
@@ -387,12 +394,9 @@ def test_the_loose_count_leaves_a_drive_it_never_fires_in_the_same_pose_by_pose(
     """Map-stage arena ``random_10``'s drive (its world file, seed 300010): the first count frees its robot from
     about 182 s on and the loose count never fires, so the drive is the one the shipped stages were trained on,
     pose by pose, with the loose count and without it."""
-    from irmap.framework.mapping.world import dump_world, load_world, random_world
     from irmap.sim_pybullet import controller
 
-    path = tmp_path / "random_10.yaml"
-    path.write_text(dump_world(random_world(10)))
-    world = load_world(path)
+    world = _written(tmp_path, 10)
 
     def drive() -> tuple[np.ndarray, int]:
         escapes, last = 0, None
