@@ -79,13 +79,17 @@ test: install-test browser
 # Ours (*_plus): sensor-relative "beams" features (naive Bayes: "beam1", the
 # nearest beam only, as its inputs must be near-independent), the square and six
 # generated arenas. Each model is then tuned (`irmap tune`: gain and dead zone of its
-# inverse sensor model) on the arenas it was trained in, never on the test arena.
+# inverse sensor model) on the arenas it was trained in, never on the test arena; ada_plus and
+# nb_plus on 600 s drives of all seven, for the best sum among the settings whose "all" rises with length.
 # Last, the map stage refined_plus (`irmap train-stage`): a learned model over nn_plus's
 # and classic's maps, trained on maps of the square and 24 generated arenas (learners_onnx/stage.py), its
 # threshold chosen for the largest lead over classic in both columns at every length (--objective lead).
 # Then refined_halves: the same recipe over nn_plus's, classic's and the classic model's evidence in two
 # halves (classic_hits, classic_free: where beams ended, where they crossed), on drives of its own.
 IRMAP := $(BIN)/irmap
+# ada_plus and nb_plus: tuned so that "all" does not fall with the drive's length on their training arenas
+# (their maps' "all" fell on unseen arenas when tuned for the sum at the end of 60 s drives; docs/results.md).
+TUNE_RISING := --data out/models/tune_plus_long.npz --lengths 60 120 300 600 --objective rising
 SQUARE := deploy/worlds/train_square.yaml
 NN_PLUS_ARGS ?=
 
@@ -95,6 +99,7 @@ models: install-test
 	$(IRMAP) dataset --world $(SQUARE) --duration 120 --every 1 --seed 0 --quiet --out out/models/tune_paper.npz
 	$(IRMAP) dataset --world $(SQUARE) --random-worlds 6 --duration 120 --every 6 --seed 0 --quiet --out out/models/plus.npz
 	$(IRMAP) dataset --world $(SQUARE) --random-worlds 3 --duration 60 --every 1 --seed 0 --quiet --out out/models/tune_plus.npz
+	$(IRMAP) dataset --world $(SQUARE) --random-worlds 6 --duration 600 --every 1 --seed 0 --quiet --out out/models/tune_plus_long.npz
 	for l in nb dt ada nn; do \
 	  $(IRMAP) train --learner $$l --data out/models/paper.npz --features paper --seed 0 --quiet --out learners_onnx/models/$$l.onnx && \
 	  $(IRMAP) tune --model learners_onnx/models/$$l.onnx --data out/models/tune_paper.npz --quiet || exit 1; \
@@ -103,7 +108,8 @@ models: install-test
 	  $(IRMAP) train --learner $$l --data out/models/plus.npz --features $$([ $$l = nb ] && echo beam1 || echo beams) \
 	    --seed 0 --name $${l}_plus \
 	    $$([ $$l = nn ] && echo "$(NN_PLUS_ARGS)") --quiet --out learners_onnx/models/$${l}_plus.onnx && \
-	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx --data out/models/tune_plus.npz --quiet || exit 1; \
+	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx $$(case $$l in nb|ada) echo "$(TUNE_RISING)";; \
+	    *) echo "--data out/models/tune_plus.npz";; esac) --quiet || exit 1; \
 	done
 	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 24 --seed 0 \
 	  --lengths 60 120 300 --runs out/models/stage --quiet --out learners_onnx/stages/refined_plus.onnx

@@ -72,17 +72,38 @@ def scan_logodds(p: np.ndarray, prior: float | None, params: IsmParams) -> tuple
     many p were non-finite (they get 0 and are left out). ``prior`` None
     subtracts nothing (the paper's raw logit).
     """
+    p, bad = finite_p(p)
+    l = gained_logodds(prior_corrected(p, prior), params)
+    keep = kept(p, bad, params)
+    l[~keep] = 0.0
+    return l, keep, int(bad.sum())
+
+
+# scan_logodds in its three steps, for ``irmap tune``, which computes each once for many candidates; the same
+# operations in the same precision, so that the parts give scan_logodds' values bit for bit.
+
+def finite_p(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``p`` as float64 with its non-finite values set to 0.5, and a mask of those."""
     p = np.asarray(p, dtype=np.float64).reshape(-1)
     bad = ~np.isfinite(p)
-    p = np.where(bad, 0.5, p)
-    # logit clips p for itself; the zone is tested on p as the model said it
-    # (a tree's leaf says exactly 0, which is outside a zone that starts at 0)
+    return np.where(bad, 0.5, p), bad
+
+
+def prior_corrected(p: np.ndarray, prior: float | None) -> np.ndarray:
+    """logit(p) - logit(prior) in float64 (``p`` from :func:`finite_p`; logit clips p itself)."""
     l = logit(p)
-    if prior is not None:
-        l = l - float(logit(prior))
-    l = np.clip(params.gain * l, -params.max_abs_logodds, params.max_abs_logodds)
+    return l - float(logit(prior)) if prior is not None else l
+
+
+def gained_logodds(corrected: np.ndarray, params: IsmParams) -> np.ndarray:
+    """The gain and the per-scan clamp, as float32 (the dead zone not applied)."""
+    return np.clip(params.gain * corrected, -params.max_abs_logodds, params.max_abs_logodds).astype(np.float32)
+
+
+def kept(p: np.ndarray, bad: np.ndarray, params: IsmParams) -> np.ndarray:
+    """The cells that carry a term: finite, and outside the dead zone tested on ``p`` as the model said it (a
+    tree's leaf says exactly 0, which is outside a zone that starts at 0)."""
     keep = ~bad
     if params.free_below is not None:
         keep &= ~((p > params.free_below) & (p < params.occupied_above))
-    l[~keep] = 0.0
-    return l.astype(np.float32), keep, int(bad.sum())
+    return keep

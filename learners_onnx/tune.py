@@ -37,7 +37,7 @@ import numpy as np
 
 from irmap.framework.errors import IrmapError
 from irmap.learners_onnx.dataset import Dataset, run_standalone
-from irmap.learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, scan_logodds
+from irmap.learners_onnx.ism import DEFAULT_MAX_ABS_LOGODDS, IsmParams, finite_p, gained_logodds, kept, prior_corrected
 from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, add_logodds, fitness, probability
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.robot import STEP_S
@@ -47,6 +47,10 @@ FREE_BELOW_X_PRIOR = (0.0, 0.25, 0.5, 0.75, 1.0)
 OCCUPIED_ABOVE = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8)
 GAINS = (0.05, 0.1, 0.15, 0.3)
 _BATCH = 1 << 18
+#: What the search maximises (tune's docstring): the sum, or the sum among the candidates whose "all" rises.
+OBJECTIVES = ("sum", "rising")
+#: Memory for the log-odds and masks of the candidates fused in one pass (score_many).
+_CHUNK_BYTES = 1 << 31
 
 
 class TuneError(IrmapError):
@@ -56,34 +60,42 @@ class TuneError(IrmapError):
 class _Fusion:
     """Equation (8) over a dataset, per world, as the grid computes it (clamped after each scan), but dense.
 
-    The dataset's rows are (scan, cell) pairs with the cell's true label; each
-    world's cells are numbered once, and one scan's update is the grid's own
-    :func:`~framework.mapping.occupancy.add_logodds` on those numbers, its
-    score the grid's :func:`~framework.mapping.occupancy.fitness` (equation 10).
+    The dataset's rows are (scan, cell) pairs with the cell's true label, in
+    scan order, world after world; each world's cells are numbered once, and
+    one scan's update is equation (8) on those numbers as the grid's own
+    :func:`~framework.mapping.occupancy.add_logodds` computes it (the terms in
+    float32, the clamp after the scan), its score the grid's
+    :func:`~framework.mapping.occupancy.fitness` (equation 10). Several
+    candidates are fused in one pass over a world's scans (:meth:`score_world`).
     """
 
     def __init__(self, ds: Dataset, clamp: tuple[float, float] = DEFAULT_CLAMP):
         self.clamp = clamp
         self.ds = ds
-        bounds = np.flatnonzero(np.r_[True, ds.scan_index[1:] != ds.scan_index[:-1], True])
-        self.blocks = list(zip(bounds[:-1], bounds[1:]))
-        self.worlds = []
         row_world = ds.world[ds.scan_index]
+        if np.any(np.diff(ds.scan_index) < 0) or np.any(np.diff(row_world) < 0):
+            raise TuneError("the dataset's rows are not in scan order: record it again with `irmap dataset`")
+        self.worlds = []
         for k in range(len(ds.meta.get("worlds", [])) or 1):
-            rows = np.flatnonzero(row_world == k)
-            if not len(rows):
+            r0, r1 = np.searchsorted(row_world, [k, k + 1])
+            if r0 == r1:
                 continue
-            key = ds.cells[rows, 0].astype(np.int64) << 32 | (ds.cells[rows, 1].astype(np.int64) & 0xFFFFFFFF)
-            uniq, inv = np.unique(key, return_inverse=True)
-            flat = np.empty(len(ds.cells), np.int64)
-            flat[rows] = inv
+            cells, scans = ds.cells[r0:r1], ds.scan_index[r0:r1]
+            key = cells[:, 0].astype(np.int64) << 32 | (cells[:, 1].astype(np.int64) & 0xFFFFFFFF)
+            uniq, flat = np.unique(key, return_inverse=True)
             truth = np.zeros(len(uniq), bool)
-            truth[inv] = ds.labels[rows].astype(bool)
-            blocks = [(a, b) for a, b in self.blocks if row_world[a] == k]
-            # each block's scan, counted from the world's first: scan n was recorded after n + 1 control steps
+            truth[flat] = ds.labels[r0:r1].astype(bool)
+            # a scan's terms are added by fancy index (score_world), so a scan must list each cell once
+            order = np.lexsort((flat, scans))
+            twice = (np.diff(flat[order]) == 0) & (np.diff(scans[order]) == 0)
+            if twice.any():
+                raise TuneError(f"scan {scans[order][np.flatnonzero(twice)[0]]} lists a cell twice: "
+                                "record the data again with `irmap dataset`")
+            bounds = np.flatnonzero(np.r_[True, scans[1:] != scans[:-1], True])
+            # each scan counted from the world's first: scan n was recorded after n + 1 control steps
             first = int(np.flatnonzero(ds.world == k)[0])
-            ordinals = np.array([ds.scan_index[a] - first for a, _ in blocks], np.int64)
-            self.worlds.append((k, flat, truth, blocks, ordinals))
+            ordinals = scans[bounds[:-1]].astype(np.int64) - first
+            self.worlds.append((int(r0), int(r1), flat, truth, bounds, ordinals))
 
     def score(self, l: np.ndarray, keep: np.ndarray) -> list[tuple[float, float]]:
         """(fitness all, fitness occupied) per world for per-row log-odds ``l`` (only ``keep`` rows sent)."""
@@ -92,24 +104,34 @@ class _Fusion:
     def score_after(self, l: np.ndarray, keep: np.ndarray, lengths_s) -> list[list[tuple[float, float]]]:
         """Per world, per length in ``lengths_s`` (ascending): the scores of the map after that many simulated seconds
         (the scans of the world's first ``round(S / STEP_S)`` control steps; the dataset must be ``--every 1``)."""
+        return [self.score_world(w, l[r0:r1, None], keep[r0:r1, None], lengths_s)[0]
+                for w, (r0, r1, *_) in enumerate(self.worlds)]
+
+    def score_world(self, w: int, l: np.ndarray, keep: np.ndarray, lengths_s) -> list[list[tuple[float, float]]]:
+        """World ``w``'s scores (as :meth:`score_after`'s) for C candidates at once, in one pass over its scans:
+        ``l`` and ``keep`` are [rows of the world, C]; per candidate, per length. The same maps as C passes, bit
+        for bit: a row left out adds 0.0 to its cell, which changes no float32 value and no clamp, and does not mark
+        the cell observed."""
+        _, _, flat, truth, bounds, ordinals = self.worlds[w]
         limits = [math.inf if not math.isfinite(s) else int(round(s / STEP_S)) for s in lengths_s]
-        out = []
-        for _, flat, truth, blocks, ordinals in self.worlds:
-            acc = np.zeros(len(truth), np.float32)
-            seen = np.zeros(len(truth), bool)
-            per, at = [], 0
-            for (a, b), n in zip(blocks, ordinals):
-                while at < len(limits) and n >= limits[at]:
-                    per.append(self._scores(acc, seen, truth))
-                    at += 1
-                k = keep[a:b]
-                idx = flat[a:b][k]
-                if len(idx):
-                    add_logodds(acc, idx, l[a:b][k], self.clamp)
-                    seen[idx] = True
-            per += [self._scores(acc, seen, truth)] * (len(limits) - at)
-            out.append(per)
-        return out
+        n_cand = l.shape[1]
+        lk = np.where(keep, l, np.float32(0.0)).astype(np.float32, copy=False)
+        lo, hi = np.float32(self.clamp[0]), np.float32(self.clamp[1])
+        acc = np.zeros((len(truth), n_cand), np.float32)  # a cell's candidates side by side: one gather per scan
+        seen = np.zeros((len(truth), n_cand), bool)
+        per = [[] for _ in range(n_cand)]
+        at = 0
+        for a, b, n in zip(bounds[:-1], bounds[1:], ordinals):
+            while at < len(limits) and n >= limits[at]:
+                for c in range(n_cand):
+                    per[c].append(self._scores(acc[:, c], seen[:, c], truth))
+                at += 1
+            idx = flat[a:b]
+            acc[idx] = np.clip(acc[idx] + lk[a:b], lo, hi)
+            seen[idx] |= keep[a:b]
+        for c in range(n_cand):
+            per[c] += [self._scores(acc[:, c], seen[:, c], truth)] * (len(limits) - at)
+        return per
 
     @staticmethod
     def _scores(acc: np.ndarray, seen: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -137,18 +159,25 @@ def candidates(prior: float) -> list[IsmParams]:
     return out
 
 
-def tune(model_path: Path, ds: Dataset, *, progress: bool = False,
-         lengths_s: list[float] | None = None) -> tuple[IsmParams, list[dict]]:
+def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: list[float] | None = None,
+         objective: str = "sum") -> tuple[IsmParams, list[dict]]:
     """The best candidate for the model on the dataset, and every candidate's scores (best first).
 
     ``lengths_s``: score the map after each of these simulated seconds of every drive, and maximise the mean over
     the lengths (each row's ``by_length``: ``[(S, fitness all, fitness occupied), ...]``; its ``fitness_all`` and
     ``fitness_occupied`` are then the means over the lengths). None: the map at the end of the drives only.
+    Each row's ``per_world`` holds the scores per world and length. ``objective`` (:data:`OBJECTIVES`): "sum"
+    maximises that mean of "all" + "occupied"; "rising" maximises it among the candidates whose "all" (the mean
+    over the worlds) does not fall from one length to the next (``rising`` in each row), and needs two lengths.
     """
     from tqdm import tqdm
 
     from irmap.learners_onnx.contract import load_model
 
+    if objective not in OBJECTIVES:
+        raise TuneError(f"objective {objective!r}: give one of {', '.join(OBJECTIVES)}")
+    if objective == "rising" and (lengths_s is None or len(set(lengths_s)) < 2):
+        raise TuneError("the objective 'rising' compares the maps after several lengths: give two or more --lengths")
     if lengths_s is not None:
         lengths_s = sorted(set(float(x) for x in lengths_s))
         if int(ds.meta.get("every", 1)) != 1:
@@ -159,26 +188,54 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False,
     m = load_model(model_path, resolution=res)
     p = np.empty(len(ds.cells), np.float32)
     for a in range(0, len(ds.cells), _BATCH):
-        x = m.feature_set.compute_many(ds.ir, ds.pose, ds.scan_index[a:a + _BATCH], ds.cells[a:a + _BATCH], res,
+        scans = ds.scan_index[a:a + _BATCH]
+        s0, s1 = int(scans.min()), int(scans.max()) + 1  # only this batch's scans: their frames are computed per call
+        x = m.feature_set.compute_many(ds.ir[s0:s1], ds.pose[s0:s1], scans - s0, ds.cells[a:a + _BATCH], res,
                                        m.feature_params)
         p[a:a + _BATCH] = m.predict(x)
     fusion = _Fusion(ds)
+    cands = candidates(m.class_prior)
+    at = lengths_s or [math.inf]  # none: the map at the end of the drives only
+    per_world = [[] for _ in cands]  # [candidate][world][length]
+    with tqdm(total=len(cands) * len(fusion.worlds), desc=f"tune {model_path.name}", unit="candidate",
+              disable=not progress) as bar:
+        for w, (r0, r1, *_) in enumerate(fusion.worlds):
+            # as many candidates fused together as fit in about _CHUNK_BYTES of log-odds and masks
+            chunk = max(1, min(len(cands), _CHUNK_BYTES // (5 * (r1 - r0))))
+            pw, bad = finite_p(p[r0:r1])
+            corrected, gained = prior_corrected(pw, m.class_prior), {}
+            for i in range(0, len(cands), chunk):
+                part = cands[i:i + chunk]
+                l = np.empty((r1 - r0, len(part)), np.float32)
+                keep = np.empty((r1 - r0, len(part)), bool)
+                for j, c in enumerate(part):  # scan_logodds(p, prior, c), each step computed once
+                    g = (c.gain, c.max_abs_logodds)
+                    if g not in gained:
+                        gained[g] = gained_logodds(corrected, c)
+                    l[:, j], keep[:, j] = gained[g], kept(pw, bad, c)  # score_world zeroes the rows not kept
+                for j, per in enumerate(fusion.score_world(w, l, keep, at)):
+                    per_world[i + j].append(per)
+                bar.update(len(part))
     rows = []
-    for c in tqdm(candidates(m.class_prior), desc=f"tune {model_path.name}", unit="candidate", disable=not progress):
-        l, keep, _ = scan_logodds(p, m.class_prior, c)
-        at = lengths_s or [math.inf]  # none: the map at the end of the drives only
-        per_world = fusion.score_after(l, keep, at)
-        by_length = [(s, *(_finite_mean([w[j][k] for w in per_world]) for k in (0, 1))) for j, s in enumerate(at)]
+    for c, pw in zip(cands, per_world):
+        by_length = [(s, *(_finite_mean([w[j][k] for w in pw]) for k in (0, 1))) for j, s in enumerate(at)]
         fa, fo = (float(np.mean([b[k] for b in by_length])) for k in (1, 2))
         score = fa + fo if np.isfinite(fa + fo) else -np.inf
-        rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo,
-                     **({"by_length": by_length} if lengths_s else {})})
-    order = sorted(range(len(rows)), key=lambda i: (-rows[i]["score"], i))  # stable: ties keep search order
+        alls = [b[1] for b in by_length]
+        rising = bool(np.all(np.isfinite(alls))) and all(b >= a for a, b in zip(alls, alls[1:]))
+        rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo, "per_world": pw,
+                     "rising": rising, **({"by_length": by_length} if lengths_s else {})})
+    # best first; "rising": the candidates that rise before the others; ties keep the search order
+    order = sorted(range(len(rows)),
+                   key=lambda i: (objective == "rising" and not rows[i]["rising"], -rows[i]["score"], i))
     rows = [rows[i] for i in order]
     if not np.isfinite(rows[0]["score"]):
         raise TuneError("no candidate has a score: no world's map had both free and occupied cells"
                         + (f" after {lengths_s[0]:g} s (give longer --lengths)" if lengths_s else
                            " (record longer drives with `irmap dataset --duration`)"))
+    if objective == "rising" and not rows[0]["rising"]:
+        raise TuneError(f"no candidate's mean fitness all rises from one of the lengths {lengths_s} s to the next on "
+                        "this data: tune with --objective sum, or on more worlds")
     return rows[0]["params"], rows
 
 
@@ -213,23 +270,30 @@ def cmd_tune(args: argparse.Namespace) -> int:
                         f"the drives of {args.data} (or record longer ones with `irmap dataset --duration`)")
     from irmap.framework.progress import enabled
 
-    best, rows = tune(args.model, ds, progress=enabled(args.quiet), lengths_s=lengths)
+    if args.objective == "rising" and (not lengths or len(lengths) < 2):
+        raise TuneError("--objective rising compares the maps after several lengths: give two or more, "
+                        "e.g. --lengths 60 120 300")
+    best, rows = tune(args.model, ds, progress=enabled(args.quiet), lengths_s=lengths, objective=args.objective)
     top = rows[0]
     worlds = ",".join(w["name"] for w in ds.meta.get("worlds", []))
     objective = "mean over worlds of fitness_all + fitness_occupied"
     if lengths:
         objective = f"mean over the maps after {', '.join(f'{x:g}' for x in lengths)} s and the worlds of " \
                     "fitness_all + fitness_occupied"
+    if args.objective == "rising":
+        objective += ", among the candidates whose mean fitness_all does not fall from one length to the next"
     ism = {**best.as_dict(), "tuned_on": worlds, "dataset_sha256": hashlib.sha256(raw).hexdigest(),
            "objective": objective,
            "fitness_all": round(top["fitness_all"], 6), "fitness_occupied": round(top["fitness_occupied"], 6)}
     out = args.out or args.model
     out.write_bytes(with_ism(args.model.read_bytes(), ism))
     untuned = next(r for r in rows if r["params"] == IsmParams())
+    rises = sum(r["rising"] for r in rows) if args.objective == "rising" else None
     zone = "no dead zone" if best.free_below is None else f"dead zone ({best.free_below:g}, {best.occupied_above:g})"
     print(f"{out}: tuned on {worlds} ({ds.n_scans} scans): gain {best.gain:g}, {zone}; "
           f"fitness all {top['fitness_all']:.4f}, occupied "
-          f"{top['fitness_occupied']:.4f} (untuned: {untuned['fitness_all']:.4f}, {untuned['fitness_occupied']:.4f})")
+          f"{top['fitness_occupied']:.4f} (untuned: {untuned['fitness_all']:.4f}, {untuned['fitness_occupied']:.4f})"
+          + (f"; 'all' rises with the length for {rises} of {len(rows)} candidates" if rises is not None else ""))
     if args.show:
         per = "".join(f" {f'all {x:g} s':>10}" for x in lengths or [])
         print(f"{'gain':>6} {'free_below':>10} {'occ_above':>9} {'all':>7} {'occupied':>8}{per}")
@@ -253,7 +317,10 @@ clamped after every scan), scores each world's map with equation (10), and
 keeps the candidate with the best mean of "fitness all" plus "fitness
 occupied" over the worlds (ties: the first in the search order). With
 --lengths, the maps after each of those simulated seconds are scored and the
-mean over the lengths is maximised (and --show prints "all" at each)."""
+mean over the lengths is maximised (and --show prints "all" at each);
+--objective rising keeps the best of the candidates whose "all" (the mean
+over the worlds) does not fall from one length to the next, so that a longer
+drive does not make the map worse where the model is tuned."""
 
 TUNE_EPILOG = """\
 Record the data with --every 1: the gain weighs scans one control step
@@ -280,6 +347,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lengths", type=float, nargs="+", metavar="S",
                    help="score the map after each of these simulated seconds of every drive and maximise the mean "
                         "over them (default: the map at the end of the drives only)")
+    p.add_argument("--objective", choices=OBJECTIVES, default="sum",
+                   help="sum: the best mean of fitness all + occupied (default); rising: the best of the candidates "
+                        "whose fitness all does not fall from one of --lengths to the next")
     p.set_defaults(func=cmd_tune)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 

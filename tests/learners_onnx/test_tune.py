@@ -168,3 +168,46 @@ def test_lengths_score_the_first_part_of_each_drive_as_a_shorter_drive_would(dat
         _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--lengths", "9", "--quiet")
     with pytest.raises(TuneError, match="at least one control step"):
         tune(d / "m.onnx", ds, lengths_s=[0.004])
+
+
+def test_candidates_fused_together_score_as_one_at_a_time_through_scan_logodds(data, monkeypatch):
+    """tune() fuses many candidates in one pass (score_world) from scan_logodds' steps computed once: every row is,
+    bit for bit, what scan_logodds and a one-candidate pass (score_after) give, in chunks of any size."""
+    import irmap.learners_onnx.tune as tune_mod
+
+    d, ds = data
+    m = load_model(d / "m.onnx")
+    p = m.predict(m.feature_set.compute_many(ds.ir, ds.pose, ds.scan_index, ds.cells, 0.025, m.feature_params))
+    fusion = _Fusion(ds)
+    want = {}
+    for c in candidates(m.class_prior):
+        l, keep, _ = scan_logodds(p, m.class_prior, c)
+        want[c] = fusion.score_after(l, keep, [1.0, 2.0, 3.0])
+    for chunk_bytes in (1, 1 << 31):  # one candidate per pass; all in one
+        monkeypatch.setattr(tune_mod, "_CHUNK_BYTES", chunk_bytes)
+        _, rows = tune(d / "m.onnx", ds, lengths_s=[1.0, 2.0, 3.0])
+        for r in rows:
+            assert np.array_equal(np.array(r["per_world"]), np.array(want[r["params"]]), equal_nan=True)
+    assert len({tuple(np.ravel(v)) for v in want.values()}) > 10  # the candidates differ, so the check can fail
+
+
+def test_the_rising_objective_keeps_the_best_candidate_whose_all_does_not_fall(data, tmp_path, capsys):
+    d, ds = data
+    _, by_sum = tune(d / "m.onnx", ds, lengths_s=[1.0, 2.0, 3.0])
+    best, rows = tune(d / "m.onnx", ds, lengths_s=[1.0, 2.0, 3.0], objective="rising")
+    alls = [a for _, a, _ in rows[0]["by_length"]]
+    assert rows[0]["params"] == best and rows[0]["rising"] and alls == sorted(alls)
+    rising = [r for r in by_sum if r["rising"]]
+    assert rising[0]["params"] == best  # the best score among those that rise
+    assert 0 < len(rising) < len(by_sum)  # some fall on this data, so the objective chooses
+    assert [r["params"] for r in rows[:len(rising)]] == [r["params"] for r in rising]
+    assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(tmp_path / "r.onnx"),
+                "--lengths", "1", "2", "3", "--objective", "rising", "--quiet") == 0
+    assert f"rises with the length for {len(rising)} of {len(rows)}" in capsys.readouterr().out
+    ism = json.loads({p.key: p.value for p in onnx.load(tmp_path / "r.onnx").metadata_props}[ISM_KEY])
+    assert ism["objective"].endswith("does not fall from one length to the next")
+    assert load_model(tmp_path / "r.onnx").ism == best
+    with pytest.raises(TuneError, match="two or more"):
+        _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--objective", "rising", "--quiet")
+    with pytest.raises(TuneError, match="two or more"):
+        tune(d / "m.onnx", ds, lengths_s=[2.0, 2.0], objective="rising")
