@@ -13,13 +13,14 @@ data, the same model outputs and the same candidates:
 
 * **one at a time**: what ``tune`` did before, per candidate
   :func:`~learners_onnx.ism.scan_logodds` over every row, then
-  ``_Fusion.score_after`` (one pass over the scans of each world per
-  candidate);
-* **fused**: what ``tune`` does now, copied from its loop: per world, the
-  steps of ``scan_logodds`` (``finite_p``, ``prior_corrected`` once,
-  ``gained_logodds`` once per gain and clamp, ``kept`` per candidate) into
-  [rows, C] log-odds and masks, in chunks of as many candidates as fit in
-  tune's ``_CHUNK_BYTES``, each chunk through ``_Fusion.score_world`` (one
+  ``_Fusion.score_after``: one pass over the scans of each world per
+  candidate, each scan's terms added with the grid's own
+  :func:`~framework.mapping.occupancy.add_logodds`;
+* **fused**: what ``tune`` does now (``learners_onnx.tune.fused_scores``):
+  per world, the steps of ``scan_logodds`` (``finite_p``, ``prior_corrected``
+  once, ``gained_logodds`` once per gain and clamp, ``kept`` per candidate)
+  into [rows, C] log-odds and masks, in chunks of as many candidates as fit
+  in tune's ``_CHUNK_BYTES``, each chunk through ``_Fusion.score_world`` (one
   pass over the world's scans for the whole chunk).
 
 The dataset is recorded once (``make_dataset`` of ``--world``, ``--duration``
@@ -87,35 +88,11 @@ def one_at_a_time(fusion, p: np.ndarray, prior: float, cands: list, at: list[flo
     return out
 
 
-def chunk_size(n_cands: int, rows: int) -> int:
-    """How many candidates ``irmap tune`` fuses in one pass over a world of ``rows`` rows."""
-    from irmap.learners_onnx.tune import _CHUNK_BYTES
-
-    return max(1, min(n_cands, _CHUNK_BYTES // (5 * rows)))
-
-
 def fused(fusion, p: np.ndarray, prior: float, cands: list, at: list[float], bar) -> list:
-    """The same scores as :func:`one_at_a_time`, as ``tune()`` computes them: its loop, without its ranking."""
-    from irmap.learners_onnx.ism import finite_p, gained_logodds, kept, prior_corrected
+    """The same scores as :func:`one_at_a_time`, as ``tune()`` computes them (``tune.fused_scores``)."""
+    from irmap.learners_onnx.tune import fused_scores
 
-    per_world = [[] for _ in cands]  # [candidate][world][length]
-    for w, (r0, r1, *_) in enumerate(fusion.worlds):
-        chunk = chunk_size(len(cands), r1 - r0)
-        pw, bad = finite_p(p[r0:r1])
-        corrected, gained = prior_corrected(pw, prior), {}
-        for i in range(0, len(cands), chunk):
-            part = cands[i:i + chunk]
-            l = np.empty((r1 - r0, len(part)), np.float32)
-            keep = np.empty((r1 - r0, len(part)), bool)
-            for j, c in enumerate(part):
-                g = (c.gain, c.max_abs_logodds)
-                if g not in gained:
-                    gained[g] = gained_logodds(corrected, c)
-                l[:, j], keep[:, j] = gained[g], kept(pw, bad, c)
-            for j, per in enumerate(fusion.score_world(w, l, keep, at)):
-                per_world[i + j].append(per)
-            bar.update(len(part))
-    return per_world
+    return fused_scores(fusion, p, prior, cands, at, bar.update)
 
 
 def as_array(scores: list) -> np.ndarray:
@@ -153,7 +130,7 @@ def cmd_bench_tune(args: argparse.Namespace) -> Results:
     from irmap.framework.progress import enabled
     from irmap.learners_onnx.contract import load_model
     from irmap.learners_onnx.dataset import make_dataset
-    from irmap.learners_onnx.tune import _CHUNK_BYTES, _Fusion, candidates
+    from irmap.learners_onnx.tune import _CHUNK_BYTES, _Fusion, candidates, chunk_size
 
     _check_args(args)
     (model_name, model_path), = resolve_models([args.model])

@@ -49,7 +49,7 @@ GAINS = (0.05, 0.1, 0.15, 0.3)
 _BATCH = 1 << 18
 #: What the search maximises (tune's docstring): the sum, or the sum among the candidates whose "all" rises.
 OBJECTIVES = ("sum", "rising")
-#: Memory for the log-odds and masks of the candidates fused in one pass (score_many).
+#: Memory for the log-odds (4 bytes) and masks (1) of the candidates fused in one pass (_Fusion.score_world).
 _CHUNK_BYTES = 1 << 31
 
 
@@ -62,11 +62,14 @@ class _Fusion:
 
     The dataset's rows are (scan, cell) pairs with the cell's true label, in
     scan order, world after world; each world's cells are numbered once, and
-    one scan's update is equation (8) on those numbers as the grid's own
-    :func:`~framework.mapping.occupancy.add_logodds` computes it (the terms in
-    float32, the clamp after the scan), its score the grid's
-    :func:`~framework.mapping.occupancy.fitness` (equation 10). Several
-    candidates are fused in one pass over a world's scans (:meth:`score_world`).
+    one scan's update is equation (8) on those numbers, its score the grid's
+    :func:`~framework.mapping.occupancy.fitness` (equation 10).
+    :meth:`score_after` fuses one candidate with the grid's own
+    :func:`~framework.mapping.occupancy.add_logodds`; :meth:`score_world`, what
+    ``tune()`` uses, fuses many candidates in one pass over a world's scans,
+    with the same float32 terms and the clamp after each scan, so the same maps
+    bit for bit (the tests check the one against the other, and
+    ``irmap bench tune`` times them).
     """
 
     def __init__(self, ds: Dataset, clamp: tuple[float, float] = DEFAULT_CLAMP):
@@ -104,18 +107,37 @@ class _Fusion:
     def score_after(self, l: np.ndarray, keep: np.ndarray, lengths_s) -> list[list[tuple[float, float]]]:
         """Per world, per length in ``lengths_s`` (ascending): the scores of the map after that many simulated seconds
         (the scans of the world's first ``round(S / STEP_S)`` control steps; the dataset must be ``--every 1``)."""
-        return [self.score_world(w, l[r0:r1, None], keep[r0:r1, None], lengths_s)[0]
-                for w, (r0, r1, *_) in enumerate(self.worlds)]
+        limits = _limits(lengths_s)
+        out = []
+        for r0, _, flat, truth, bounds, ordinals in self.worlds:
+            acc = np.zeros(len(truth), np.float32)
+            seen = np.zeros(len(truth), bool)
+            per, at = [], 0
+            for a, b, n in zip(bounds[:-1] + r0, bounds[1:] + r0, ordinals):
+                while at < len(limits) and n >= limits[at]:
+                    per.append(self._scores(acc, seen, truth))
+                    at += 1
+                k = keep[a:b]
+                idx = flat[a - r0:b - r0][k]
+                if len(idx):
+                    add_logodds(acc, idx, l[a:b][k], self.clamp)
+                    seen[idx] = True
+            per += [self._scores(acc, seen, truth)] * (len(limits) - at)
+            out.append(per)
+        return out
 
     def score_world(self, w: int, l: np.ndarray, keep: np.ndarray, lengths_s) -> list[list[tuple[float, float]]]:
         """World ``w``'s scores (as :meth:`score_after`'s) for C candidates at once, in one pass over its scans:
-        ``l`` and ``keep`` are [rows of the world, C]; per candidate, per length. The same maps as C passes, bit
-        for bit: a row left out adds 0.0 to its cell, which changes no float32 value and no clamp, and does not mark
-        the cell observed."""
+        ``l`` (float32) and ``keep`` are [rows of the world, C], ``l`` 0 where ``keep`` is False (as
+        :func:`~learners_onnx.ism.scan_logodds` gives it); per candidate, per length. The same maps as C passes of
+        :meth:`score_after`, bit for bit: a row left out adds 0.0 to its cell, which changes no float32 value and
+        no clamp, and does not mark the cell observed."""
+        if l.dtype != np.float32:
+            raise TypeError(f"score_world adds float32 terms, as the grid does; got {l.dtype}")
         _, _, flat, truth, bounds, ordinals = self.worlds[w]
-        limits = [math.inf if not math.isfinite(s) else int(round(s / STEP_S)) for s in lengths_s]
+        limits = _limits(lengths_s)
         n_cand = l.shape[1]
-        lk = np.where(keep, l, np.float32(0.0)).astype(np.float32, copy=False)
+        lk = l
         lo, hi = np.float32(self.clamp[0]), np.float32(self.clamp[1])
         acc = np.zeros((len(truth), n_cand), np.float32)  # a cell's candidates side by side: one gather per scan
         seen = np.zeros((len(truth), n_cand), bool)
@@ -137,6 +159,43 @@ class _Fusion:
     def _scores(acc: np.ndarray, seen: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
         p, t = probability(acc[seen]), truth[seen]
         return fitness(p, t), fitness(p[t], t[t])
+
+
+def chunk_size(n_cands: int, rows: int) -> int:
+    """How many candidates :func:`fused_scores` fuses in one pass over a world of ``rows`` rows."""
+    return max(1, min(n_cands, _CHUNK_BYTES // (5 * rows)))
+
+
+def fused_scores(fusion: _Fusion, p: np.ndarray, prior: float | None, cands: list[IsmParams], lengths_s,
+                 done=lambda n: None) -> list[list[list[tuple[float, float]]]]:
+    """Every candidate's scores, [candidate][world][length], from P(occupied) ``p`` of every row: what
+    :func:`scan_logodds` and :meth:`_Fusion.score_after` give per candidate, computed as ``tune()`` does, each step
+    of scan_logodds once per world (the gain's once per gain) and the candidates fused in chunks of as many as
+    fit in about :data:`_CHUNK_BYTES` (``irmap bench tune`` times the two ways). ``done(n)``: n more maps scored."""
+    per_world = [[] for _ in cands]
+    for w, (r0, r1, *_) in enumerate(fusion.worlds):
+        chunk = chunk_size(len(cands), r1 - r0)
+        pw, bad = finite_p(p[r0:r1])
+        corrected, gained = prior_corrected(pw, prior), {}
+        for i in range(0, len(cands), chunk):
+            part = cands[i:i + chunk]
+            l = np.empty((r1 - r0, len(part)), np.float32)
+            keep = np.empty((r1 - r0, len(part)), bool)
+            for j, c in enumerate(part):
+                g = (c.gain, c.max_abs_logodds)
+                if g not in gained:
+                    gained[g] = gained_logodds(corrected, c)
+                keep[:, j] = kept(pw, bad, c)
+                l[:, j] = np.where(keep[:, j], gained[g], np.float32(0.0))  # scan_logodds' 0 outside the kept
+            for j, per in enumerate(fusion.score_world(w, l, keep, lengths_s)):
+                per_world[i + j].append(per)
+            done(len(part))
+    return per_world
+
+
+def _limits(lengths_s) -> list[float]:
+    """Each length in control steps (inf: the end of the drives)."""
+    return [math.inf if not math.isfinite(s) else int(round(s / STEP_S)) for s in lengths_s]
 
 
 def _finite_mean(values: list[float]) -> float:
@@ -186,6 +245,7 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: li
             raise TuneError(f"lengths {lengths_s}: give at least one, each at least one control step ({STEP_S:g} s)")
     res = float(ds.meta.get("resolution", PAPER_RESOLUTION))
     m = load_model(model_path, resolution=res)
+    fusion = _Fusion(ds)  # refuses data out of scan order before the long part, the model on every row
     p = np.empty(len(ds.cells), np.float32)
     for a in range(0, len(ds.cells), _BATCH):
         scans = ds.scan_index[a:a + _BATCH]
@@ -193,36 +253,19 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: li
         x = m.feature_set.compute_many(ds.ir[s0:s1], ds.pose[s0:s1], scans - s0, ds.cells[a:a + _BATCH], res,
                                        m.feature_params)
         p[a:a + _BATCH] = m.predict(x)
-    fusion = _Fusion(ds)
     cands = candidates(m.class_prior)
     at = lengths_s or [math.inf]  # none: the map at the end of the drives only
-    per_world = [[] for _ in cands]  # [candidate][world][length]
-    with tqdm(total=len(cands) * len(fusion.worlds), desc=f"tune {model_path.name}", unit="candidate",
+    with tqdm(total=len(cands) * len(fusion.worlds), desc=f"tune {model_path.name}", unit="map",
               disable=not progress) as bar:
-        for w, (r0, r1, *_) in enumerate(fusion.worlds):
-            # as many candidates fused together as fit in about _CHUNK_BYTES of log-odds and masks
-            chunk = max(1, min(len(cands), _CHUNK_BYTES // (5 * (r1 - r0))))
-            pw, bad = finite_p(p[r0:r1])
-            corrected, gained = prior_corrected(pw, m.class_prior), {}
-            for i in range(0, len(cands), chunk):
-                part = cands[i:i + chunk]
-                l = np.empty((r1 - r0, len(part)), np.float32)
-                keep = np.empty((r1 - r0, len(part)), bool)
-                for j, c in enumerate(part):  # scan_logodds(p, prior, c), each step computed once
-                    g = (c.gain, c.max_abs_logodds)
-                    if g not in gained:
-                        gained[g] = gained_logodds(corrected, c)
-                    l[:, j], keep[:, j] = gained[g], kept(pw, bad, c)  # score_world zeroes the rows not kept
-                for j, per in enumerate(fusion.score_world(w, l, keep, at)):
-                    per_world[i + j].append(per)
-                bar.update(len(part))
+        per_world = fused_scores(fusion, p, m.class_prior, cands, at, bar.update)
     rows = []
     for c, pw in zip(cands, per_world):
         by_length = [(s, *(_finite_mean([w[j][k] for w in pw]) for k in (0, 1))) for j, s in enumerate(at)]
         fa, fo = (float(np.mean([b[k] for b in by_length])) for k in (1, 2))
         score = fa + fo if np.isfinite(fa + fo) else -np.inf
         alls = [b[1] for b in by_length]
-        rising = bool(np.all(np.isfinite(alls))) and all(b >= a for a, b in zip(alls, alls[1:]))
+        rising = (bool(np.all(np.isfinite(alls))) and np.isfinite(score)
+                  and all(b >= a for a, b in zip(alls, alls[1:])))
         rows.append({"params": c, "score": score, "fitness_all": fa, "fitness_occupied": fo, "per_world": pw,
                      "rising": rising, **({"by_length": by_length} if lengths_s else {})})
     # best first; "rising": the candidates that rise before the others; ties keep the search order
@@ -234,8 +277,9 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: li
                         + (f" after {lengths_s[0]:g} s (give longer --lengths)" if lengths_s else
                            " (record longer drives with `irmap dataset --duration`)"))
     if objective == "rising" and not rows[0]["rising"]:
-        raise TuneError(f"no candidate's mean fitness all rises from one of the lengths {lengths_s} s to the next on "
-                        "this data: tune with --objective sum, or on more worlds")
+        raise TuneError(f"every candidate's mean fitness all falls somewhere from one of the lengths "
+                        f"{', '.join(f'{x:g}' for x in lengths_s)} s to the next on this data: tune with "
+                        "--objective sum, or on more worlds")
     return rows[0]["params"], rows
 
 
@@ -293,7 +337,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(f"{out}: tuned on {worlds} ({ds.n_scans} scans): gain {best.gain:g}, {zone}; "
           f"fitness all {top['fitness_all']:.4f}, occupied "
           f"{top['fitness_occupied']:.4f} (untuned: {untuned['fitness_all']:.4f}, {untuned['fitness_occupied']:.4f})"
-          + (f"; 'all' rises with the length for {rises} of {len(rows)} candidates" if rises is not None else ""))
+          + (f"; 'all' does not fall with the length for {rises} of {len(rows)} candidates" if rises is not None else ""))
     if args.show:
         per = "".join(f" {f'all {x:g} s':>10}" for x in lengths or [])
         print(f"{'gain':>6} {'free_below':>10} {'occ_above':>9} {'all':>7} {'occupied':>8}{per}")

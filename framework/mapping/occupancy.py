@@ -68,8 +68,10 @@ def add_logodds(logodds: np.ndarray, index, l, clamp: tuple[float, float] = DEFA
     terms (np.add.at, not fancy-index assignment, which would keep only the
     last); the clamp is applied once after all of them, so the result does not
     depend on the order of the terms. The grid (:meth:`TiledGrid.integrate`)
-    and ``irmap tune``'s dense fusion both fuse with it, so what is tuned is
-    what the grid computes.
+    and ``irmap tune``'s reference fusion (``_Fusion.score_after``) both fuse
+    with it; tune's search fuses many candidates at once with the same float32
+    terms and clamp (``_Fusion.score_world``, tested against the reference bit
+    for bit), so what is tuned is what the grid computes.
     """
     np.add.at(logodds, index, l)
     if logodds.size <= _CLIP_WHOLE:

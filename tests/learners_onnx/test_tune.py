@@ -203,7 +203,7 @@ def test_the_rising_objective_keeps_the_best_candidate_whose_all_does_not_fall(d
     assert [r["params"] for r in rows[:len(rising)]] == [r["params"] for r in rising]
     assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(tmp_path / "r.onnx"),
                 "--lengths", "1", "2", "3", "--objective", "rising", "--quiet") == 0
-    assert f"rises with the length for {len(rising)} of {len(rows)}" in capsys.readouterr().out
+    assert f"does not fall with the length for {len(rising)} of {len(rows)}" in capsys.readouterr().out
     ism = json.loads({p.key: p.value for p in onnx.load(tmp_path / "r.onnx").metadata_props}[ISM_KEY])
     assert ism["objective"].endswith("does not fall from one length to the next")
     assert load_model(tmp_path / "r.onnx").ism == best
@@ -211,3 +211,38 @@ def test_the_rising_objective_keeps_the_best_candidate_whose_all_does_not_fall(d
         _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--objective", "rising", "--quiet")
     with pytest.raises(TuneError, match="two or more"):
         tune(d / "m.onnx", ds, lengths_s=[2.0, 2.0], objective="rising")
+
+
+@pytest.mark.parametrize("clip_whole", [0, 1 << 30], ids=["clip-touched-cells", "clip-whole-array"])
+def test_one_pass_for_many_candidates_is_the_grids_fusion_per_candidate_bit_for_bit(data, monkeypatch, clip_whole):
+    """score_world (many candidates, one pass) against score_after (one candidate, the grid's add_logodds), with
+    terms large enough that the clamp is hit and rows left out, at several lengths."""
+    d, ds = data
+    monkeypatch.setattr(occupancy, "_CLIP_WHOLE", clip_whole)
+    rng = np.random.default_rng(2)
+    n = len(ds.cells)
+    keep = rng.random((n, 3)) > 0.3
+    l = np.where(keep, rng.normal(0, 2.0, (n, 3)), 0.0).astype(np.float32)
+    fusion = _Fusion(ds)
+    (r0, r1, *_), = fusion.worlds
+    many = fusion.score_world(0, l[r0:r1], keep[r0:r1], [0.5, 1.5, 3.0])
+    for c in range(3):
+        (one,) = fusion.score_after(l[:, c], keep[:, c], [0.5, 1.5, 3.0])
+        assert np.array_equal(np.array(many[c]), np.array(one), equal_nan=True)
+    assert len({tuple(np.ravel(m)) for m in many}) == 3
+    with pytest.raises(TypeError, match="float32"):
+        fusion.score_world(0, l[r0:r1].astype(np.float64), keep[r0:r1], [3.0])
+
+
+def test_data_out_of_scan_order_or_with_a_cell_twice_in_a_scan_is_refused(data):
+    from dataclasses import replace
+
+    _, ds = data
+    back = np.arange(len(ds.cells))[::-1]
+    with pytest.raises(TuneError, match="not in scan order"):
+        _Fusion(replace(ds, scan_index=ds.scan_index[back], cells=ds.cells[back], labels=ds.labels[back]))
+    cells = ds.cells.copy()
+    cells[1] = cells[0]  # rows 0 and 1 are the first scan's
+    assert ds.scan_index[0] == ds.scan_index[1]
+    with pytest.raises(TuneError, match="lists a cell twice"):
+        _Fusion(replace(ds, cells=cells))
