@@ -179,15 +179,16 @@ def fused_scores(fusion: _Fusion, p: np.ndarray, prior: float | None, cands: lis
         corrected, gained = prior_corrected(pw, prior), {}
         for i in range(0, len(cands), chunk):
             part = cands[i:i + chunk]
-            l = np.empty((r1 - r0, len(part)), np.float32)
-            keep = np.empty((r1 - r0, len(part)), bool)
+            # one candidate's row written at a time, contiguous; score_world reads the [rows, C] view of them
+            l = np.empty((len(part), r1 - r0), np.float32)
+            keep = np.empty((len(part), r1 - r0), bool)
             for j, c in enumerate(part):
                 g = (c.gain, c.max_abs_logodds)
                 if g not in gained:
                     gained[g] = gained_logodds(corrected, c)
-                keep[:, j] = kept(pw, bad, c)
-                l[:, j] = np.where(keep[:, j], gained[g], np.float32(0.0))  # scan_logodds' 0 outside the kept
-            for j, per in enumerate(fusion.score_world(w, l, keep, lengths_s)):
+                keep[j] = kept(pw, bad, c)
+                l[j] = np.where(keep[j], gained[g], np.float32(0.0))  # scan_logodds' 0 outside the kept
+            for j, per in enumerate(fusion.score_world(w, l.T, keep.T, lengths_s)):
                 per_world[i + j].append(per)
             done(len(part))
     return per_world
