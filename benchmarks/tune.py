@@ -60,22 +60,6 @@ DEFAULT_ROUNDS = 3
 PATHS = ("one at a time", "fused")
 
 
-def model_outputs(model, ds) -> np.ndarray:
-    """P(occupied) float32[N] of every row of ``ds``, computed as ``irmap tune`` computes it (in batches)."""
-    from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
-    from irmap.learners_onnx.tune import _BATCH
-
-    res = float(ds.meta.get("resolution", PAPER_RESOLUTION))
-    p = np.empty(len(ds.cells), np.float32)
-    for a in range(0, len(ds.cells), _BATCH):
-        scans = ds.scan_index[a:a + _BATCH]
-        s0, s1 = int(scans.min()), int(scans.max()) + 1
-        x = model.feature_set.compute_many(ds.ir[s0:s1], ds.pose[s0:s1], scans - s0, ds.cells[a:a + _BATCH], res,
-                                           model.feature_params)
-        p[a:a + _BATCH] = model.predict(x)
-    return p
-
-
 def one_at_a_time(fusion, p: np.ndarray, prior: float, cands: list, at: list[float], bar) -> list:
     """Per candidate, per world, per length: (fitness all, fitness occupied), one candidate a pass."""
     from irmap.learners_onnx.ism import scan_logodds
@@ -130,7 +114,7 @@ def cmd_bench_tune(args: argparse.Namespace) -> Results:
     from irmap.framework.progress import enabled
     from irmap.learners_onnx.contract import load_model
     from irmap.learners_onnx.dataset import make_dataset
-    from irmap.learners_onnx.tune import _CHUNK_BYTES, _Fusion, candidates, chunk_size
+    from irmap.learners_onnx.tune import _CHUNK_BYTES, _Fusion, candidates, chunk_size, model_outputs
 
     _check_args(args)
     (model_name, model_path), = resolve_models([args.model])
@@ -148,7 +132,7 @@ def cmd_bench_tune(args: argparse.Namespace) -> Results:
     ds = make_dataset([world_path], duration_s=args.duration, seed=args.seed, every=1,
                       resolution=PAPER_RESOLUTION, progress=enabled(args.quiet))
     t0 = time.perf_counter()
-    p = model_outputs(model, ds)
+    p = model_outputs(model, ds, PAPER_RESOLUTION)
     predict_s = time.perf_counter() - t0
     fusion = _Fusion(ds)
 

@@ -137,7 +137,6 @@ class _Fusion:
         _, _, flat, truth, bounds, ordinals = self.worlds[w]
         limits = _limits(lengths_s)
         n_cand = l.shape[1]
-        lk = l
         lo, hi = np.float32(self.clamp[0]), np.float32(self.clamp[1])
         acc = np.zeros((len(truth), n_cand), np.float32)  # a cell's candidates side by side: one gather per scan
         seen = np.zeros((len(truth), n_cand), bool)
@@ -149,7 +148,7 @@ class _Fusion:
                     per[c].append(self._scores(acc[:, c], seen[:, c], truth))
                 at += 1
             idx = flat[a:b]
-            acc[idx] = np.clip(acc[idx] + lk[a:b], lo, hi)
+            acc[idx] = np.clip(acc[idx] + l[a:b], lo, hi)
             seen[idx] |= keep[a:b]
         for c in range(n_cand):
             per[c] += [self._scores(acc[:, c], seen[:, c], truth)] * (len(limits) - at)
@@ -159,6 +158,18 @@ class _Fusion:
     def _scores(acc: np.ndarray, seen: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
         p, t = probability(acc[seen]), truth[seen]
         return fitness(p, t), fitness(p[t], t[t])
+
+
+def model_outputs(model, ds: Dataset, resolution: float) -> np.ndarray:
+    """The model's P(occupied), float32[N], on every row of ``ds``, in batches of :data:`_BATCH` rows."""
+    p = np.empty(len(ds.cells), np.float32)
+    for a in range(0, len(ds.cells), _BATCH):
+        scans = ds.scan_index[a:a + _BATCH]
+        s0, s1 = int(scans.min()), int(scans.max()) + 1  # only this batch's scans: their frames are computed per call
+        x = model.feature_set.compute_many(ds.ir[s0:s1], ds.pose[s0:s1], scans - s0, ds.cells[a:a + _BATCH],
+                                           resolution, model.feature_params)
+        p[a:a + _BATCH] = model.predict(x)
+    return p
 
 
 def chunk_size(n_cands: int, rows: int) -> int:
@@ -237,7 +248,8 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: li
     if objective not in OBJECTIVES:
         raise TuneError(f"objective {objective!r}: give one of {', '.join(OBJECTIVES)}")
     if objective == "rising" and (lengths_s is None or len(set(lengths_s)) < 2):
-        raise TuneError("the objective 'rising' compares the maps after several lengths: give two or more --lengths")
+        raise TuneError("the objective 'rising' compares the maps after several lengths: give two or more "
+                        "--lengths, e.g. --lengths 60 120 300")
     if lengths_s is not None:
         lengths_s = sorted(set(float(x) for x in lengths_s))
         if int(ds.meta.get("every", 1)) != 1:
@@ -247,13 +259,7 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: li
     res = float(ds.meta.get("resolution", PAPER_RESOLUTION))
     m = load_model(model_path, resolution=res)
     fusion = _Fusion(ds)  # refuses data out of scan order before the long part, the model on every row
-    p = np.empty(len(ds.cells), np.float32)
-    for a in range(0, len(ds.cells), _BATCH):
-        scans = ds.scan_index[a:a + _BATCH]
-        s0, s1 = int(scans.min()), int(scans.max()) + 1  # only this batch's scans: their frames are computed per call
-        x = m.feature_set.compute_many(ds.ir[s0:s1], ds.pose[s0:s1], scans - s0, ds.cells[a:a + _BATCH], res,
-                                       m.feature_params)
-        p[a:a + _BATCH] = m.predict(x)
+    p = model_outputs(m, ds, res)
     cands = candidates(m.class_prior)
     at = lengths_s or [math.inf]  # none: the map at the end of the drives only
     with tqdm(total=len(cands) * len(fusion.worlds), desc=f"tune {model_path.name}", unit="map",
@@ -315,9 +321,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
                         f"the drives of {args.data} (or record longer ones with `irmap dataset --duration`)")
     from irmap.framework.progress import enabled
 
-    if args.objective == "rising" and (not lengths or len(lengths) < 2):
-        raise TuneError("--objective rising compares the maps after several lengths: give two or more, "
-                        "e.g. --lengths 60 120 300")
     best, rows = tune(args.model, ds, progress=enabled(args.quiet), lengths_s=lengths, objective=args.objective)
     top = rows[0]
     worlds = ",".join(w["name"] for w in ds.meta.get("worlds", []))
