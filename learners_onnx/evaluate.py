@@ -92,7 +92,8 @@ def session_stages(given: list[str] | None, models: list[str]):
 
 
 #: streams of the classic model's halves of evidence (plugins/classic.py, ``evidence``), by stream name
-CLASSIC_HALVES = {"classic_hits": "hits", "classic_free": "free"}
+CLASSIC_HALVES = {"classic_hits": "hits", "classic_free": "free", "classic_hits_n": "hits_n",
+                  "classic_hits_x": "hits_x", "classic_hits_y": "hits_y"}
 
 
 def stage_halves(stages) -> list[str]:
