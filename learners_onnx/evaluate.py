@@ -92,8 +92,7 @@ def session_stages(given: list[str] | None, models: list[str]):
 
 
 #: streams of the classic model's halves of evidence (plugins/classic.py, ``evidence``), by stream name
-CLASSIC_HALVES = {"classic_hits": "hits", "classic_free": "free", "classic_hits_n": "hits_n",
-                  "classic_hits_x": "hits_x", "classic_hits_y": "hits_y"}
+CLASSIC_HALVES = {"classic_hits": "hits", "classic_free": "free"}
 
 
 def stage_halves(stages) -> list[str]:

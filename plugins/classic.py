@@ -41,9 +41,8 @@ class Config(BaseModel):
     #: range model JSON of ``irmap calibrate`` (docs/calibration.md); None: invert the lookup table
     range_model: RangeModelFile | None = None
     #: which cells its patches hold: ``both`` (the model), or one half of its evidence, ``hits`` (the cells
-    #: where a beam ended) or ``free`` (those it crossed), or where in its cell each beam ended, ``hits_n``,
-    #: ``hits_x``, ``hits_y`` (plugins/classic_ism.py): inputs for a map stage that reads them apart
-    evidence: Literal["both", "hits", "free", "hits_n", "hits_x", "hits_y"] = "both"
+    #: where a beam ended) or ``free`` (those it crossed): inputs for a map stage that reads them apart
+    evidence: Literal["both", "hits", "free"] = "both"
 
 
 def build_ism(cfg: Config, robot: RobotDescription | None = None):

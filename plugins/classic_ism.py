@@ -87,17 +87,8 @@ _MIN_SEGMENT = 1e-9
 _MIN_HIT = 1e-6
 
 
-#: Log-odds of one hit in the sub-cell channels (``hits_n``, ``hits_x``, ``hits_y``): small, so that the grid's
-#: clamp (10) is reached only after 100 hits of a cell, not 12 as with L_OCC, and a 300 s drive's count and
-#: mean end point survive in the map
-L_SUB = 0.1
-#: what a classic node may publish (its config's ``evidence``), for map stages that read the parts apart:
-#: ``both`` (the model), its halves ``hits`` and ``free``, and where in its cell each beam ended:
-#: ``hits_n`` (L_SUB per scan that ends a beam in the cell), ``hits_x`` and ``hits_y`` (L_SUB (2 f - 1), f the
-#: end point's place across the cell along x or y, 0 at its low edge and 1 at its high one)
-EVIDENCE = ("both", "hits", "free", "hits_n", "hits_x", "hits_y")
-#: the sub-cell channels: one row per cell where a beam of the scan ended
-SUB_CELL = ("hits_n", "hits_x", "hits_y")
+#: the halves of the evidence a classic node may publish (its config's ``evidence``): map stages read them apart
+EVIDENCE = ("both", "hits", "free")
 
 class ClassicISM:
     """Inverse sensor model of a robot's IR beams (its description's), one ray each.
@@ -182,8 +173,6 @@ class ClassicISM:
             out["max_sigma"] = self.max_sigma
         if self.evidence != "both":  # the model's own hash stays what it was
             out["evidence"] = self.evidence
-        if self.evidence in SUB_CELL:
-            out["l_sub"] = L_SUB
         return out
 
     def ranges(self, ir) -> np.ndarray:
@@ -218,8 +207,6 @@ class ClassicISM:
         last = seg_end == length[:, None]  # the segment that holds the range end
         occ = last & informative[:, None]
         valid = cells[..., 0] != np.iinfo(np.int64).min
-        if self.evidence in SUB_CELL:
-            return self._sub_cell(start, u, length, cells, occ & valid)
         l = np.where(occ, self.l_occ, self.l_free)[valid]
         cells = cells[valid]
         if not len(cells):
@@ -233,24 +220,6 @@ class ClassicISM:
             keep = ls > 0 if self.evidence == "hits" else ls < 0
             cs, ls = cs[keep], ls[keep]
         return cs.astype(np.int32), ls.astype(np.float32)
-
-    def _sub_cell(self, start, u, length, cells, hit) -> tuple[np.ndarray, np.ndarray]:
-        """The sub-cell channel's patch: per cell where a beam ended (``hit`` [B, S]), L_SUB (``hits_n``) or
-        L_SUB (2 f - 1) along x or y, f the mean over the scan's beams that ended there of the end point's
-        place across the cell."""
-        b, s = np.nonzero(hit)
-        if not len(b):
-            return np.zeros((0, 2), np.int32), np.zeros(0, np.float32)
-        ij = cells[b, s]
-        cs, inverse = np.unique(ij, axis=0, return_inverse=True)
-        inverse = inverse.reshape(-1)
-        if self.evidence == "hits_n":
-            return cs.astype(np.int32), np.full(len(cs), L_SUB, np.float32)
-        axis = 0 if self.evidence == "hits_x" else 1  # x is along a cell's columns j, y along its rows i
-        end = start[b, axis] + u[b, axis] * length[b]
-        f = np.clip(end / self.resolution - ij[:, 1 - axis], 0.0, 1.0)
-        mean = np.bincount(inverse, weights=f, minlength=len(cs)) / np.bincount(inverse, minlength=len(cs))
-        return cs.astype(np.int32), (L_SUB * (2.0 * mean - 1.0)).astype(np.float32)
 
     def _traverse(self, start, u, length):
         """Exact grid traversal of rays start + t u, t in [0, length], all beams at once.

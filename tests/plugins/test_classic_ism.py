@@ -12,8 +12,7 @@ import pytest
 
 from irmap.framework.messages import IsmPatch
 from irmap.plugins.classic import Config, build_ism
-from irmap.plugins.classic_ism import (CLEAR_RANGE, INFORMATIVE_RANGE, L_FREE, L_OCC, L_SUB, MAX_RANGE_SIGMA,
-                                       ClassicISM)
+from irmap.plugins.classic_ism import CLEAR_RANGE, INFORMATIVE_RANGE, L_FREE, L_OCC, MAX_RANGE_SIGMA, ClassicISM
 from irmap.framework.mapping.range_model import load_range_model
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.robot import shipped_robot
@@ -227,27 +226,5 @@ def test_the_halves_of_the_evidence_split_the_patch_and_leave_the_models_hash(tm
     assert h_both != h_hits
     assert json.loads(json.dumps(ClassicISM().params())).keys() == {"l_occ", "l_free", "informative_range",
                                                                       "clear_range"}
-    with pytest.raises(pydantic.ValidationError, match="'both', 'hits', 'free', 'hits_n', 'hits_x' or 'hits_y'"):
+    with pytest.raises(pydantic.ValidationError, match="'both', 'hits' or 'free'"):
         Config(evidence="all")
-
-
-def test_the_sub_cell_channels_say_where_in_its_cell_each_beam_ended():
-    """``hits_n``, ``hits_x`` and ``hits_y`` hold the cells of ``hits``, with L_SUB per scan and L_SUB (2 f - 1), f
-    the end point's place across its cell, worked out here from each beam's ray and inverted range; their model
-    hashes differ from each other's and the model's."""
-    ir = np.full(9, FAR, np.float32)
-    ir[[2, 3, 6]] = [value_at(0.04), value_at(0.05), value_at(0.03)]
-    hits = as_dict(*ClassicISM(evidence="hits").patch(ir, POSE))
-    n, x, y = (as_dict(*ClassicISM(evidence=e).patch(ir, POSE)) for e in ("hits_n", "hits_x", "hits_y"))
-    assert set(n) == set(x) == set(y) == set(hits) and len(hits) == 3
-    assert all(v == pytest.approx(L_SUB) for v in n.values())
-    for k in (2, 3, 6):
-        start, u = sensor_ray(POSE, k)
-        end = start + u * float(K3.range_from_value(ir[k]))
-        cell = cell_of(end)
-        assert x[cell] == pytest.approx(L_SUB * (2 * (end[0] / RES - cell[1]) - 1), abs=1e-6)
-        assert y[cell] == pytest.approx(L_SUB * (2 * (end[1] / RES - cell[0]) - 1), abs=1e-6)
-    assert len({v for v in x.values()}) == 3  # not one value for every cell
-    hashes = {build_ism(Config(evidence=e))[1] for e in ("both", "hits", "hits_n", "hits_x", "hits_y")}
-    assert len(hashes) == 5
-    assert not ClassicISM(evidence="hits_x").patch(np.full(9, FAR, np.float32), POSE)[0].size  # nothing in range
