@@ -62,12 +62,15 @@ DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
 #: where "all" loses, per map (``error_split``): 1 - fitness_all = free_error + occupied_error
 DIAGNOSTICS = ("free_error", "occupied_error", "boundary_error", "free_called_occupied", "occupied_called_free",
-               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied", "same_cells_all")
+               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied", "same_cells_all",
+               *("classic_cells_all", "classic_cells_occupied", "beyond_classic_share", "beyond_classic_all"))
+#: the like-for-like columns (``classic_cells``): a stream against the classic model on the cells both observed
+LIKE_FOR_LIKE = DIAGNOSTICS[-4:]
 #: an occupied cell a surface covers less than this fraction of is "grazed" (``error_split``): the truth calls it
 #: occupied (any positive overlap), and the surface lies less than 2.5 mm into a 25 mm cell
 GRAZED = 0.10
 #: the version of the scores a run's scores.json holds: a run scored by another is scored again from its maps
-SCORER_VERSION = 5
+SCORER_VERSION = 6
 #: the issue's goals (#13) the table is checked against: at GOAL_LENGTH_S, in-world and arena-wide
 GOAL_LENGTH_S = 300.0
 GOALS = {"fitness_all": 0.98, "fitness_occupied": 0.97, "arena_all": 0.96}
@@ -267,6 +270,23 @@ def same_cells_all(dense, first: np.ndarray, truth) -> float:
     return fitness(probability(np.asarray(dense.logodds)[first[:, 0] - i0, first[:, 1] - j0]), truth.lookup(first))
 
 
+def classic_cells(dense, classic, truth) -> dict[str, float]:
+    """Like for like with the classic model (``classic``, its map of the same drive and length): equation (10)
+    "all" and "occupied" of ``dense`` over the cells inside the world that both maps observed; the share of the
+    cells ``dense`` observed that classic did not, and "all" over those. A stream that decides more cells than
+    classic is scored on them too in "all"; these say whether it is behind on classic's cells or on its own."""
+    from irmap.framework.mapping.occupancy import fitness, probability
+    from irmap.learners_onnx.evaluate import on_truth_lattice
+
+    l, seen = on_truth_lattice(dense.logodds, dense.observed, dense.origin, dense.resolution, truth)
+    _, ref = on_truth_lattice(classic.logodds, classic.observed, classic.origin, classic.resolution, truth)
+    p, y = probability(l), truth.occupied
+    both, beyond = seen & ref, seen & ~ref
+    return {"classic_cells_all": fitness(p[both], y[both]), "classic_cells_occupied": fitness(p[both & y], y[both & y]),
+            "beyond_classic_share": float(beyond.sum() / seen.sum()) if seen.any() else float("nan"),
+            "beyond_classic_all": fitness(p[beyond], y[beyond])}
+
+
 def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list[float]) -> dict:
     """Every stream's scores at every length: {stream: {"<length>": {column: value}}}. Each map is read once,
     the world's ground truth made once."""
@@ -276,14 +296,19 @@ def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list
     world = load_world(world_path)
     truth = cover = None
     out: dict = {}
+
+    def read(stream: str, t: float):
+        npz = run_dir / "maps" / f"after_{scans_of(t)}" / f"{stream}.npz"
+        if not npz.exists():
+            raise ProtocolError(f"{npz} is missing: the run did not reach {t:g} s", [f"see {run_dir / 'logs'}"])
+        return load_npz(npz)
+
+    classic = {t: read("classic", t) for t in lengths} if "classic" in streams else {}
     for stream in streams:
         out[stream] = {}
         first = None
         for t in lengths:
-            npz = run_dir / "maps" / f"after_{scans_of(t)}" / f"{stream}.npz"
-            if not npz.exists():
-                raise ProtocolError(f"{npz} is missing: the run did not reach {t:g} s", [f"see {run_dir / 'logs'}"])
-            dense = load_npz(npz)
+            dense = classic[t] if stream == "classic" else read(stream, t)
             if truth is None:
                 truth = ground_truth(world, dense.resolution)
                 cover = cell_coverage(world, truth)
@@ -294,6 +319,7 @@ def score_run(run_dir: Path, world_path: Path, streams: list[str], lengths: list
                 cells = dense_cells(dense.observed, dense.origin, dense.resolution)
                 first = cells[np.asarray(truth.inside(cells), dtype=bool).reshape(-1)]
             s["same_cells_all"] = same_cells_all(dense, first, truth)
+            s.update(classic_cells(dense, classic[t], truth) if classic else dict.fromkeys(LIKE_FOR_LIKE, math.nan))
             out[stream][f"{t:g}"] = {k: s[k] for k in (*COLUMNS, *DIAGNOSTICS, "cells_scored")}
     return out
 
@@ -351,6 +377,10 @@ def verdicts(agg: dict, streams: list[str], lengths: list[float]) -> list[str]:
     ahead = all(agg[best][f"{t:g}"][c]["mean"] > agg["classic"][f"{t:g}"][c]["mean"]
                 for t in lengths for c in ("fitness_all", "fitness_occupied"))
     lines.append(f"- ahead of the classic model in both columns at every length: {'yes' if ahead else 'no'}")
+    like = all(agg[best][f"{t:g}"][f"classic_cells_{c}"]["mean"] > agg["classic"][f"{t:g}"][f"fitness_{c}"]["mean"]
+               for t in lengths for c in ("all", "occupied"))
+    lines.append(f"- and on the cells the classic model observed, in both columns at every length: "
+                 f"{'yes' if like else 'no'}")
     for col, goal in GOALS.items():
         v = agg[best][at][col]["mean"]
         lines.append(f"- {col} at {at} s >= {goal}: {'yes' if v >= goal else 'no'} ({v:.4f})")
@@ -384,12 +414,32 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
              "| stream | length s | free error | occupied error | boundary | free called occupied | "
              "occupied called free | coverage | grazed | grazed's error | grazed called occupied | all, same cells |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def means(c: dict, keys) -> str:
+        return " | ".join(f"{c[k]['mean']:.4f}" if math.isfinite(c[k]["mean"]) else "n/a" for k in keys)
+
     for s in streams:
         for t in lengths:
-            c = agg[s][f"{t:g}"]
-            lines.append(f"| {s} | {t:g} | " + " | ".join(
-                f"{c[k]['mean']:.4f}" if math.isfinite(c[k]["mean"]) else "n/a" for k in DIAGNOSTICS) + " |")
+            lines.append(f"| {s} | {t:g} | " + means(agg[s][f"{t:g}"], DIAGNOSTICS[:-len(LIKE_FOR_LIKE)]) + " |")
     parts.append("\n".join(lines) + "\n")
+    if "classic" in streams:
+        lines = ["## Like for like with the classic model (means over the runs)\n",
+                 "\"all\" and \"occupied\" over the cells both the stream and the classic model observed; the share of "
+                 "the stream's observed cells the classic model did not observe, and \"all\" over those. A stream that "
+                 "observes more cells is scored on them too; these say where it is ahead or behind.\n",
+                 "| stream | length s | all, classic's cells | classic's all | occupied, classic's cells | "
+                 "classic's occupied | share beyond classic | all beyond classic |", "|---|---|---|---|---|---|---|---|"]
+        for s in streams:
+            if s == "classic":
+                continue
+            for t in lengths:
+                c, r = agg[s][f"{t:g}"], agg["classic"][f"{t:g}"]
+                ref = {"classic_all": r["fitness_all"], "classic_occupied": r["fitness_occupied"]}
+                row = {**c, **ref}
+                lines.append(f"| {s} | {t:g} | " + means(row, ("classic_cells_all", "classic_all",
+                                                               "classic_cells_occupied", "classic_occupied",
+                                                               "beyond_classic_share", "beyond_classic_all")) + " |")
+        parts.append("\n".join(lines) + "\n")
     v = verdicts(agg, streams, lengths)
     if v:
         parts.append("## The goals (issue #13)\n\n" + "\n".join(v) + "\n")

@@ -127,6 +127,13 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
                 assert 0 < s["coverage"] < 1 and s["cells_scored"] == pytest.approx(s["coverage"] * world_cells(run))
                 if s["fitness_occupied"] is not None:  # where "occupied" loses: the grazed cells' part of it
                     assert 0 <= s["grazed_share"] <= 1 and 0 <= s["grazed_error"] <= 1
+                # like for like: "all" is the classic model's cells' and the rest's, weighted by their shares
+                share = s["beyond_classic_share"]
+                rest = s["beyond_classic_all"] if share else 0.0
+                assert s["fitness_all"] == pytest.approx((1 - share) * s["classic_cells_all"] + share * rest, abs=1e-12)
+                if stream == "classic":
+                    assert share == 0 and s["classic_cells_all"] == pytest.approx(s["fitness_all"], abs=1e-12)
+                    assert s["classic_cells_occupied"] == pytest.approx(s["fitness_occupied"], abs=1e-12)
             # the shortest length's cells: "all" over them is that length's "all"; later, it is over fewer cells
             first = run["scores"][stream]["1"]
             assert first["same_cells_all"] == pytest.approx(first["fitness_all"])
@@ -154,6 +161,18 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
     want = map_fitness(b.logodds, mask, b.origin, 0.025, truth.lookup, truth.inside)["fitness_all"]
     assert report["runs"][0]["scores"]["nn"]["2"]["same_cells_all"] == pytest.approx(want, abs=1e-12)
     assert want != pytest.approx(report["runs"][0]["scores"]["nn"]["2"]["fitness_all"], abs=1e-6)  # other cells
+    # like for like after 2 s, by another road: the cells both maps list, as sets of global cells
+    from irmap.framework.mapping.occupancy import dense_cells, fitness, probability
+
+    c = load_npz(run / "maps" / f"after_{scans_of(2)}" / "classic.npz")
+    ours = {tuple(x): k for k, x in enumerate(dense_cells(b.observed, b.origin, 0.025))}
+    both = sorted(set(ours) & {tuple(x) for x in dense_cells(c.observed, c.origin, 0.025)})
+    both = [x for x in both if truth.inside(np.array([x]))[0]]
+    p = probability(b.logodds[b.observed])[[ours[x] for x in both]]
+    got = report["runs"][0]["scores"]["nn"]["2"]
+    assert got["classic_cells_all"] == pytest.approx(fitness(p, truth.lookup(np.array(both))), abs=1e-12)
+    assert 0 < got["beyond_classic_share"] < 1  # nn observes cells the classic model does not
+    assert "## Like for like with the classic model" in table and "and on the cells the classic model observed" in table
     short = yaml.safe_load((run / "manifest.yaml").read_text())
     short["nodes"]["sim"]["config"]["duration_s"] = 1.0
     short["nodes"]["grid"]["config"]["maps_after"] = []
