@@ -85,7 +85,8 @@ test: install-test browser
 # and classic's maps, trained on maps of the square and 24 generated arenas (learners_onnx/stage.py), its
 # threshold chosen for the largest lead over classic in both columns at every length (--objective lead).
 # Then refined_halves: the same recipe over nn_plus's, classic's and the classic model's evidence in two
-# halves (classic_hits, classic_free: where beams ended, where they crossed), on drives of its own.
+# halves (classic_hits, classic_free: where beams ended, where they crossed), on drives of its own, of the
+# square and 49 generated arenas (its held-out "occupied" still rose from 20 to 40 fitted arenas; docs/results.md).
 IRMAP := $(BIN)/irmap
 # ada_plus and nb_plus: tuned so that "all" does not fall with the drive's length on their training arenas
 # (their maps' "all" fell on unseen arenas when tuned for the sum at the end of 60 s drives; docs/results.md).
@@ -114,7 +115,7 @@ models: install-test
 	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 24 --seed 0 \
 	  --lengths 60 120 300 --runs out/models/stage --quiet --out learners_onnx/stages/refined_plus.onnx
 	$(IRMAP) train-stage --name refined_halves --inputs nn_plus classic classic_hits classic_free --world $(SQUARE) \
-	  --random-worlds 24 --seed 0 --lengths 60 120 300 --runs out/models/stage_split --quiet \
+	  --random-worlds 49 --seed 0 --lengths 60 120 300 --runs out/models/stage_split --quiet \
 	  --out learners_onnx/stages/refined_halves.onnx
 
 clean:
