@@ -60,17 +60,17 @@ MAX_ARENAS, MAX_SEEDS = 1000, 100
 DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 #: the score columns, in the order of the table
 COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
+#: the like-for-like columns (``classic_cells``): a stream and the classic model on the cells both observed
+LIKE_FOR_LIKE = ("classic_cells_all", "classic_cells_occupied", "classic_there_all", "classic_there_occupied",
+                 "beyond_classic_share", "beyond_classic_all")
 #: where "all" loses, per map (``error_split``): 1 - fitness_all = free_error + occupied_error
 DIAGNOSTICS = ("free_error", "occupied_error", "boundary_error", "free_called_occupied", "occupied_called_free",
-               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied", "same_cells_all",
-               *("classic_cells_all", "classic_cells_occupied", "beyond_classic_share", "beyond_classic_all"))
-#: the like-for-like columns (``classic_cells``): a stream against the classic model on the cells both observed
-LIKE_FOR_LIKE = DIAGNOSTICS[-4:]
+               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied", "same_cells_all", *LIKE_FOR_LIKE)
 #: an occupied cell a surface covers less than this fraction of is "grazed" (``error_split``): the truth calls it
 #: occupied (any positive overlap), and the surface lies less than 2.5 mm into a 25 mm cell
 GRAZED = 0.10
 #: the version of the scores a run's scores.json holds: a run scored by another is scored again from its maps
-SCORER_VERSION = 6
+SCORER_VERSION = 7
 #: the issue's goals (#13) the table is checked against: at GOAL_LENGTH_S, in-world and arena-wide
 GOAL_LENGTH_S = 300.0
 GOALS = {"fitness_all": 0.98, "fitness_occupied": 0.97, "arena_all": 0.96}
@@ -272,17 +272,20 @@ def same_cells_all(dense, first: np.ndarray, truth) -> float:
 
 def classic_cells(dense, classic, truth) -> dict[str, float]:
     """Like for like with the classic model (``classic``, its map of the same drive and length): equation (10)
-    "all" and "occupied" of ``dense`` over the cells inside the world that both maps observed; the share of the
+    "all" and "occupied" of ``dense`` over the cells inside the world that both maps observed
+    (``classic_cells_*``), and the classic model's over the same cells (``classic_there_*``); the share of the
     cells ``dense`` observed that classic did not, and "all" over those. A stream that decides more cells than
-    classic is scored on them too in "all"; these say whether it is behind on classic's cells or on its own."""
+    classic is scored on them too in "all"; these say whether it is behind on the cells both decide or on its own."""
     from irmap.framework.mapping.occupancy import fitness, probability
     from irmap.learners_onnx.evaluate import on_truth_lattice
 
     l, seen = on_truth_lattice(dense.logodds, dense.observed, dense.origin, dense.resolution, truth)
-    _, ref = on_truth_lattice(classic.logodds, classic.observed, classic.origin, classic.resolution, truth)
-    p, y = probability(l), truth.occupied
+    lc, ref = on_truth_lattice(classic.logodds, classic.observed, classic.origin, classic.resolution, truth)
+    p, pc, y = probability(l), probability(lc), truth.occupied
     both, beyond = seen & ref, seen & ~ref
     return {"classic_cells_all": fitness(p[both], y[both]), "classic_cells_occupied": fitness(p[both & y], y[both & y]),
+            "classic_there_all": fitness(pc[both], y[both]),
+            "classic_there_occupied": fitness(pc[both & y], y[both & y]),
             "beyond_classic_share": float(beyond.sum() / seen.sum()) if seen.any() else float("nan"),
             "beyond_classic_all": fitness(p[beyond], y[beyond])}
 
@@ -377,9 +380,9 @@ def verdicts(agg: dict, streams: list[str], lengths: list[float]) -> list[str]:
     ahead = all(agg[best][f"{t:g}"][c]["mean"] > agg["classic"][f"{t:g}"][c]["mean"]
                 for t in lengths for c in ("fitness_all", "fitness_occupied"))
     lines.append(f"- ahead of the classic model in both columns at every length: {'yes' if ahead else 'no'}")
-    like = all(agg[best][f"{t:g}"][f"classic_cells_{c}"]["mean"] > agg["classic"][f"{t:g}"][f"fitness_{c}"]["mean"]
+    like = all(agg[best][f"{t:g}"][f"classic_cells_{c}"]["mean"] > agg[best][f"{t:g}"][f"classic_there_{c}"]["mean"]
                for t in lengths for c in ("all", "occupied"))
-    lines.append(f"- and on the cells the classic model observed, in both columns at every length: "
+    lines.append(f"- ahead of the classic model on the cells both observed, in both columns at every length: "
                  f"{'yes' if like else 'no'}")
     for col, goal in GOALS.items():
         v = agg[best][at][col]["mean"]
@@ -424,21 +427,19 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
     parts.append("\n".join(lines) + "\n")
     if "classic" in streams:
         lines = ["## Like for like with the classic model (means over the runs)\n",
-                 "\"all\" and \"occupied\" over the cells both the stream and the classic model observed; the share of "
-                 "the stream's observed cells the classic model did not observe, and \"all\" over those. A stream that "
-                 "observes more cells is scored on them too; these say where it is ahead or behind.\n",
-                 "| stream | length s | all, classic's cells | classic's all | occupied, classic's cells | "
-                 "classic's occupied | share beyond classic | all beyond classic |", "|---|---|---|---|---|---|---|---|"]
+                 "\"all\" and \"occupied\" of the stream and of the classic model over the same cells, those both "
+                 "observed; the share of the stream's observed cells the classic model did not observe, and the "
+                 "stream's \"all\" over those. A stream that observes more cells is scored on them too; these say "
+                 "where it is ahead or behind.\n",
+                 "| stream | length s | all, both's cells | classic's all there | occupied, both's cells | "
+                 "classic's occupied there | share beyond classic | all beyond classic |", "|---|---|---|---|---|---|---|---|"]
         for s in streams:
             if s == "classic":
                 continue
             for t in lengths:
-                c, r = agg[s][f"{t:g}"], agg["classic"][f"{t:g}"]
-                ref = {"classic_all": r["fitness_all"], "classic_occupied": r["fitness_occupied"]}
-                row = {**c, **ref}
-                lines.append(f"| {s} | {t:g} | " + means(row, ("classic_cells_all", "classic_all",
-                                                               "classic_cells_occupied", "classic_occupied",
-                                                               "beyond_classic_share", "beyond_classic_all")) + " |")
+                lines.append(f"| {s} | {t:g} | " + means(agg[s][f"{t:g}"], (
+                    "classic_cells_all", "classic_there_all", "classic_cells_occupied", "classic_there_occupied",
+                    "beyond_classic_share", "beyond_classic_all")) + " |")
         parts.append("\n".join(lines) + "\n")
     v = verdicts(agg, streams, lengths)
     if v:

@@ -172,7 +172,10 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
     got = report["runs"][0]["scores"]["nn"]["2"]
     assert got["classic_cells_all"] == pytest.approx(fitness(p, truth.lookup(np.array(both))), abs=1e-12)
     assert 0 < got["beyond_classic_share"] < 1  # nn observes cells the classic model does not
-    assert "## Like for like with the classic model" in table and "and on the cells the classic model observed" in table
+    assert got["classic_there_all"] == pytest.approx(
+        fitness(probability(c.logodds[c.observed])[[{tuple(x): k for k, x in enumerate(
+            dense_cells(c.observed, c.origin, 0.025))}[x] for x in both]], truth.lookup(np.array(both))), abs=1e-12)
+    assert "## Like for like with the classic model" in table and "on the cells both observed" in table
     short = yaml.safe_load((run / "manifest.yaml").read_text())
     short["nodes"]["sim"]["config"]["duration_s"] = 1.0
     short["nodes"]["grid"]["config"]["maps_after"] = []
@@ -189,6 +192,48 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
     assert main(argv[:-1]) == 0
     assert re.search(r"reused .*scores\.json", capsys.readouterr().err)
     assert sorted(p.stat().st_mtime_ns for p in (out / "runs").rglob("logs/*")) == logs
+
+
+def test_like_for_like_scores_on_hand_made_maps():
+    """``classic_cells`` on a 4 x 4 world, occupied at (1, 1) and (2, 2): the classic model observes rows 0 and 1,
+    the stream rows 1 to 4 of a lattice of its own (row 4 lies beyond the world); the scores, worked out by hand,
+    and the cases with no cell in common, no occupied cell in common and an empty map."""
+    from irmap.framework.mapping.occupancy import DenseMap, probability
+    from irmap.framework.mapping.world import GroundTruth
+    from irmap.learners_onnx.protocol import classic_cells
+
+    occ = np.zeros((4, 4), bool)
+    occ[1, 1] = occ[2, 2] = True
+    truth = GroundTruth(occupied=occ, origin=(0.0, 0.0), resolution=0.025, i0=0, j0=0)
+
+    def dense(rows, logodds, first_row=0, height=4):
+        seen = np.zeros((height, 4), bool)
+        seen[[r - first_row for r in rows]] = True
+        return DenseMap(np.full((height, 4), logodds), seen, 0.025, (0.0, first_row * 0.025))
+
+    classic = dense([0, 1], -1.0)  # p = 0.269 everywhere it observed
+    stream = dense([1, 2, 3, 4], 2.0, first_row=1)  # p = 0.881; row 4 is outside the world
+    got = classic_cells(stream, classic, truth)
+    ps, pc = float(probability(2.0)), float(probability(-1.0))
+    # the cells both observed: row 1, one of its four cells occupied
+    assert got["classic_cells_all"] == pytest.approx(1 - (3 * ps + (1 - ps)) / 4)
+    assert got["classic_cells_occupied"] == pytest.approx(ps)
+    assert got["classic_there_all"] == pytest.approx(1 - (3 * pc + (1 - pc)) / 4)
+    assert got["classic_there_occupied"] == pytest.approx(pc)
+    # beyond: rows 2 and 3 inside the world (row 4 is not scored), (2, 2) occupied
+    assert got["beyond_classic_share"] == pytest.approx(8 / 12)
+    assert got["beyond_classic_all"] == pytest.approx(1 - (7 * ps + (1 - ps)) / 8)
+    # the other way round: the classic model's cells beyond the stream's are row 0
+    back = classic_cells(classic, stream, truth)
+    assert back["beyond_classic_share"] == pytest.approx(0.5) and back["classic_cells_all"] == got["classic_there_all"]
+
+    apart = classic_cells(dense([3], 2.0), dense([0], -1.0), truth)  # no cell in common
+    assert apart["beyond_classic_share"] == 1 and np.isnan(apart["classic_cells_all"])
+    assert np.isnan(apart["classic_there_all"])
+    free_only = classic_cells(dense([0, 1], 2.0), dense([0], -1.0), truth)  # in common: row 0, all free
+    assert free_only["classic_cells_all"] == pytest.approx(1 - ps) and np.isnan(free_only["classic_cells_occupied"])
+    empty = classic_cells(dense([], 2.0), classic, truth)
+    assert all(np.isnan(v) for v in empty.values())
 
 
 def test_protocol_options_without_worlds_are_refused_not_ignored(capsys):
