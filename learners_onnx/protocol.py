@@ -60,12 +60,15 @@ MAX_ARENAS, MAX_SEEDS = 1000, 100
 DEFAULT_LENGTHS = (60.0, 120.0, 300.0, 600.0)
 #: the score columns, in the order of the table
 COLUMNS = ("fitness_all", "fitness_occupied", "arena_all", "arena_occupied")
-#: the like-for-like columns (``classic_cells``): a stream and the classic model on the cells both observed
-LIKE_FOR_LIKE = ("classic_cells_all", "classic_cells_occupied", "classic_there_all", "classic_there_occupied",
-                 "beyond_classic_share", "beyond_classic_all")
 #: where "all" loses, per map (``error_split``): 1 - fitness_all = free_error + occupied_error
-DIAGNOSTICS = ("free_error", "occupied_error", "boundary_error", "free_called_occupied", "occupied_called_free",
-               "coverage", "grazed_share", "grazed_error", "grazed_called_occupied", "same_cells_all", *LIKE_FOR_LIKE)
+WHERE_LOST = ("free_error", "occupied_error", "boundary_error", "free_called_occupied", "occupied_called_free",
+              "coverage", "grazed_share", "grazed_error", "grazed_called_occupied", "same_cells_all")
+#: the like-for-like columns (``classic_cells``), in the order of their table: a stream and the classic model on
+#: the cells both observed, then the stream beyond the classic model's cells
+LIKE_FOR_LIKE = ("classic_cells_all", "classic_there_all", "classic_cells_occupied", "classic_there_occupied",
+                 "beyond_classic_share", "beyond_classic_all")
+#: every per-map column beside COLUMNS
+DIAGNOSTICS = (*WHERE_LOST, *LIKE_FOR_LIKE)
 #: an occupied cell a surface covers less than this fraction of is "grazed" (``error_split``): the truth calls it
 #: occupied (any positive overlap), and the surface lies less than 2.5 mm into a 25 mm cell
 GRAZED = 0.10
@@ -423,7 +426,7 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
 
     for s in streams:
         for t in lengths:
-            lines.append(f"| {s} | {t:g} | " + means(agg[s][f"{t:g}"], DIAGNOSTICS[:-len(LIKE_FOR_LIKE)]) + " |")
+            lines.append(f"| {s} | {t:g} | " + means(agg[s][f"{t:g}"], WHERE_LOST) + " |")
     parts.append("\n".join(lines) + "\n")
     if "classic" in streams:
         lines = ["## Like for like with the classic model (means over the runs)\n",
@@ -437,9 +440,7 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
             if s == "classic":
                 continue
             for t in lengths:
-                lines.append(f"| {s} | {t:g} | " + means(agg[s][f"{t:g}"], (
-                    "classic_cells_all", "classic_there_all", "classic_cells_occupied", "classic_there_occupied",
-                    "beyond_classic_share", "beyond_classic_all")) + " |")
+                lines.append(f"| {s} | {t:g} | " + means(agg[s][f"{t:g}"], LIKE_FOR_LIKE) + " |")
         parts.append("\n".join(lines) + "\n")
     v = verdicts(agg, streams, lengths)
     if v:
