@@ -24,6 +24,7 @@ import yaml
 
 from irmap.framework.paths import shipped
 from irmap.learners_onnx.protocol import DEFAULT_LENGTHS
+from irmap.sim_pybullet.controller import CONTROLLERS, DEFAULT_CONTROLLER
 
 #: the paper's Table 2: MSE, fitness all, fitness occupied, time step (s)
 PAPER = {
@@ -103,7 +104,7 @@ def stage_halves(stages) -> list[str]:
 
 
 def build_manifest(world: str, duration: float, seed: int, models: list[str], stages: list[str] = (),
-                   halves: list[str] = ()) -> dict:
+                   halves: list[str] = (), controller: str = DEFAULT_CONTROLLER) -> dict:
     world = str(Path(world).resolve())  # the manifest lives in the output folder: its paths must not be relative
     learners = ["classic", *halves, *models]
     nodes: dict = {
@@ -112,6 +113,8 @@ def build_manifest(world: str, duration: float, seed: int, models: list[str], st
                            "consumers": [*learners, "grid"]}},
         "classic": {"kind": "classic", "config": {"range_model": RANGE_MODEL}},
     }
+    if controller != DEFAULT_CONTROLLER:  # the default unsaid: an older run's manifest is the same, and reused
+        nodes["sim"]["config"]["controller"] = controller
     for h in halves:
         nodes[h] = {"kind": "classic", "config": {"range_model": RANGE_MODEL, "evidence": CLASSIC_HALVES[h]}}
     for m in models:
@@ -120,6 +123,11 @@ def build_manifest(world: str, duration: float, seed: int, models: list[str], st
     if stages:
         nodes["grid"]["config"]["stages"] = [{"model": str((STAGES_DIR / f"{s}.onnx").resolve())} for s in stages]
     return {"session": "evaluate", "nodes": nodes}
+
+
+def controller_args(controller: str) -> list[str]:
+    """``--controller NAME`` for a command line that gives it again; nothing for the default."""
+    return [] if controller == DEFAULT_CONTROLLER else ["--controller", controller]
 
 
 def _fmt(v, digits: int = 4) -> str:
@@ -315,7 +323,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.yaml"
     manifest_path.write_text(yaml.safe_dump(build_manifest(args.world, args.duration, args.seed, models, list(stages),
-                                                           stage_halves(stages.values())),
+                                                           stage_halves(stages.values()), args.controller),
                                             sort_keys=False))
     # the session's log is how far it is, not the result: stderr (nowhere with --quiet); DIR/logs keeps it
     with stdout_elsewhere(quiet=args.quiet):
@@ -329,8 +337,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     rows = evaluate_rows(out, args.world, models, stages)
     command = "irmap evaluate " + shlex.join(
         ["--world", args.world, "--duration", f"{args.duration:g}", "--seed", str(args.seed),
-         "--models", *models, "--stages", *stages, "--out", str(out)])
-    header = (f"World `{args.world}`, {args.duration:g} simulated s, seed {args.seed}; "
+         "--models", *models, "--stages", *stages, *controller_args(args.controller), "--out", str(out)])
+    header = (f"World `{args.world}`, {args.duration:g} simulated s, seed {args.seed}"
+              f"{'' if args.controller == DEFAULT_CONTROLLER else ', driven by the ' + args.controller + ' controller'}; "
               f"command: `{command}`")
     text = table_markdown(rows, header)
     (out / "table2.md").write_text(text)
@@ -392,6 +401,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="map stages in learners_onnx/stages served by the grid beside the streams (default: the "
                         f"shipped {' '.join(DEFAULT_STAGES)}, where its inputs are among the streams; --stages alone: "
                         "none)")
+    p.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
+                   help="how the simulated robot drives (sim.controller, docs/nodes.md): wander, the random walk the "
+                        "shipped models were trained on, or explore, which turns towards where it has not been "
+                        f"(default {DEFAULT_CONTROLLER})")
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default out/evaluate)")
     p.add_argument("--json", action="store_true", help="print the results as JSON (the shape below) for scripts")
     g = p.add_argument_group("the evaluation protocol: many unseen arenas, several drive lengths and seeds")

@@ -48,6 +48,7 @@ import yaml
 
 from irmap.framework.errors import ExitCode, IrmapError
 from irmap.framework.mapping.robot import STEP_S
+from irmap.sim_pybullet.controller import DEFAULT_CONTROLLER
 
 #: the generated evaluation arenas are random_world(EVAL_WORLD_SEED + k), k = 0, 1, ...
 EVAL_WORLD_SEED = 100_000
@@ -199,10 +200,10 @@ def check_unseen(arenas: list[Arena], models: dict[str, object], *, quiet: bool 
 
 
 def run_manifest(arena: Arena, duration: float, sim_seed: int, models: list[str], lengths: list[float],
-                 stages: list[str] = (), halves: list[str] = ()) -> dict:
+                 stages: list[str] = (), halves: list[str] = (), controller: str = DEFAULT_CONTROLLER) -> dict:
     from irmap.learners_onnx.evaluate import build_manifest
 
-    manifest = build_manifest(str(arena.path), duration, sim_seed, models, stages, halves)
+    manifest = build_manifest(str(arena.path), duration, sim_seed, models, stages, halves, controller)
     manifest["session"] = "protocol"
     manifest["nodes"]["grid"]["config"]["maps_after"] = [scans_of(t) for t in lengths]
     return manifest
@@ -540,9 +541,10 @@ def run_protocol(args) -> int:
 
     from irmap.framework.progress import bar
     from irmap.learners_onnx.contract import load_model
-    from irmap.learners_onnx.evaluate import MODELS_DIR, session_stages, stage_halves
+    from irmap.learners_onnx.evaluate import MODELS_DIR, controller_args, session_stages, stage_halves
 
     out: Path = args.out
+    controller = args.controller
     models = list(dict.fromkeys(args.models))
     lengths = sorted({float(t) for t in (args.lengths or DEFAULT_LENGTHS)})
     seeds = 1 if args.seeds is None else args.seeds
@@ -567,7 +569,7 @@ def run_protocol(args) -> int:
             sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + (k if arena.index is None else arena.index)
             run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
             manifest = run_manifest(arena, duration, sim_seed, models, lengths, list(stages),
-                                    stage_halves(stages.values()))
+                                    stage_halves(stages.values()), controller)
             # what the run's maps depend on beyond the manifest's paths: a retrained model, an edited world
             inputs = {"models": {m: served[m].hash for m in served},
                       "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}
@@ -579,14 +581,16 @@ def run_protocol(args) -> int:
     agg = aggregate(runs, streams, lengths)
     command = "irmap evaluate " + shlex.join(["--worlds", *args.worlds, "--lengths", *[f"{t:g}" for t in lengths],
                                               "--seeds", str(seeds), "--models", *models, "--stages", *stages,
-                                              "--out", str(out)])
-    header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s; "
+                                              *controller_args(controller), "--out", str(out)])
+    driven = "" if controller == DEFAULT_CONTROLLER else f", driven by the {controller} controller"
+    header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s{driven}; "
               f"command: `{command}`")
     text = table_markdown(agg, streams, lengths, header, len(runs))
     (out / "protocol.md").write_text(text)
     figure(agg, streams, lengths, out / "fitness_vs_length.png",
            f"fitness against drive length: {len(runs)} runs on {len(arenas)} unseen arenas")
     report = {"command": command, "arenas": [a.name for a in arenas], "seeds": seeds, "lengths_s": lengths,
+              "controller": controller,
               "streams": streams, "runs": [{k: r[k] for k in ("arena", "world", "sim_seed", "scores")} for r in runs],
               "summary": agg, "files": {"table": str(out / "protocol.md"), "figure": str(out / "fitness_vs_length.png")}}
     (out / "protocol.json").write_text(json.dumps(_json_safe(report), indent=1))

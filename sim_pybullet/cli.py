@@ -17,6 +17,7 @@ from irmap.framework.png import write_png
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.robot import shipped_robot
 from irmap.framework.mapping.world import World, dump_world, ground_truth, load_world, random_world
+from irmap.sim_pybullet.controller import CONTROLLERS, DEFAULT_CONTROLLER
 
 #: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
 K3 = shipped_robot()
@@ -85,6 +86,24 @@ def still_stretches(poses: np.ndarray, step_s: float, window_s: float = 2.0) -> 
     return float(still.sum() * per), float(best * per), float((at + 1) * per if best else 0.0)
 
 
+#: how near the robot's centre must pass a cell for ``irmap world drive`` to count it reached (m): half the IR
+#: sensors' useful range (deploy/robots/khepera3.yaml, ir.max_range 0.30)
+PASSED_M = 0.15
+
+
+def passed_share(world: World, poses: np.ndarray, radius: float = PASSED_M, cell: float = PAPER_RESOLUTION) -> float:
+    """The share of the arena's cells (of ``cell`` m) whose centre the robot's centre passed within ``radius`` of:
+    how much of it a drive reached, whatever was mapped (every fourth pose of ``poses``, float[N, >= 2])."""
+    sx, sy = world.arena.size
+    gx, gy = np.meshgrid(np.arange(cell / 2, sx, cell), np.arange(cell / 2, sy, cell))
+    cells, pts = np.c_[gx.ravel(), gy.ravel()], np.asarray(poses)[::4, :2]
+    near = np.zeros(len(cells), bool)
+    for k in range(0, len(pts), 500):
+        d = np.hypot(cells[:, None, 0] - pts[None, k:k + 500, 0], cells[:, None, 1] - pts[None, k:k + 500, 1])
+        near |= d.min(axis=1) < radius
+    return float(near.mean())
+
+
 def cmd_drive(args: argparse.Namespace) -> int:
     import json
 
@@ -95,20 +114,23 @@ def cmd_drive(args: argparse.Namespace) -> int:
     world = load_world(args.file)
     steps = int(round(args.duration / STEP_S))
     poses = np.empty((steps, 3))
-    with Simulation(world, seed=args.seed) as sim, bar(total=steps, desc="drive", unit="step",
+    with Simulation(world, seed=args.seed, drive=args.controller) as sim, bar(total=steps, desc="drive", unit="step",
                                                           quiet=args.quiet or args.json) as progress:
         for k in range(steps):
             poses[k] = sim.step().pose_true[:3]
             if k % 625 == 624:
                 progress.update(625)
     total, longest, since = still_stretches(poses, STEP_S)
-    report = {"world": str(args.file), "seed": args.seed, "duration_s": args.duration, "still_s": round(total, 3),
+    passed = passed_share(world, poses)
+    report = {"world": str(args.file), "seed": args.seed, "controller": args.controller, "duration_s": args.duration,
+              "passed_share": round(passed, 4), "still_s": round(total, 3),
               "longest_still_s": round(longest, 3), "longest_still_from_s": round(since, 3),
               "final_pose": [round(float(v), 4) for v in poses[-1]]}
     if args.json:
         print(json.dumps(report))
     else:
-        print(f"{args.file}, seed {args.seed}, {args.duration:g} simulated s: the robot stood still {total:g} s in "
+        print(f"{args.file}, seed {args.seed}, {args.controller}, {args.duration:g} simulated s: the robot passed "
+              f"within {PASSED_M:g} m of {passed:.1%} of the arena and stood still {total:g} s in "
               f"all, {longest:g} s at most" + (f" (from {since:g} s)" if longest else "")
               + f"; it ended at ({poses[-1][0]:.3f}, {poses[-1][1]:.3f})")
     return 0
@@ -161,18 +183,24 @@ def register_world(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--resolution", type=float, default=PAPER_RESOLUTION, help="cell size in metres (default 0.025)")
     s.set_defaults(func=cmd_show)
 
-    d = ws.add_parser("drive", help="drive a world with the simulator's wanderer and say where the robot stood still",
-                      description="Drive the world as a session's simulator would (the same physics, wanderer and\n"
-                                  "seed, no bus, no learners) and report how long the robot stood still: 2 s\n"
+    d = ws.add_parser("drive", help="drive a world with the simulator's controller and say how much of it the robot "
+                                    "reached and where it stood still",
+                      description="Drive the world as a session's simulator would (the same physics, controller and\n"
+                                  "seed, no bus, no learners) and report the share of the arena the robot's centre\n"
+                                  f"passed within {PASSED_M:g} m of, and how long the robot stood still: 2 s\n"
                                   f"windows whose mean position moved under {STILL_M * 1000:g} mm and heading under "
                                   f"{STILL_RAD:g} rad.\nA long stretch is a pinned robot (docs/results.md, \"The "
                                   "robot gets pinned\"):\nits later maps are its earlier ones.",
                       epilog="example:\n  irmap world random --seed 100037 --out arena37.yaml\n"
-                             "  irmap world drive arena37.yaml --seed 200037 --duration 600",
+                             "  irmap world drive arena37.yaml --seed 200037 --duration 600\n"
+                             "  irmap world drive arena37.yaml --seed 200037 --duration 600 --controller explore",
                       formatter_class=argparse.RawDescriptionHelpFormatter)
     d.add_argument("file", type=Path, metavar="FILE", help="the world file (YAML)")
     d.add_argument("--seed", type=int, default=1, help="the simulator's seed, as sim.seed (default 1)")
     d.add_argument("--duration", type=float, default=600.0, metavar="S", help="simulated seconds (default 600)")
+    d.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
+                   help="how the robot drives, as sim.controller: wander (a random walk) or explore (turns towards "
+                        f"where it has not been) (default {DEFAULT_CONTROLLER})")
     d.add_argument("--json", action="store_true", help="print the result as JSON")
     d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_drive)

@@ -28,6 +28,7 @@ from its inputs, so a run is reproducible.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -42,6 +43,10 @@ PINNED_CUTS = 6
 #: the front clears for two or three steps of each turn, then cuts it)
 LOOSE_PINNED_CUTS = 12
 LOOSE_CUT_S = 0.1
+#: an explorer's turn whose best heading is within this of the present one is not made (rad)
+KEEP_RAD = 0.4
+#: where along its way to the nearest unvisited cell an explorer aims (m)
+FRONTIER_AIM_M = 0.25
 
 
 class Wanderer:
@@ -159,3 +164,163 @@ class Wanderer:
             out.append(cmd + min(max(target - cmd, -step), step))
         self.cmd = out
         return out[0], out[1]
+
+
+class Explorer(Wanderer):
+    """The wanderer, whose turns head for the parts of the arena it has not been near yet.
+
+    It drives as :class:`Wanderer` does (cruise, back off, follow, escape), and
+    keeps a coarse memory (cells of ``cell_m``) of where it has been:
+    ``see(pose, ir)`` before each call marks the cells within ``seen_m`` of the
+    robot as visited, and the cell where each reading closer than ``block_m``
+    (default: the wanderer's ``far_m``) ends as blocked. A turn, one the
+    wanderer would have drawn at random (here every ``mean_turn_interval_s`` on
+    average) or the one after a back-off, then goes to the heading, of
+    ``headings`` around, whose ray up to ``horizon_m`` or the first blocked cell
+    crosses the most unvisited cells, a cell at ``decay_m`` weighing half of one
+    at the robot. With probability ``random_share`` a turn stays the wanderer's
+    random one (so that no arena traps it in a loop); a random-time turn whose
+    best heading is within ``keep_rad`` of the present one is not made, the
+    robot drives on; when no ray crosses an unvisited cell the turn is random.
+
+    It steers by ``pose``, the true pose the simulator gives it (the pose the
+    grid maps with by default): odometry drifts by tens of centimetres within
+    two minutes (docs/results.md). The memory is centred on the start and spans
+    ``extent_m`` each way: the robot is not told the arena's size. The defaults
+    were chosen on training arenas (``random_1`` to ``random_20``) by the
+    share of the arena passed within 0.15 m, docs/results.md.
+    """
+
+    def __init__(self, seed: int, mean_turn_interval_s: float = 3.0, robot: RobotDescription | None = None,
+                 *, cell_m: float = 0.05, horizon_m: float = 0.8, extent_m: float = 4.0, headings: int = 24,
+                 random_share: float = 0.2, keep_rad: float = KEEP_RAD, seen_m: float = 0.10,
+                 block_m: float | None = None, decay_m: float = 0.3):
+        robot = robot or shipped_robot()
+        super().__init__(seed, mean_turn_interval_s, robot)
+        self.cell_m, self.horizon_m, self.random_share = cell_m, horizon_m, random_share
+        self.seen_m = seen_m
+        self.keep_rad = keep_rad
+        self._ir_model = IRModel(robot.ir_lookup)
+        self.block_m = robot.wanderer.far_m if block_m is None else block_m
+        n = int(round(2 * extent_m / cell_m))
+        self.visited = np.zeros((n, n), bool)
+        self.blocked = np.zeros((n, n), bool)
+        self._n, self._origin = n, None
+        r = int(math.ceil(self.seen_m / cell_m))
+        di, dj = np.mgrid[-r:r + 1, -r:r + 1]
+        keep = np.hypot(di, dj) * cell_m <= self.seen_m
+        self._disk = (di[keep], dj[keep])
+        self._rel = 2 * math.pi * np.arange(headings) / headings
+        steps = np.arange(cell_m, horizon_m, 0.5 * cell_m)
+        self._steps, self._weights = steps, 1.0 / (1.0 + steps / decay_m)
+        self._ir_xy, self._ir_heading = robot.ir_xy, robot.ir_heading
+        self._last_cell: tuple[int, int] | None = None
+        self.pose: tuple[float, float, float] | None = None
+
+    def _cell(self, x: float, y: float) -> tuple[int, int]:
+        ox, oy = self._origin
+        return int(math.floor((x - ox) / self.cell_m)) + self._n // 2, int(math.floor((y - oy) / self.cell_m)) + self._n // 2
+
+    def see(self, pose, ir) -> None:
+        """Where the robot is now (x, y, yaw) and what it reads: remembered for the next turns."""
+        x, y, yaw = (float(v) for v in pose)
+        self.pose = (x, y, yaw)
+        if self._origin is None:
+            self._origin = (x, y)
+        c = self._cell(x, y)
+        if c != self._last_cell:
+            self._last_cell = c
+            i, j = self._disk[0] + c[0], self._disk[1] + c[1]
+            ok = (i >= 0) & (i < self._n) & (j >= 0) & (j < self._n)
+            self.visited[i[ok], j[ok]] = True
+        d = self._ir_model.invert_mean(np.asarray(ir, float))
+        close = np.nonzero(d < self.block_m)[0]
+        if close.size:
+            d = d[close]
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            sx, sy_ = self._ir_xy[close, 0], self._ir_xy[close, 1]
+            h = self._ir_heading[close] + yaw
+            px = x + cy * sx - sy * sy_ + d * np.cos(h)
+            py = y + sy * sx + cy * sy_ + d * np.sin(h)
+            for u, v in zip(px, py):
+                i, j = self._cell(float(u), float(v))
+                if 0 <= i < self._n and 0 <= j < self._n:
+                    self.blocked[i, j] = True
+
+    def _novelty(self, rel: np.ndarray) -> np.ndarray:
+        """For each heading ``rel`` (rad, from the present yaw), the weighted unvisited cells along its ray."""
+        x, y, yaw = self.pose
+        h = yaw + rel[:, None]
+        ox, oy = self._origin
+        i = np.floor((x + self._steps * np.cos(h) - ox) / self.cell_m).astype(int) + self._n // 2
+        j = np.floor((y + self._steps * np.sin(h) - oy) / self.cell_m).astype(int) + self._n // 2
+        inside = (i >= 0) & (i < self._n) & (j >= 0) & (j < self._n)
+        i, j = np.where(inside, i, 0), np.where(inside, j, 0)
+        open_ = inside & ~self.blocked[i, j]
+        open_ = np.cumprod(open_, axis=1).astype(bool)  # up to the first blocked cell
+        return ((open_ & ~self.visited[i, j]) * self._weights).sum(axis=1)
+
+    def _frontier_heading(self) -> float | None:
+        """The heading (rad) of the way, through cells not blocked, to the nearest unvisited cell: a breadth-first
+        search within the box of what the memory holds and a cell around it, aimed at the way's cell
+        ``FRONTIER_AIM_M`` along (or its end). None when every cell there is visited or walled off."""
+        known = self.visited | self.blocked
+        ii, jj = np.nonzero(known)
+        i0, i1 = max(int(ii.min()) - 1, 0), min(int(ii.max()) + 2, self._n)
+        j0, j1 = max(int(jj.min()) - 1, 0), min(int(jj.max()) + 2, self._n)
+        blocked = self.blocked[i0:i1, j0:j1].tolist()
+        visited = self.visited[i0:i1, j0:j1].tolist()
+        ni, nj = i1 - i0, j1 - j0
+        start = (self._last_cell[0] - i0, self._last_cell[1] - j0)
+        parent = {start: None}
+        queue = deque([start])
+        goal = None
+        while queue:
+            c = queue.popleft()
+            if not visited[c[0]][c[1]]:
+                goal = c
+                break
+            for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                n = (c[0] + d[0], c[1] + d[1])
+                if 0 <= n[0] < ni and 0 <= n[1] < nj and n not in parent and not blocked[n[0]][n[1]]:
+                    parent[n] = c
+                    queue.append(n)
+        if goal is None:
+            return None
+        way = [goal]
+        while parent[way[-1]] is not None:
+            way.append(parent[way[-1]])
+        way.reverse()  # start ... goal
+        aim = way[min(len(way) - 1, max(1, int(round(FRONTIER_AIM_M / self.cell_m))))]
+        return math.atan2(aim[1] - start[1], aim[0] - start[0])
+
+    def _start_turn(self, t: float, side: float | None = None, state: str = "turn",
+                    angles: tuple[float, float] = (0.4, math.pi)) -> None:
+        if state != "turn" or self.pose is None or float(self.rng.random()) < self.random_share:
+            return super()._start_turn(t, side, state, angles)
+        rel = (self._rel + float(self.rng.uniform(0, self._rel[1]))) % (2 * math.pi)
+        rel = np.where(rel > math.pi, rel - 2 * math.pi, rel)  # (-pi, pi]: positive turns left
+        if side is not None:
+            rel = rel[(np.sign(rel) == side) & (np.abs(rel) >= angles[0])]
+        score = self._novelty(rel)
+        if score.size and score.max() > 0.0:
+            best = float(rel[int(np.argmax(score))])
+        else:  # nothing new along any ray: the way to the nearest unvisited cell, if there is one
+            heading = self._frontier_heading()
+            if heading is None:
+                return super()._start_turn(t, side, state, angles)
+            best = math.remainder(heading - self.pose[2], 2 * math.pi)
+            if side is not None and (best * side < 0 or abs(best) < angles[0]):
+                return super()._start_turn(t, side, state, angles)
+        if side is None and abs(best) < self.keep_rad:
+            self.next_turn = self._draw_turn_time(t)  # the way ahead is the best: drive on
+            return
+        self.state, self.turn_started = state, t
+        self.side = 1.0 if best > 0 else -1.0
+        self.until = t + abs(best) / self._spin_rate
+
+
+#: the controllers a simulation drives with, by the name a manifest gives (``sim.controller``)
+CONTROLLERS: dict[str, type[Wanderer]] = {"wander": Wanderer, "explore": Explorer}
+#: what every drive used before the explorer, and what the shipped models were trained on
+DEFAULT_CONTROLLER = "wander"

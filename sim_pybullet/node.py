@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -45,6 +45,7 @@ from irmap.framework.node import BATCH_MAX, Node
 from irmap.framework.replay import MAX_WINDOW
 from irmap.framework.scanlog import DEFAULT_NAME as DEFAULT_LOG, ScanLogFile, ScanLogWriter
 from irmap.framework.mapping.robot import DEFAULT_ROBOT, STEP_S, RobotFile, robot_file
+from irmap.sim_pybullet.controller import CONTROLLERS, DEFAULT_CONTROLLER
 
 #: the longest drive a config may ask for: a year of simulated time
 MAX_DURATION_S = 365 * 24 * 3600.0
@@ -101,6 +102,10 @@ class Config(BaseModel):
     #: delay (4: 64 ms, a viewer's 15 frames a second); 1: each scan as soon as it is due
     realtime_burst: Annotated[int, Field(ge=1, le=64)] = 4
     seed: int = 0
+    #: how the robots drive (sim_pybullet/controller.py): ``wander``, a random walk from the IR readings
+    #: alone (what the shipped models were trained on), or ``explore``, the same behaviours with turns that
+    #: head for where the robot has not been yet, steered by its true pose (the pose the grid maps with)
+    controller: Literal[tuple(CONTROLLERS)] = DEFAULT_CONTROLLER
     #: publish a scan every N control steps of 16 ms (1 = every step, 62.5 Hz)
     publish_every: Annotated[int, Field(ge=1)] = 1
     #: every scan published, once each, in this file of the output folder (framework/scanlog.py; null: none)
@@ -191,7 +196,8 @@ class SimNode(Node):
                                   ["give the session another --out, or copy the log elsewhere first"])
             self.replayed = replay_steps(cfg.replay, self.robots, cfg.duration_s, self.description.n_ir)
         else:
-            self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone, robot=self.description)
+            self.sim = Simulation(self.world, seed=cfg.seed, step_s=STEP_S, ir_cone=cone, robot=self.description,
+                                  drive=cfg.controller)
         text = cfg.description.read_text()
         for robot in self.robots:
             # before any scan: a consumer asks for it when its first scan arrives (docs/protocol.md)

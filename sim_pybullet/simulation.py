@@ -30,7 +30,7 @@ import numpy as np
 import pybullet as p
 
 from irmap.framework.mapping.robot import STEP_S, RobotDescription, shipped_robot
-from irmap.sim_pybullet.controller import Wanderer
+from irmap.sim_pybullet.controller import CONTROLLERS
 from irmap.sim_pybullet.robot import GROUP_FLOOR, GROUP_OBSTACLE, GROUP_RAY, GROUP_ROBOT, RayFan, Robot
 from irmap.sim_pybullet.sensors import RED_BASE, RED_GAIN, IRCone, IRModel
 from irmap.framework.mapping.geometry import triangulate
@@ -262,11 +262,14 @@ class Simulation:
     default: one ray, Webots' default); ``robot`` is the robot's description
     (default: the shipped Khepera III). Every robot of the world is built from
     it; ``step()`` returns the first robot's step, :meth:`step_all` every robot's.
+    ``drive`` names the controller every robot drives with when ``controller``
+    is not given (:data:`~sim_pybullet.controller.CONTROLLERS`: ``wander``, the
+    default, or ``explore``).
     """
 
     def __init__(self, world: World, seed: int, step_s: float = STEP_S, controller: Controller | None = None,
                  *, physics: Physics = Physics(), ir_cone: IRCone | None = None,
-                 robot: RobotDescription | None = None):
+                 robot: RobotDescription | None = None, drive: str = "wander"):
         self.world, self.step_s = world, float(step_s)
         self.description = robot = robot or shipped_robot()
         self.n_ir = robot.n_ir
@@ -279,7 +282,8 @@ class Simulation:
         self._fan = RayFan(robot, self.ir_cone.offsets, backoff=RAY_BACKOFF)
         # A separate stream for the controller, so changing the sensor model
         # does not change the path the robot drives.
-        self.controller = controller if controller is not None else Wanderer(robot_seeds(seed, 0)[1], robot=robot)
+        steer = CONTROLLERS[drive]
+        self.controller = controller if controller is not None else steer(robot_seeds(seed, 0)[1], robot=robot)
         self.ir_scene = IRScene(world)
         self._ir_bodies = self.ir_scene.add_robots(len(starts), robot) if len(starts) > 1 else []
         self.others: list[_Other] = []
@@ -296,8 +300,8 @@ class Simulation:
             self._settle()
             self.odom = Odometry(self.robot.pose(), self.robot.wheel_angles(), robot)
             for k, bot in enumerate(bots[1:], start=1):
-                noise, steer = robot_seeds(seed, k)
-                self.others.append(_Other(bot, Odometry(bot.pose(), bot.wheel_angles(), robot), Wanderer(steer, robot=robot),
+                noise, steer_seed = robot_seeds(seed, k)
+                self.others.append(_Other(bot, Odometry(bot.pose(), bot.wheel_angles(), robot), steer(steer_seed, robot=robot),
                                           np.random.default_rng(noise), np.zeros(self.n_ir, np.float32)))
         except BaseException:
             p.disconnect(self.client)
@@ -352,9 +356,15 @@ class Simulation:
 
     def step(self) -> SimStep:
         """One control step of every robot; the first robot's step (:meth:`step_all`: every robot's)."""
+        see = getattr(self.controller, "see", None)
+        if see is not None:  # a controller that steers by where it is (controller.Explorer)
+            see(self.robot.pose_tuple(), self.ir)
         left, right = self.controller(self.ir, self.t)
         self.robot.set_wheels(left, right)
         for o in self.others:
+            see = getattr(o.controller, "see", None)
+            if see is not None:
+                see(o.robot.pose_tuple(), o.ir)
             o.robot.set_wheels(*o.controller(o.ir, self.t))
         p.stepSimulation(physicsClientId=self.client)
         self.t += self.step_s

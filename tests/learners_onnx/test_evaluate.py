@@ -29,3 +29,31 @@ def test_evaluate_writes_table_and_figure(tmp_path):
     assert rows["nn"][9].startswith("gain ") and rows["classic"][9] == "-"
     assert rows["nn"][15] in ("both", "all only", "occupied only", "neither") and rows["classic"][15] == "-"
     assert (tmp_path / "figure9.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_drives_with_the_controller_it_is_given_and_says_so(tmp_path):
+    import yaml
+
+    from irmap.learners_onnx.evaluate import build_manifest
+
+    rc = main(["evaluate", "--duration", "4", "--models", "nn", "--stages", "--controller", "explore",
+               "--out", str(tmp_path)])
+    assert rc == 0
+    manifest = yaml.safe_load((tmp_path / "manifest.yaml").read_text())
+    assert manifest["nodes"]["sim"]["config"]["controller"] == "explore"
+    text = (tmp_path / "table2.md").read_text()
+    assert "driven by the explore controller" in text and "--controller explore" in text
+    # the default is left unsaid, so that an older run's manifest is the same one (and a protocol run is reused)
+    default = build_manifest(str(tmp_path / "w.yaml"), 4.0, 1, ["nn"])
+    assert "controller" not in default["nodes"]["sim"]["config"]
+    assert build_manifest(str(tmp_path / "w.yaml"), 4.0, 1, ["nn"], controller="explore") == {
+        **default, "nodes": {**default["nodes"], "sim": {**default["nodes"]["sim"], "config": {
+            **default["nodes"]["sim"]["config"], "controller": "explore"}}}}
+
+
+def test_evaluate_refuses_a_controller_it_does_not_know(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--controller", "spiral"])
+    assert "invalid choice: 'spiral'" in capsys.readouterr().err

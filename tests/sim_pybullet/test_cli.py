@@ -64,3 +64,23 @@ def test_world_drive_drives_as_the_simulator_and_reports_stillness(capsys):
         for _ in range(int(round(20 / STEP_S))):
             pose = sim.step().pose_true
     assert report["final_pose"] == [round(float(v), 4) for v in pose[:3]]  # the session's drive, not another
+    assert report["controller"] == "wander" and 0 < report["passed_share"] <= 1
+
+
+def test_world_drive_drives_with_the_controller_it_is_given(capsys):
+    import json
+
+    from irmap.framework.mapping.robot import STEP_S
+    from irmap.sim_pybullet.cli import passed_share
+    from irmap.sim_pybullet.simulation import Simulation
+
+    world = load_world("deploy/worlds/demo.yaml")
+    assert main(["world", "drive", "deploy/worlds/demo.yaml", "--seed", "1", "--duration", "20", "--controller",
+                 "explore", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    with Simulation(world, seed=1, drive="explore") as sim:
+        poses = np.array([sim.step().pose_true for _ in range(int(round(20 / STEP_S)))])
+    assert report["controller"] == "explore" and report["final_pose"] == [round(float(v), 4) for v in poses[-1]]
+    assert report["passed_share"] == round(passed_share(world, poses), 4)
+    assert main(["world", "drive", "deploy/worlds/demo.yaml", "--duration", "2"]) == 0
+    assert "the robot passed within 0.15 m of" in capsys.readouterr().out

@@ -310,6 +310,25 @@ def test_sim_node_config_takes_an_ir_cone():
             Config.model_validate({**base, "ir_cone": bad})
 
 
+def test_sim_node_config_names_its_controller(tmp_path):
+    import yaml
+
+    from irmap.framework.errors import ManifestError
+    from irmap.framework.manifest import load_manifest
+    from irmap.sim_pybullet.node import Config
+
+    base = {"world": str(WORLDS / "demo.yaml")}
+    assert Config.model_validate(base).controller == "wander"
+    assert Config.model_validate({**base, "controller": "explore"}).controller == "explore"
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump({"session": "s", "nodes": {"sim": {"kind": "sim", "config": {
+        **base, "controller": "spiral"}}}}, sort_keys=False))
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path)
+    text = str(err.value)
+    assert str(path) in text and "controller" in text and "'wander' or 'explore'" in text
+
+
 def test_bench_sim_prints_each_worlds_rtf_and_ratios(capsys):
     from irmap.framework.cli import main
 
