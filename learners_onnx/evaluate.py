@@ -130,6 +130,11 @@ def controller_args(controller: str) -> list[str]:
     return [] if controller == DEFAULT_CONTROLLER else ["--controller", controller]
 
 
+def driven_by(controller: str) -> str:
+    """What a table's header says of the controller: nothing for the default."""
+    return "" if controller == DEFAULT_CONTROLLER else f", driven by the {controller} controller"
+
+
 def _fmt(v, digits: int = 4) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "n/a"
@@ -282,7 +287,8 @@ def _json_report(args: argparse.Namespace, out: Path, models: list[str], rows: l
                         "ism": r.get("ism"),
                         "paper": None if p is None else {"method": p[0], "mse": p[1], "fitness_all": p[2],
                                                          "fitness_occupied": p[3], "time_step_s": p[4]}})
-    return {"world": str(args.world), "duration_s": args.duration, "seed": args.seed, "models": models,
+    return {"world": str(args.world), "duration_s": args.duration, "seed": args.seed, "controller": args.controller,
+            "models": models,
             "command": command, "out": str(out),
             "files": {"table": str(out / "table2.md"), "figure": str(out / "figure9.png"),
                       "manifest": str(manifest_path), "metrics": str(out / "metrics.json"),
@@ -338,8 +344,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     command = "irmap evaluate " + shlex.join(
         ["--world", args.world, "--duration", f"{args.duration:g}", "--seed", str(args.seed),
          "--models", *models, "--stages", *stages, *controller_args(args.controller), "--out", str(out)])
-    header = (f"World `{args.world}`, {args.duration:g} simulated s, seed {args.seed}"
-              f"{'' if args.controller == DEFAULT_CONTROLLER else ', driven by the ' + args.controller + ' controller'}; "
+    header = (f"World `{args.world}`, {args.duration:g} simulated s, seed {args.seed}{driven_by(args.controller)}; "
               f"command: `{command}`")
     text = table_markdown(rows, header)
     (out / "table2.md").write_text(text)
@@ -402,7 +407,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"shipped {' '.join(DEFAULT_STAGES)}, where its inputs are among the streams; --stages alone: "
                         "none)")
     p.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
-                   help="how the simulated robot drives (sim.controller, docs/nodes.md): wander, the random walk the "
+                   help="how the simulated robot drives (sim.controller, docs/architecture.md): wander, the random walk the "
                         "shipped models were trained on, or explore, which turns towards where it has not been "
                         f"(default {DEFAULT_CONTROLLER})")
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default out/evaluate)")

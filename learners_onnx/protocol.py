@@ -29,7 +29,8 @@ Before anything runs, every arena is compared by name and by content with
 every arena each model names in its metadata (``irmap.trained_on`` and its
 ISM's ``tuned_on``): an overlap is refused.
 
-A run that finished is not run again: its scores (``runs/<arena>_s<seed>/scores.json``,
+A run that finished is not run again: its scores (``runs/<arena>_s<seed>/scores.json``; ``_explore`` after
+the seed for ``--controller explore``,
 with the manifest they came from) are reused when the same command is given
 again, so a long protocol that was interrupted goes on where it stopped.
 """
@@ -197,6 +198,12 @@ def check_unseen(arenas: list[Arena], models: dict[str, object], *, quiet: bool 
         raise ProtocolError("an evaluation arena is one a model has seen", problems +
                             ["evaluate on arenas no model has seen: random:N (random_world(%d + k)) or other files"
                              % EVAL_WORLD_SEED])
+
+
+def run_name(arena: str, sim_seed: int, controller: str = DEFAULT_CONTROLLER) -> str:
+    """A run's folder under ``DIR/runs``: another controller's run of the same arena and seed is another run, kept
+    beside it rather than in its place."""
+    return f"{arena}_s{sim_seed}" + ("" if controller == DEFAULT_CONTROLLER else f"_{controller}")
 
 
 def run_manifest(arena: Arena, duration: float, sim_seed: int, models: list[str], lengths: list[float],
@@ -541,7 +548,7 @@ def run_protocol(args) -> int:
 
     from irmap.framework.progress import bar
     from irmap.learners_onnx.contract import load_model
-    from irmap.learners_onnx.evaluate import MODELS_DIR, controller_args, session_stages, stage_halves
+    from irmap.learners_onnx.evaluate import MODELS_DIR, controller_args, driven_by, session_stages, stage_halves
 
     out: Path = args.out
     controller = args.controller
@@ -567,7 +574,7 @@ def run_protocol(args) -> int:
     with bar(total=len(jobs), desc="protocol runs", unit="run", quiet=args.quiet, leave=True) as progress:
         for k, arena, j in jobs:
             sim_seed = EVAL_SIM_SEED + j * MAX_ARENAS + (k if arena.index is None else arena.index)
-            run_dir = out / "runs" / f"{arena.name}_s{sim_seed}"
+            run_dir = out / "runs" / run_name(arena.name, sim_seed, controller)
             manifest = run_manifest(arena, duration, sim_seed, models, lengths, list(stages),
                                     stage_halves(stages.values()), controller)
             # what the run's maps depend on beyond the manifest's paths: a retrained model, an edited world
@@ -582,8 +589,8 @@ def run_protocol(args) -> int:
     command = "irmap evaluate " + shlex.join(["--worlds", *args.worlds, "--lengths", *[f"{t:g}" for t in lengths],
                                               "--seeds", str(seeds), "--models", *models, "--stages", *stages,
                                               *controller_args(controller), "--out", str(out)])
-    driven = "" if controller == DEFAULT_CONTROLLER else f", driven by the {controller} controller"
-    header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s{driven}; "
+    header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s"
+              f"{driven_by(controller)}; "
               f"command: `{command}`")
     text = table_markdown(agg, streams, lengths, header, len(runs))
     (out / "protocol.md").write_text(text)

@@ -87,16 +87,19 @@ def still_stretches(poses: np.ndarray, step_s: float, window_s: float = 2.0) -> 
 
 
 #: how near the robot's centre must pass a cell for ``irmap world drive`` to count it reached (m): half the IR
-#: sensors' useful range (deploy/robots/khepera3.yaml, ir.max_range 0.30)
-PASSED_M = 0.15
+#: sensors' useful range (the shipped robot's ir.max_range, 0.30 m)
+PASSED_M = K3.ir.max_range / 2
 
 
 def passed_share(world: World, poses: np.ndarray, radius: float = PASSED_M, cell: float = PAPER_RESOLUTION) -> float:
-    """The share of the arena's cells (of ``cell`` m) whose centre the robot's centre passed within ``radius`` of:
-    how much of it a drive reached, whatever was mapped (every fourth pose of ``poses``, float[N, >= 2])."""
+    """The share of the arena's free cells (of ``cell`` m; inside an obstacle is no place to reach) whose centre
+    the robot's centre passed within ``radius`` of: how much of it a drive reached, whatever was mapped (every
+    fourth pose of ``poses``, float[N, >= 2])."""
     sx, sy = world.arena.size
     gx, gy = np.meshgrid(np.arange(cell / 2, sx, cell), np.arange(cell / 2, sy, cell))
     cells, pts = np.c_[gx.ravel(), gy.ravel()], np.asarray(poses)[::4, :2]
+    free = ~ground_truth(world, cell).lookup(np.floor(cells[:, ::-1] / cell).astype(np.int64))  # (i, j) = (y, x)
+    cells = cells[free]
     near = np.zeros(len(cells), bool)
     for k in range(0, len(pts), 500):
         d = np.hypot(cells[:, None, 0] - pts[None, k:k + 500, 0], cells[:, None, 1] - pts[None, k:k + 500, 1])
@@ -129,8 +132,9 @@ def cmd_drive(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report))
     else:
-        print(f"{args.file}, seed {args.seed}, {args.controller}, {args.duration:g} simulated s: the robot passed "
-              f"within {PASSED_M:g} m of {passed:.1%} of the arena and stood still {total:g} s in "
+        print(f"{args.file}, seed {args.seed}, {args.duration:g} simulated s driven by the {args.controller} "
+              f"controller: the robot passed within {PASSED_M:g} m of {passed:.1%} of the arena's free cells and "
+              f"stood still {total:g} s in "
               f"all, {longest:g} s at most" + (f" (from {since:g} s)" if longest else "")
               + f"; it ended at ({poses[-1][0]:.3f}, {poses[-1][1]:.3f})")
     return 0
@@ -186,8 +190,8 @@ def register_world(sub: argparse._SubParsersAction) -> None:
     d = ws.add_parser("drive", help="drive a world with the simulator's controller and say how much of it the robot "
                                     "reached and where it stood still",
                       description="Drive the world as a session's simulator would (the same physics, controller and\n"
-                                  "seed, no bus, no learners) and report the share of the arena the robot's centre\n"
-                                  f"passed within {PASSED_M:g} m of, and how long the robot stood still: 2 s\n"
+                                  "seed, no bus, no learners) and report the share of the arena's free cells the\n"
+                                  f"robot's centre passed within {PASSED_M:g} m of, and how long it stood still: 2 s\n"
                                   f"windows whose mean position moved under {STILL_M * 1000:g} mm and heading under "
                                   f"{STILL_RAD:g} rad.\nA long stretch is a pinned robot (docs/results.md, \"The "
                                   "robot gets pinned\"):\nits later maps are its earlier ones.",

@@ -175,26 +175,33 @@ class Explorer(Wanderer):
     robot as visited, and the cell where each reading closer than ``block_m``
     (default: the wanderer's ``far_m``) ends as blocked. A turn, one the
     wanderer would have drawn at random (here every ``mean_turn_interval_s`` on
-    average) or the one after a back-off, then goes to the heading, of
-    ``headings`` around, whose ray up to ``horizon_m`` or the first blocked cell
-    crosses the most unvisited cells, a cell at ``decay_m`` weighing half of one
-    at the robot. With probability ``random_share`` a turn stays the wanderer's
-    random one (so that no arena traps it in a loop); a random-time turn whose
-    best heading is within ``keep_rad`` of the present one is not made, the
-    robot drives on; when no ray crosses an unvisited cell the turn is random.
+    average, where the wanderer's come every 6 s) or the one after a back-off,
+    then goes to the heading, of ``headings`` around, whose ray up to
+    ``horizon_m`` or the first blocked cell scores most: the ray is sampled every
+    half cell, each sample in an unvisited cell adding ``1 / (1 + r / decay_m)``
+    at its distance ``r``. With probability ``random_share`` a turn stays the
+    wanderer's random one (so that no arena traps it in a loop); a random-time
+    turn whose best heading is within ``keep_rad`` of the present one is not
+    made, the robot drives on. When no ray scores, the turn heads along the way
+    to the nearest unvisited cell (:meth:`_frontier_heading`); when there is
+    none, it is random.
 
     It steers by ``pose``, the true pose the simulator gives it (the pose the
     grid maps with by default): odometry drifts by tens of centimetres within
-    two minutes (docs/results.md). The memory is centred on the start and spans
-    ``extent_m`` each way: the robot is not told the arena's size. The defaults
-    were chosen on training arenas (``random_1`` to ``random_20``) by the
-    share of the arena passed within 0.15 m, docs/results.md.
+    two minutes (docs/results.md, "An explorer"). The memory is centred on the
+    start and spans ``extent_m`` each way (the robot is not told the arena's
+    size); beyond it the turns are the wanderer's. A blocked cell stays
+    blocked: another robot, or a rare noisy reading under ``block_m``, leaves a
+    mark that rays stop at. The defaults were chosen on training arenas
+    (``random_1`` to ``random_20``, docs/results.md, "An explorer").
     """
 
     def __init__(self, seed: int, mean_turn_interval_s: float = 3.0, robot: RobotDescription | None = None,
                  *, cell_m: float = 0.05, horizon_m: float = 0.8, extent_m: float = 4.0, headings: int = 24,
                  random_share: float = 0.2, keep_rad: float = KEEP_RAD, seen_m: float = 0.10,
                  block_m: float | None = None, decay_m: float = 0.3):
+        if headings < 2:
+            raise ValueError(f"Explorer: headings={headings}; give 2 or more headings to choose from")
         robot = robot or shipped_robot()
         super().__init__(seed, mean_turn_interval_s, robot)
         self.cell_m, self.horizon_m, self.random_share = cell_m, horizon_m, random_share
@@ -260,6 +267,12 @@ class Explorer(Wanderer):
         open_ = np.cumprod(open_, axis=1).astype(bool)  # up to the first blocked cell
         return ((open_ & ~self.visited[i, j]) * self._weights).sum(axis=1)
 
+    def _remembered(self) -> bool:
+        """Whether the robot has been seen, inside its memory (beyond ``extent_m`` from the start it has none: its
+        turns are the wanderer's)."""
+        c = self._last_cell
+        return c is not None and 0 <= c[0] < self._n and 0 <= c[1] < self._n
+
     def _frontier_heading(self) -> float | None:
         """The heading (rad) of the way, through cells not blocked, to the nearest unvisited cell: a breadth-first
         search within the box of what the memory holds and a cell around it, aimed at the way's cell
@@ -296,7 +309,7 @@ class Explorer(Wanderer):
 
     def _start_turn(self, t: float, side: float | None = None, state: str = "turn",
                     angles: tuple[float, float] = (0.4, math.pi)) -> None:
-        if state != "turn" or self.pose is None or float(self.rng.random()) < self.random_share:
+        if state != "turn" or not self._remembered() or float(self.rng.random()) < self.random_share:
             return super()._start_turn(t, side, state, angles)
         rel = (self._rel + float(self.rng.uniform(0, self._rel[1]))) % (2 * math.pi)
         rel = np.where(rel > math.pi, rel - 2 * math.pi, rel)  # (-pi, pi]: positive turns left

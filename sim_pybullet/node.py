@@ -125,8 +125,8 @@ class Config(BaseModel):
     ir_cone: IRConeConfig | None = None
     #: a scan log (``scans.irlog`` of a finished session, docs/protocol.md section 11) to publish instead of
     #: simulating: the same scans, in the same order, under the same flow control, so that other learners
-    #: map the same drive again; ``duration_s``, if given, cuts it; ``seed``, ``publish_every`` and
-    #: ``ir_cone`` do not apply
+    #: map the same drive again; ``duration_s``, if given, cuts it; ``seed``, ``publish_every``,
+    #: ``ir_cone`` and ``controller`` do not apply
     replay: ScanLogFile | None = None
 
 
@@ -385,6 +385,8 @@ class SimNode(Node):
             sim["robots"] = list(self.robots)
         if self.config.replay is not None:
             sim["replay"] = str(self.config.replay)
+        elif self.config.controller != DEFAULT_CONTROLLER:  # the default unsaid: an older run's metrics are the same
+            sim["controller"] = self.config.controller
         # of each robot: they step together, so each published as many (with the same seqs)
         return {"scans_published": max(self.seq + 1, self.resume_seq), "sim": sim}
 

@@ -30,12 +30,14 @@ import numpy as np
 import pybullet as p
 
 from irmap.framework.mapping.robot import STEP_S, RobotDescription, shipped_robot
-from irmap.sim_pybullet.controller import CONTROLLERS
+from irmap.sim_pybullet.controller import CONTROLLERS, DEFAULT_CONTROLLER
 from irmap.sim_pybullet.robot import GROUP_FLOOR, GROUP_OBSTACLE, GROUP_RAY, GROUP_ROBOT, RayFan, Robot
 from irmap.sim_pybullet.sensors import RED_BASE, RED_GAIN, IRCone, IRModel
 from irmap.framework.mapping.geometry import triangulate
 from irmap.framework.mapping.world import Shape, World
 
+#: ``(ir, t) -> (left, right)`` wheel speeds (rad/s); one that also has ``see(pose, ir)`` is told the robot's true
+#: pose before each call (controller.Explorer). Looked up each step: a test or bench may swap the controller.
 Controller = Callable[[np.ndarray, float], tuple[float, float]]
 #: Physics substeps per control step: one, of 16 ms (Webots' basic time step,
 #: khepera3.md). The robot still cannot pass through a wall: Bullet keeps
@@ -269,7 +271,7 @@ class Simulation:
 
     def __init__(self, world: World, seed: int, step_s: float = STEP_S, controller: Controller | None = None,
                  *, physics: Physics = Physics(), ir_cone: IRCone | None = None,
-                 robot: RobotDescription | None = None, drive: str = "wander"):
+                 robot: RobotDescription | None = None, drive: str = DEFAULT_CONTROLLER):
         self.world, self.step_s = world, float(step_s)
         self.description = robot = robot or shipped_robot()
         self.n_ir = robot.n_ir
@@ -282,6 +284,8 @@ class Simulation:
         self._fan = RayFan(robot, self.ir_cone.offsets, backoff=RAY_BACKOFF)
         # A separate stream for the controller, so changing the sensor model
         # does not change the path the robot drives.
+        if drive not in CONTROLLERS:
+            raise ValueError(f"Simulation: drive={drive!r} is no controller; give one of {', '.join(CONTROLLERS)}")
         steer = CONTROLLERS[drive]
         self.controller = controller if controller is not None else steer(robot_seeds(seed, 0)[1], robot=robot)
         self.ir_scene = IRScene(world)

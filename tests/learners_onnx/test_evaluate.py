@@ -1,5 +1,6 @@
 """irmap evaluate, in process: a short session of classic + two learners."""
 
+import json
 import math
 import re
 
@@ -43,6 +44,8 @@ def test_evaluate_drives_with_the_controller_it_is_given_and_says_so(tmp_path):
     assert manifest["nodes"]["sim"]["config"]["controller"] == "explore"
     text = (tmp_path / "table2.md").read_text()
     assert "driven by the explore controller" in text and "--controller explore" in text
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["sim"]["controller"] == "explore"
     # the default is left unsaid, so that an older run's manifest is the same one (and a protocol run is reused)
     default = build_manifest(str(tmp_path / "w.yaml"), 4.0, 1, ["nn"])
     assert "controller" not in default["nodes"]["sim"]["config"]
@@ -54,6 +57,7 @@ def test_evaluate_drives_with_the_controller_it_is_given_and_says_so(tmp_path):
 def test_evaluate_refuses_a_controller_it_does_not_know(capsys):
     import pytest
 
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exit_:
         main(["evaluate", "--controller", "spiral"])
+    assert exit_.value.code == 2
     assert "invalid choice: 'spiral'" in capsys.readouterr().err

@@ -239,3 +239,11 @@ def test_like_for_like_scores_on_hand_made_maps():
 def test_protocol_options_without_worlds_are_refused_not_ignored(capsys):
     assert main(["evaluate", "--lengths", "60", "120"]) == 2
     assert "--lengths and --seeds belong to the protocol: give --worlds too" in capsys.readouterr().err
+
+
+def test_another_controllers_run_has_a_folder_of_its_own():
+    from irmap.learners_onnx.protocol import run_name
+
+    assert run_name("random_100003", 200003) == "random_100003_s200003"  # as before the explorer: runs reused
+    assert run_name("random_100003", 200003, "wander") == "random_100003_s200003"
+    assert run_name("random_100003", 200003, "explore") == "random_100003_s200003_explore"

@@ -10,6 +10,7 @@ import pytest
 
 from irmap.framework.mapping.robot import STEP_S, shipped_robot
 from irmap.framework.mapping.world import load_world, random_world
+from irmap.learners_onnx.train_stage import STAGE_SIM_SEED
 from irmap.sim_pybullet.cli import passed_share
 from irmap.sim_pybullet.controller import CONTROLLERS, DEFAULT_CONTROLLER, Explorer, Wanderer
 from irmap.sim_pybullet.sensors import IRModel
@@ -77,11 +78,32 @@ def test_a_turn_goes_to_the_newest_heading_and_a_straight_way_is_kept():
     assert ex.state == "cruise" and ex.next_turn > 20.0
 
 
-def test_a_turn_after_a_back_off_keeps_to_the_side_away_from_the_obstacle():
-    ex = _walled_explorer()
-    ex.see((0.0, 0.0, math.pi / 2), _misses())  # facing north: east is to the right
-    ex._start_turn(5.0, side=1.0)  # but the obstacle says turn left
+def test_a_turn_after_a_back_off_takes_the_newest_heading_on_the_side_away_from_the_obstacle():
+    ex = Explorer(1, random_share=0.0)
+    ex.see((0.0, 0.0, math.pi / 2), _misses())  # facing north
+    i0, j0 = ex._last_cell
+    ex.visited[:] = True
+    ex.visited[i0 + 3:, j0 - 1:j0 + 2] = False  # a long corridor east: to the right
+    for k in range(3, 7):  # a shorter one north-west: to the left
+        ex.visited[i0 - k - 1:i0 - k + 2, j0 + k - 1:j0 + k + 2] = False
+    ex._start_turn(5.0)
+    assert ex.side == -1.0  # free to choose: the long corridor, a right turn
+    ex.state = "cruise"
+    ex._start_turn(6.0, side=1.0)  # a back-off says turn left
     assert ex.state == "turn" and ex.side == 1.0
+    assert (ex.until - 6.0) * ex._spin_rate == pytest.approx(math.pi / 4, abs=2 * math.pi / 24)  # north-west
+
+
+def test_beyond_its_memory_the_explorer_turns_as_the_wanderer():
+    ex = Explorer(1, random_share=0.0)
+    ex.see((0.0, 0.0, 0.0), _misses())
+    for pose in [(5.0, 0.0, 0.0), (-5.0, -1.0, 0.0)]:  # past extent_m (4 m) from the start, each side
+        ex.see(pose, _misses())
+        ex.state = "cruise"
+        ex._start_turn(1.0)
+        assert ex.state == "turn" and 0.4 <= (ex.until - 1.0) * ex._spin_rate <= math.pi
+    with pytest.raises(ValueError, match="2 or more headings"):
+        Explorer(1, headings=1)
 
 
 def _pocket(ex: Explorer, gap: bool) -> tuple[int, int]:
@@ -111,11 +133,13 @@ def test_with_nothing_new_along_any_ray_the_way_to_the_nearest_unvisited_cell_is
     _pocket(walled, gap=False)
     assert walled._frontier_heading() is None  # walled off: no way, and the turn is a random one
     walled._start_turn(3.0)
-    assert walled.state == "turn"
+    assert walled.state == "turn" and 0.4 <= (walled.until - 3.0) * walled._spin_rate <= math.pi
 
 
 def test_the_controllers_are_named_and_wander_stays_the_default():
     assert CONTROLLERS == {"wander": Wanderer, "explore": Explorer} and DEFAULT_CONTROLLER == "wander"
+    with pytest.raises(ValueError, match="give one of wander, explore"):
+        Simulation(random_world(1), seed=1, drive="spiral")
 
 
 # ---- real drives
@@ -143,13 +167,14 @@ def test_every_robot_of_a_world_explores_by_its_own_pose():
 
 
 def test_the_explorer_covers_training_arenas_faster_than_the_wanderer():
-    """Training arenas random_world(1..6), their stage seeds, 120 s: the share of each arena passed within 0.15 m.
-    Measured: wander 0.63 0.88 0.77 0.82 0.74 0.66 (mean 0.75), explore 0.80 0.94 0.93 0.76 0.90 0.82 (0.86)."""
+    """Training arenas random_world(1..6), their stage drives' seeds, 120 s: the share of each arena's free cells
+    passed within 0.15 m.
+    Measured: wander 0.64 0.90 0.79 0.84 0.78 0.67 (mean 0.77), explore 0.80 0.95 0.95 0.78 0.93 0.84 (0.88)."""
     wander, explore = [], []
     for k in range(1, 7):
         world = random_world(k)
-        wander.append(passed_share(world, _path(world, "wander", 120.0, 300000 + k)))
-        explore.append(passed_share(world, _path(world, "explore", 120.0, 300000 + k)))
+        wander.append(passed_share(world, _path(world, "wander", 120.0, STAGE_SIM_SEED + k)))
+        explore.append(passed_share(world, _path(world, "explore", 120.0, STAGE_SIM_SEED + k)))
     print("wander", np.round(wander, 2), "explore", np.round(explore, 2))
     assert np.mean(explore) > np.mean(wander) + 0.05
     assert sum(e > w for e, w in zip(explore, wander)) >= 4
