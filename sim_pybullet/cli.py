@@ -107,6 +107,29 @@ def passed_share(world: World, poses: np.ndarray, radius: float = PASSED_M, cell
     return float(near.mean())
 
 
+#: a drawn path's colour at its start and at its end (RGB): blue to red, the time between
+PATH_START, PATH_END = np.array([30, 90, 220]), np.array([220, 40, 40])
+
+
+def draw_path(world: World, poses: np.ndarray, resolution: float = PAPER_RESOLUTION, scale: int = 4) -> np.ndarray:
+    """:func:`render`'s image of the world with the robot's centre at each of ``poses`` (float[N, >= 2]) drawn over
+    it, blue at the start to red at the end."""
+    img = render(world, resolution, scale)
+    gt = ground_truth(world, resolution)
+    h, w = img.shape[:2]
+    xy = np.asarray(poses, float)[:, :2]
+    col = np.floor((xy[:, 0] - gt.origin[0]) / resolution * scale).astype(int)
+    row = h - 1 - np.floor((xy[:, 1] - gt.origin[1]) / resolution * scale).astype(int)
+    ok = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    frac = np.linspace(0.0, 1.0, len(xy))[:, None]
+    colour = np.round(PATH_START + frac * (PATH_END - PATH_START)).astype(np.uint8)
+    for dr in (0, 1):  # two pixels wide: visible at a glance
+        for dc in (0, 1):
+            r, c = np.clip(row + dr, 0, h - 1), np.clip(col + dc, 0, w - 1)
+            img[r[ok], c[ok]] = colour[ok]
+    return img
+
+
 def cmd_drive(args: argparse.Namespace) -> int:
     import json
 
@@ -129,9 +152,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
               "passed_share": round(passed, 4), "still_s": round(total, 3),
               "longest_still_s": round(longest, 3), "longest_still_from_s": round(since, 3),
               "final_pose": [round(float(v), 4) for v in poses[-1]]}
+    if args.plot is not None:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        write_png(args.plot, draw_path(world, poses))
+        report["plot"] = str(args.plot)
     if args.json:
         print(json.dumps(report))
     else:
+        if args.plot is not None:
+            print(f"{args.plot}: the robot's path over the ground truth, blue at the start to red at the end")
         print(f"{args.file}, seed {args.seed}, {args.duration:g} simulated s driven by the {args.controller} "
               f"controller: the robot passed within {PASSED_M:g} m of {passed:.1%} of the arena's free cells and "
               f"stood still {total:g} s in "
@@ -197,7 +226,8 @@ def register_world(sub: argparse._SubParsersAction) -> None:
                                   "robot gets pinned\"):\nits later maps are its earlier ones.",
                       epilog="example:\n  irmap world random --seed 100037 --out arena37.yaml\n"
                              "  irmap world drive arena37.yaml --seed 200037 --duration 600\n"
-                             "  irmap world drive arena37.yaml --seed 200037 --duration 600 --controller explore",
+                             "  irmap world drive arena37.yaml --seed 200037 --duration 600 --controller explore "
+                             "--plot path.png",
                       formatter_class=argparse.RawDescriptionHelpFormatter)
     d.add_argument("file", type=Path, metavar="FILE", help="the world file (YAML)")
     d.add_argument("--seed", type=int, default=1, help="the simulator's seed, as sim.seed (default 1)")
@@ -205,6 +235,9 @@ def register_world(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
                    help="how the robot drives, as sim.controller: wander (a random walk) or explore (turns towards "
                         f"where it has not been) (default {DEFAULT_CONTROLLER})")
+    d.add_argument("--plot", type=Path, metavar="PNG",
+                   help="also draw the robot's path over the ground truth in this PNG (blue at the start, red at "
+                        "the end)")
     d.add_argument("--json", action="store_true", help="print the result as JSON")
     d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_drive)

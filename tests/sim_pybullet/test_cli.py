@@ -67,7 +67,7 @@ def test_world_drive_drives_as_the_simulator_and_reports_stillness(capsys):
     assert report["controller"] == "wander" and 0 < report["passed_share"] <= 1
 
 
-def test_world_drive_drives_with_the_controller_it_is_given(capsys):
+def test_world_drive_drives_with_the_controller_it_is_given(capsys, tmp_path):
     import json
 
     from irmap.framework.mapping.robot import STEP_S
@@ -75,12 +75,27 @@ def test_world_drive_drives_with_the_controller_it_is_given(capsys):
     from irmap.sim_pybullet.simulation import Simulation
 
     world = load_world("deploy/worlds/demo.yaml")
+    plot = tmp_path / "path.png"
     assert main(["world", "drive", "deploy/worlds/demo.yaml", "--seed", "1", "--duration", "20", "--controller",
-                 "explore", "--json"]) == 0
+                 "explore", "--plot", str(plot), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     with Simulation(world, seed=1, drive="explore") as sim:
         poses = np.array([sim.step().pose_true for _ in range(int(round(20 / STEP_S)))])
     assert report["controller"] == "explore" and report["final_pose"] == [round(float(v), 4) for v in poses[-1]]
     assert report["passed_share"] == round(passed_share(world, poses), 4)
+    # the path over the ground truth: blue where it began, red where it ended, the rest the world as `show` draws it
+    from irmap.sim_pybullet.cli import PATH_END, PATH_START, draw_path, render
+
+    assert report["plot"] == str(plot) and plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    img, bare = draw_path(world, poses), render(world, 0.025)
+    assert img.shape == bare.shape
+    gt = ground_truth(world, 0.025)
+    h = img.shape[0]
+    for pose, colour in [(poses[0], PATH_START), (poses[-1], PATH_END)]:
+        r = h - 1 - int((pose[1] - gt.origin[1]) / 0.025 * 4)
+        c = int((pose[0] - gt.origin[0]) / 0.025 * 4)
+        assert np.abs(img[r, c].astype(int) - colour).max() <= 8  # (a pose moments later may be drawn over it)
+    changed = np.any(img != bare, axis=2)
+    assert 0 < changed.mean() < 0.2  # a path, not a repainted world
     assert main(["world", "drive", "deploy/worlds/demo.yaml", "--duration", "2"]) == 0
     assert "the robot passed within 0.15 m of" in capsys.readouterr().out
