@@ -17,6 +17,7 @@ nodes:
       world: worlds/demo.yaml
       duration_s: 60
       seed: 1
+      # controller: explore       # turns towards where it has not been (default wander, a random walk)
       realtime: false           # as fast as the consumers allow (flow control)
       consumers: [classic, nn, nn_plus, grid]  # paced by these: no scan is lost
       wait_for: [rerun]           # alive before the first scan, but never slows the run
