@@ -188,12 +188,12 @@ class Explorer(Wanderer):
 
     It steers by ``pose``, the true pose the simulator gives it (the pose the
     grid maps with by default): odometry drifts by tens of centimetres within
-    two minutes (docs/results.md, "An explorer"). The memory is centred on the
+    two minutes (docs/results.md, "Arenas 70 to 79"). The memory is centred on the
     start and spans ``extent_m`` each way (the robot is not told the arena's
     size); beyond it the turns are the wanderer's. A blocked cell stays
     blocked: another robot, or a rare noisy reading under ``block_m``, leaves a
     mark that rays stop at. The defaults were chosen on training arenas
-    (``random_1`` to ``random_20``, docs/results.md, "An explorer").
+    (``random_1`` to ``random_20``, docs/results.md, "Arenas 70 to 79").
     """
 
     def __init__(self, seed: int, mean_turn_interval_s: float = 3.0, robot: RobotDescription | None = None,

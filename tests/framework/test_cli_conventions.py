@@ -234,8 +234,9 @@ def test_evaluate_json_is_alone_on_stdout_with_the_documented_keys(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     report = json.loads(r.stdout)  # the launcher's lines went to stderr
     assert "launch |" in r.stderr and "done (sim finished)" in r.stderr
-    assert set(report) == {"world", "duration_s", "seed", "models", "command", "out", "files", "rows"}
+    assert set(report) == {"world", "duration_s", "seed", "controller", "models", "command", "out", "files", "rows"}
     assert report["models"] == ["nn"] and report["seed"] == 1 and report["duration_s"] == 2.0
+    assert report["controller"] == "wander"
     assert all(Path(p).exists() for p in report["files"].values()), report["files"]
     rows = {row["stream"]: row for row in report["rows"]}
     assert list(rows) == ["classic", "nn"]
