@@ -24,7 +24,8 @@ import yaml
 
 from irmap.framework.paths import shipped
 from irmap.learners_onnx.protocol import DEFAULT_LENGTHS
-from irmap.sim_pybullet.controller import CONTROLLERS, DEFAULT_CONTROLLER
+from irmap.sim_pybullet.cli import add_controller_option
+from irmap.sim_pybullet.controller import DEFAULT_CONTROLLER
 
 #: the paper's Table 2: MSE, fitness all, fitness occupied, time step (s)
 PAPER = {
@@ -406,10 +407,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="map stages in learners_onnx/stages served by the grid beside the streams (default: the "
                         f"shipped {' '.join(DEFAULT_STAGES)}, where its inputs are among the streams; --stages alone: "
                         "none)")
-    p.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
-                   help="how the simulated robot drives (sim.controller, docs/architecture.md): wander, the random walk the "
-                        "shipped models were trained on, or explore, which turns towards where it has not been "
-                        f"(default {DEFAULT_CONTROLLER})")
+    add_controller_option(p)
     p.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder (default out/evaluate)")
     p.add_argument("--json", action="store_true", help="print the results as JSON (the shape below) for scripts")
     g = p.add_argument_group("the evaluation protocol: many unseen arenas, several drive lengths and seeds")

@@ -16,7 +16,7 @@ import numpy as np
 from irmap.framework.png import write_png
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.robot import shipped_robot
-from irmap.framework.mapping.world import World, dump_world, ground_truth, load_world, random_world
+from irmap.framework.mapping.world import GroundTruth, World, dump_world, ground_truth, load_world, random_world
 from irmap.sim_pybullet.controller import CONTROLLERS, DEFAULT_CONTROLLER
 
 #: the shipped Khepera III's description (deploy/robots/khepera3.yaml)
@@ -41,9 +41,10 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def render(world: World, resolution: float, scale: int = 4) -> np.ndarray:
-    """Ground truth as an RGB image (+y up): obstacles black, free white, each robot's start disc orange."""
-    gt = ground_truth(world, resolution)
+def render(world: World, resolution: float, scale: int = 4, gt: GroundTruth | None = None) -> np.ndarray:
+    """Ground truth (``gt``, when the caller has it already) as an RGB image (+y up): obstacles black, free white,
+    each robot's start disc orange."""
+    gt = gt if gt is not None else ground_truth(world, resolution)
     rgb = np.where(gt.occupied[..., None], 0, 255).astype(np.uint8).repeat(3, axis=2)
     h, w = gt.occupied.shape
     yy, xx = np.mgrid[0:h, 0:w]
@@ -114,8 +115,8 @@ PATH_START, PATH_END = np.array([30, 90, 220]), np.array([220, 40, 40])
 def draw_path(world: World, poses: np.ndarray, resolution: float = PAPER_RESOLUTION, scale: int = 4) -> np.ndarray:
     """:func:`render`'s image of the world with the robot's centre at each of ``poses`` (float[N, >= 2]) drawn over
     it, blue at the start to red at the end."""
-    img = render(world, resolution, scale)
     gt = ground_truth(world, resolution)
+    img = render(world, resolution, scale, gt)
     h, w = img.shape[:2]
     xy = np.asarray(poses, float)[:, :2]
     col = np.floor((xy[:, 0] - gt.origin[0]) / resolution * scale).astype(int)
@@ -128,6 +129,14 @@ def draw_path(world: World, poses: np.ndarray, resolution: float = PAPER_RESOLUT
             r, c = np.clip(row + dr, 0, h - 1), np.clip(col + dc, 0, w - 1)
             img[r[ok], c[ok]] = colour[ok]
     return img
+
+
+def add_controller_option(p: argparse.ArgumentParser) -> None:
+    """``--controller NAME``, as ``sim.controller``: for ``irmap world drive`` and ``irmap evaluate``."""
+    p.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
+                   help="how the simulated robot drives, as sim.controller (docs/architecture.md): wander, the random "
+                        "walk the shipped models were trained on, or explore, which turns towards where it has not "
+                        f"been (default {DEFAULT_CONTROLLER})")
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
@@ -232,9 +241,7 @@ def register_world(sub: argparse._SubParsersAction) -> None:
     d.add_argument("file", type=Path, metavar="FILE", help="the world file (YAML)")
     d.add_argument("--seed", type=int, default=1, help="the simulator's seed, as sim.seed (default 1)")
     d.add_argument("--duration", type=float, default=600.0, metavar="S", help="simulated seconds (default 600)")
-    d.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
-                   help="how the robot drives, as sim.controller: wander (a random walk) or explore (turns towards "
-                        f"where it has not been) (default {DEFAULT_CONTROLLER})")
+    add_controller_option(d)
     d.add_argument("--plot", type=Path, metavar="PNG",
                    help="also draw the robot's path over the ground truth in this PNG (blue at the start, red at "
                         "the end)")

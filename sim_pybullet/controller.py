@@ -220,13 +220,23 @@ class Explorer(Wanderer):
         self._rel = 2 * math.pi * np.arange(headings) / headings
         steps = np.arange(cell_m, horizon_m, 0.5 * cell_m)
         self._steps, self._weights = steps, 1.0 / (1.0 + steps / decay_m)
-        self._ir_xy, self._ir_heading = robot.ir_xy, robot.ir_heading
+        self._robot = robot
         self._last_cell: tuple[int, int] | None = None
         self.pose: tuple[float, float, float] | None = None
 
     def _cell(self, x: float, y: float) -> tuple[int, int]:
         ox, oy = self._origin
         return int(math.floor((x - ox) / self.cell_m)) + self._n // 2, int(math.floor((y - oy) / self.cell_m)) + self._n // 2
+
+    def _cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_cell` of arrays of points."""
+        ox, oy = self._origin
+        return (np.floor((x - ox) / self.cell_m).astype(int) + self._n // 2,
+                np.floor((y - oy) / self.cell_m).astype(int) + self._n // 2)
+
+    def _inside(self, i, j):
+        """Whether memory cells (i, j), numbers or arrays, lie in the memory."""
+        return (i >= 0) & (i < self._n) & (j >= 0) & (j < self._n)
 
     def see(self, pose, ir) -> None:
         """Where the robot is now (x, y, yaw) and what it reads: remembered for the next turns."""
@@ -238,30 +248,23 @@ class Explorer(Wanderer):
         if c != self._last_cell:
             self._last_cell = c
             i, j = self._disk[0] + c[0], self._disk[1] + c[1]
-            ok = (i >= 0) & (i < self._n) & (j >= 0) & (j < self._n)
+            ok = self._inside(i, j)
             self.visited[i[ok], j[ok]] = True
         d = self._ir_model.invert_mean(np.asarray(ir, float))
-        close = np.nonzero(d < self.block_m)[0]
-        if close.size:
-            d = d[close]
-            cy, sy = math.cos(yaw), math.sin(yaw)
-            sx, sy_ = self._ir_xy[close, 0], self._ir_xy[close, 1]
-            h = self._ir_heading[close] + yaw
-            px = x + cy * sx - sy * sy_ + d * np.cos(h)
-            py = y + sy * sx + cy * sy_ + d * np.sin(h)
-            for u, v in zip(px, py):
-                i, j = self._cell(float(u), float(v))
-                if 0 <= i < self._n and 0 <= j < self._n:
-                    self.blocked[i, j] = True
+        close = d < self.block_m
+        if close.any():
+            xy, h = self._robot.sensor_poses(self.pose)
+            d, h = d[close], h[close]
+            i, j = self._cells(xy[close, 0] + d * np.cos(h), xy[close, 1] + d * np.sin(h))
+            ok = self._inside(i, j)
+            self.blocked[i[ok], j[ok]] = True
 
     def _novelty(self, rel: np.ndarray) -> np.ndarray:
         """For each heading ``rel`` (rad, from the present yaw), the weighted unvisited cells along its ray."""
         x, y, yaw = self.pose
         h = yaw + rel[:, None]
-        ox, oy = self._origin
-        i = np.floor((x + self._steps * np.cos(h) - ox) / self.cell_m).astype(int) + self._n // 2
-        j = np.floor((y + self._steps * np.sin(h) - oy) / self.cell_m).astype(int) + self._n // 2
-        inside = (i >= 0) & (i < self._n) & (j >= 0) & (j < self._n)
+        i, j = self._cells(x + self._steps * np.cos(h), y + self._steps * np.sin(h))
+        inside = self._inside(i, j)
         i, j = np.where(inside, i, 0), np.where(inside, j, 0)
         open_ = inside & ~self.blocked[i, j]
         open_ = np.cumprod(open_, axis=1).astype(bool)  # up to the first blocked cell
@@ -270,8 +273,7 @@ class Explorer(Wanderer):
     def _remembered(self) -> bool:
         """Whether the robot has been seen, inside its memory (beyond ``extent_m`` from the start it has none: its
         turns are the wanderer's)."""
-        c = self._last_cell
-        return c is not None and 0 <= c[0] < self._n and 0 <= c[1] < self._n
+        return self._last_cell is not None and bool(self._inside(*self._last_cell))
 
     def _frontier_heading(self) -> float | None:
         """The heading (rad) of the way, through cells not blocked, to the nearest unvisited cell: a breadth-first

@@ -93,14 +93,6 @@ def _urdf_file(robot: RobotDescription):
             pass
 
 
-def sensor_poses(robot: RobotDescription, pose) -> tuple[np.ndarray, np.ndarray]:
-    """World (x, y) of the robot's IR sensors and their headings (rad) for a pose (x, y, yaw)."""
-    x, y, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    xy = robot.ir_xy @ np.array([[c, s], [-s, c]]) + (x, y)
-    return xy, robot.ir_heading + yaw
-
-
 class RayFan:
     """The IR rays in the robot frame: ``n`` per sensor at heading offsets ``offsets`` (rad), sensor-major.
 

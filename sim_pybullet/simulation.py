@@ -358,18 +358,18 @@ class Simulation:
         finally:
             self.ir_scene.place(body, x, y)
 
+    def _command(self, controller: Controller, robot: Robot, ir: np.ndarray) -> tuple[float, float]:
+        """A robot's wheel speeds from its controller, told first where it is if it steers by that (``see``)."""
+        see = getattr(controller, "see", None)
+        if see is not None:
+            see(robot.pose_tuple(), ir)
+        return controller(ir, self.t)
+
     def step(self) -> SimStep:
         """One control step of every robot; the first robot's step (:meth:`step_all`: every robot's)."""
-        see = getattr(self.controller, "see", None)
-        if see is not None:  # a controller that steers by where it is (controller.Explorer)
-            see(self.robot.pose_tuple(), self.ir)
-        left, right = self.controller(self.ir, self.t)
-        self.robot.set_wheels(left, right)
+        self.robot.set_wheels(*self._command(self.controller, self.robot, self.ir))
         for o in self.others:
-            see = getattr(o.controller, "see", None)
-            if see is not None:
-                see(o.robot.pose_tuple(), o.ir)
-            o.robot.set_wheels(*o.controller(o.ir, self.t))
+            o.robot.set_wheels(*self._command(o.controller, o.robot, o.ir))
         p.stepSimulation(physicsClientId=self.client)
         self.t += self.step_s
         pose = self.robot.pose_tuple()

@@ -190,6 +190,12 @@ class RobotDescription(_Model):
         """Sensor headings (rad) in the robot frame."""
         return np.radians(self.ir_poses[:, 3])
 
+    def sensor_poses(self, pose) -> tuple[np.ndarray, np.ndarray]:
+        """World (x, y) of the IR sensors and their headings (rad) for a robot pose (x, y, yaw)."""
+        x, y, yaw = pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        return self.ir_xy @ np.array([[c, s], [-s, c]]) + (x, y), self.ir_heading + yaw
+
     @functools.cached_property
     def ir_lookup(self) -> np.ndarray:
         """``rows x 3``: distance (m), raw value, relative noise."""
