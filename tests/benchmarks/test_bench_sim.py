@@ -10,7 +10,9 @@ from irmap.benchmarks import sim
 from irmap.framework.cli import main
 
 ARGS = ["bench", "sim", "--duration", "0.2", "--worlds", "demo", "--variants", "cone", "--no-pin"]
-ROW = re.compile(r"^demo\s+(\d+\.\d) \((\d\.\d\d)\)\s+(\d+\.\d) \((\d\.\d\d)\)$", re.M)
+#: a ratio may have two digits before its point: a run of 0.2 simulated s lasts about 2 ms, and on a loaded machine
+#: one stall in the default's makes the cone ten times "faster" (it failed a clean-clone run once)
+ROW = re.compile(r"^demo\s+(\d+\.\d) \((\d+\.\d\d)\)\s+(\d+\.\d) \((\d+\.\d\d)\)$", re.M)
 
 
 def test_a_world_gets_the_default_and_each_variant_and_the_json_holds_the_same_figures(capsys):
