@@ -86,11 +86,15 @@ test: install-test browser
 # threshold chosen for the largest lead over classic in both columns at every length (--objective lead).
 # Then refined_halves: the same recipe over nn_plus's, classic's and the classic model's evidence in two
 # halves (classic_hits, classic_free: where beams ended, where they crossed), on drives of its own, of the
-# square and 49 generated arenas (its held-out "occupied" still rose from 20 to 40 fitted arenas; docs/results.md).
+# square and 49 generated arenas (its held-out "occupied" still rose from 20 to 40 fitted arenas; docs/results.md),
+# its threshold chosen for issue #13's goals: the largest smallest margin of the leads over classic and of all and
+# occupied at 300 s above 0.98 and 0.97 (--objective goal).
 IRMAP := $(BIN)/irmap
 # ada_plus and nb_plus: tuned so that "all" does not fall with the drive's length on their training arenas
 # (their maps' "all" fell on unseen arenas when tuned for the sum at the end of 60 s drives; docs/results.md).
 TUNE_RISING := --data out/models/tune_plus_long.npz --lengths 60 120 300 600 --objective rising
+# nb_plus's outputs are extreme (naive Bayes), so its gain is searched below the default grid's 0.05 too.
+NB_PLUS_GAINS := --gains 0.00625 0.0125 0.025 0.05 0.1
 SQUARE := deploy/worlds/train_square.yaml
 NN_PLUS_ARGS ?=
 
@@ -109,13 +113,13 @@ models: install-test
 	  $(IRMAP) train --learner $$l --data out/models/plus.npz --features $$([ $$l = nb ] && echo beam1 || echo beams) \
 	    --seed 0 --name $${l}_plus \
 	    $$([ $$l = nn ] && echo "$(NN_PLUS_ARGS)") --quiet --out learners_onnx/models/$${l}_plus.onnx && \
-	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx $$(case $$l in nb|ada) echo "$(TUNE_RISING)";; \
-	    *) echo "--data out/models/tune_plus.npz";; esac) --quiet || exit 1; \
+	  $(IRMAP) tune --model learners_onnx/models/$${l}_plus.onnx $$(case $$l in nb) echo "$(TUNE_RISING) $(NB_PLUS_GAINS)";; \
+	    ada) echo "$(TUNE_RISING)";; *) echo "--data out/models/tune_plus.npz";; esac) --quiet || exit 1; \
 	done
 	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 24 --seed 0 \
 	  --lengths 60 120 300 --runs out/models/stage --quiet --out learners_onnx/stages/refined_plus.onnx
 	$(IRMAP) train-stage --name refined_halves --inputs nn_plus classic classic_hits classic_free --world $(SQUARE) \
-	  --random-worlds 49 --seed 0 --lengths 60 120 300 --runs out/models/stage_split --quiet \
+	  --random-worlds 49 --seed 0 --lengths 60 120 300 --runs out/models/stage_split --objective goal --quiet \
 	  --out learners_onnx/stages/refined_halves.onnx
 
 clean:

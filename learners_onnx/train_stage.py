@@ -13,7 +13,8 @@
    that give the best ``--objective`` (equation 10): by default, with classic among the inputs,
    ``lead``: the largest smallest lead over the classic model's maps of the same drives, in
    "all" and "occupied", at every length (issue #13's goal, ahead of it in both columns at
-   every length); ``sum`` is the best mean all + occupied, as ``irmap tune`` chooses. Then
+   every length); ``goal`` adds issue #13's all and occupied goals at 300 s to those leads
+   (the smallest margin of them all); ``sum`` is the best mean all + occupied, as ``irmap tune`` chooses. Then
    again on every arena, exported with them to ONNX.
 
 The training arenas are the square and ``random_1`` .. ``random_24`` by default:
@@ -47,6 +48,8 @@ GAINS = (0.5, 1.0, 2.0, 4.0, 8.0)
 #: the boosted trees: a few hundred shallow trees (HistGradientBoostingClassifier's defaults otherwise)
 #: how the threshold and gain are chosen on the held-out arenas (--objective)
 OBJECTIVES = {"lead": "the smallest lead over the classic model, in all or occupied, at any length",
+              "goal": "the smallest of those leads and of the margins above issue #13's all and occupied at "
+                      "its length (learners_onnx.protocol GOALS, GOAL_LENGTH_S)",
               "sum": "the mean of all + occupied over the lengths"}
 HGB = {"max_iter": 200, "learning_rate": 0.1, "early_stopping": False}
 SCALE = 10.0  # log-odds are read up to the grid's clamp
@@ -96,11 +99,19 @@ def held_scores(p_maps: list[tuple[float, np.ndarray, np.ndarray]], threshold: f
 
 def objective_score(scores: dict, objective: str, reference: dict | None) -> float:
     """``sum``: the mean of all + occupied over the lengths (as ``irmap tune`` scores). ``lead``: the smallest
-    lead over ``reference`` (the classic model's {length: (all, occupied)}), in either column, at any length."""
+    lead over ``reference`` (the classic model's {length: (all, occupied)}), in either column, at any length.
+    ``goal``: the smallest of those leads and of "all" and "occupied" at GOAL_LENGTH_S above issue #13's goals
+    (``learners_onnx.protocol.GOALS``): positive when the held-out maps meet every goal a stage can meet in-world."""
     if objective == "sum":
         return float(np.mean([a + o for a, o in scores.values()]))
     assert reference is not None
-    return min(min(a - reference[t][0], o - reference[t][1]) for t, (a, o) in scores.items() if t in reference)
+    lead = min(min(a - reference[t][0], o - reference[t][1]) for t, (a, o) in scores.items() if t in reference)
+    if objective == "lead":
+        return lead
+    from irmap.learners_onnx.protocol import GOAL_LENGTH_S, GOALS
+
+    a, o = scores[GOAL_LENGTH_S]
+    return min(lead, a - GOALS["fitness_all"], o - GOALS["fitness_occupied"])
 
 
 def choose(p_maps: list[tuple[float, np.ndarray, np.ndarray]], objective: str = "sum",
@@ -209,9 +220,15 @@ def cmd_train_stage(args) -> int:
                             [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()] +
                             ["give 1 to 8 stream names and a radius of 0 to 8"]) from None
     objective = args.objective or ("lead" if "classic" in inputs else "sum")
-    if objective == "lead" and "classic" not in inputs:
-        raise ProtocolError("--objective lead: the lead is over the classic model's maps, and classic is not "
-                            "among --inputs", ["add classic to --inputs, or give --objective sum"])
+    if objective in ("lead", "goal") and "classic" not in inputs:
+        raise ProtocolError(f"--objective {objective}: the lead is over the classic model's maps, and classic is "
+                            "not among --inputs", ["add classic to --inputs, or give --objective sum"])
+    from irmap.learners_onnx.protocol import GOAL_LENGTH_S
+
+    if objective == "goal" and GOAL_LENGTH_S not in lengths:
+        raise ProtocolError(f"--objective goal: issue #13's goals are at {GOAL_LENGTH_S:g} s, and --lengths "
+                            f"{' '.join(f'{t:g}' for t in lengths)} has no map then",
+                            [f"add {GOAL_LENGTH_S:g} to --lengths"])
     rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
     classic_maps: list[tuple[float, object, int]] = []  # the held-out arenas' classic maps: the lead's reference
     truths = []
@@ -243,8 +260,8 @@ def cmd_train_stage(args) -> int:
     clf = fit(X, y, args.seed)
     held = [(t, clf.predict_proba(Xh)[:, 1], yh) for per in rows[-held_n:] for t, (Xh, yh) in zip(lengths, per)]
     reference = classic_scores(classic_maps, truths.__getitem__) if classic_maps else None
-    if objective == "lead" and not set(reference or ()) & {t for t, _, y in held if y.any()}:
-        raise ProtocolError("--objective lead: the classic model observed no occupied cell of the held-out arenas "
+    if objective in ("lead", "goal") and not set(reference or ()) & {t for t, _, y in held if y.any()}:
+        raise ProtocolError(f"--objective {objective}: the classic model observed no occupied cell of the held-out arenas "
                             "at a length where the stage did, so there is no lead to measure",
                             ["give longer --lengths, or --objective sum"])
     threshold, gain, score = choose(held, objective, reference)
@@ -307,8 +324,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objective", choices=sorted(OBJECTIVES), default=None,
                    help="how the held-out arenas choose the threshold and gain: lead (the default when classic is "
                         "an input: the largest smallest lead over the classic model's maps of those arenas, in "
-                        "all and occupied, at every length) or sum (the default otherwise: the best mean "
-                        "all + occupied, as irmap tune chooses)")
+                        "all and occupied, at every length), goal (the same, and all and occupied at 300 s "
+                        "above issue #13's 0.98 and 0.97: the largest smallest margin of them all) or sum "
+                        "(the default otherwise: the best mean all + occupied, as irmap tune chooses)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     p.set_defaults(func=cmd_train_stage)

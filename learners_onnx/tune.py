@@ -216,22 +216,23 @@ def _finite_mean(values: list[float]) -> float:
     return float(np.mean(v)) if v else float("nan")
 
 
-def candidates(prior: float) -> list[IsmParams]:
-    """No dead zone at the default gain first (what an untuned model is served with), then the search."""
+def candidates(prior: float, gains=GAINS) -> list[IsmParams]:
+    """No dead zone at the default gain first (what an untuned model is served with), then the search over the
+    dead zones and ``gains``."""
     out = [IsmParams()]
     for x in FREE_BELOW_X_PRIOR:
         for hi in OCCUPIED_ABOVE:
             lo = x * prior
             if hi <= lo:
                 continue
-            for g in GAINS:
+            for g in gains:
                 out.append(IsmParams(gain=g, max_abs_logodds=DEFAULT_MAX_ABS_LOGODDS, free_below=round(lo, 6),
                                      occupied_above=hi))
     return out
 
 
 def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: list[float] | None = None,
-         objective: str = "sum") -> tuple[IsmParams, list[dict]]:
+         objective: str = "sum", gains=GAINS) -> tuple[IsmParams, list[dict]]:
     """The best candidate for the model on the dataset, and every candidate's scores (best first).
 
     ``lengths_s``: score the map after each of these simulated seconds of every drive, and maximise the mean over
@@ -240,6 +241,7 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: li
     Each row's ``per_world`` holds the scores per world and length. ``objective`` (:data:`OBJECTIVES`): "sum"
     maximises that mean of "all" + "occupied"; "rising" maximises it among the candidates whose "all" (the mean
     over the worlds) does not fall from one length to the next (``rising`` in each row), and needs two lengths.
+    ``gains``: the gains searched (:data:`GAINS` by default).
     """
     from tqdm import tqdm
 
@@ -260,7 +262,7 @@ def tune(model_path: Path, ds: Dataset, *, progress: bool = False, lengths_s: li
     m = load_model(model_path, resolution=res)
     fusion = _Fusion(ds)  # refuses data out of scan order before the long part, the model on every row
     p = model_outputs(m, ds, res)
-    cands = candidates(m.class_prior)
+    cands = candidates(m.class_prior, gains)
     at = lengths_s or [math.inf]  # none: the map at the end of the drives only
     with tqdm(total=len(cands) * len(fusion.worlds), desc=f"tune {model_path.name}", unit="map",
               disable=not progress) as bar:
@@ -321,7 +323,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
                         f"the drives of {args.data} (or record longer ones with `irmap dataset --duration`)")
     from irmap.framework.progress import enabled
 
-    best, rows = tune(args.model, ds, progress=enabled(args.quiet), lengths_s=lengths, objective=args.objective)
+    gains = tuple(sorted(set(args.gains))) if args.gains else GAINS
+    bad = [g for g in gains if not 0.0 < g <= 1.0]
+    if bad:
+        raise TuneError(f"--gains {' '.join(f'{g:g}' for g in bad)}: a gain weighs one scan's log-odds and lies in "
+                        "(0, 1], e.g. --gains 0.0125 0.025 0.05")
+    best, rows = tune(args.model, ds, progress=enabled(args.quiet), lengths_s=lengths, objective=args.objective,
+                      gains=gains)
     top = rows[0]
     worlds = ",".join(w["name"] for w in ds.meta.get("worlds", []))
     objective = "mean over worlds of fitness_all + fitness_occupied"
@@ -330,6 +338,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
                     "fitness_all + fitness_occupied"
     if args.objective == "rising":
         objective += ", among the candidates whose mean fitness_all does not fall from one length to the next"
+    if gains != GAINS:
+        objective += f"; gains searched {', '.join(f'{g:g}' for g in gains)}"
     ism = {**best.as_dict(), "tuned_on": worlds, "dataset_sha256": hashlib.sha256(raw).hexdigest(),
            "objective": objective,
            "fitness_all": round(top["fitness_all"], 6), "fitness_occupied": round(top["fitness_occupied"], 6)}
@@ -398,6 +408,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objective", choices=OBJECTIVES, default="sum",
                    help="sum: the best mean of fitness all + occupied (default); rising: the best of the candidates "
                         "whose fitness all does not fall from one of --lengths to the next")
+    p.add_argument("--gains", type=float, nargs="+", metavar="G",
+                   help=f"the gains to search (default {' '.join(f'{g:g}' for g in GAINS)}); smaller ones weigh "
+                        "each scan less, for a model whose outputs are extreme (naive Bayes: make models gives "
+                        "nb_plus 0.0125 and up)")
     p.set_defaults(func=cmd_tune)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 

@@ -94,6 +94,42 @@ def test_the_lead_objective_chooses_the_threshold_ahead_of_the_reference_in_both
                for t in scores)
 
 
+def test_the_goal_objective_gives_some_of_the_lead_for_the_goals_occupied_at_300_s():
+    """Held-out maps where the lead's threshold misses "occupied" >= 0.97 at 300 s and a lower one meets both of
+    issue #13's in-world goals while still ahead of the reference: the goal objective takes the lower one."""
+    from irmap.learners_onnx.protocol import GOALS
+    from irmap.learners_onnx.train_stage import GAINS, THRESHOLDS, choose, held_scores, objective_score
+
+    rng = np.random.default_rng(0)
+    maps = []
+    for t in (60.0, 300.0):
+        y = rng.random(20000) < 0.12
+        maps.append((t, np.where(y, rng.beta(3, 1.2, y.size), rng.beta(1, 15, y.size)), y))
+    reference = {60.0: (0.97, 0.80), 300.0: (0.975, 0.82)}
+    t_lead, g_lead, _ = choose(maps, "lead", reference)
+    t_goal, g_goal, score = choose(maps, "goal", reference)
+    lead_300, goal_300 = held_scores(maps, t_lead, g_lead)[300.0], held_scores(maps, t_goal, g_goal)[300.0]
+    assert lead_300[1] < GOALS["fitness_occupied"] and t_goal < t_lead
+    assert goal_300[0] >= GOALS["fitness_all"] and goal_300[1] >= GOALS["fitness_occupied"] and score > 0
+    at = {}
+    for t in THRESHOLDS:
+        for g in GAINS:
+            s = held_scores(maps, t, g)
+            at[(t, g)] = objective_score(s, "goal", reference)
+            # the smallest of the leads and of the two margins above the goals at 300 s
+            assert at[(t, g)] == pytest.approx(min(objective_score(s, "lead", reference),
+                                                   s[300.0][0] - GOALS["fitness_all"],
+                                                   s[300.0][1] - GOALS["fitness_occupied"]))
+    assert score == pytest.approx(max(at.values())) and at[(t_goal, g_goal)] == pytest.approx(score)
+
+
+def test_the_goal_objective_needs_a_map_at_300_s_and_says_so_before_any_drive(tmp_path, capsys):
+    rc = main(["train-stage", "--inputs", "nn_plus", "classic", "--objective", "goal", "--lengths", "60", "120",
+               "--random-worlds", "2", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "x.onnx"), "--quiet"])
+    assert rc == 2 and not (tmp_path / "runs" / "runs").exists()
+    assert "add 300 to --lengths" in capsys.readouterr().err
+
+
 def test_the_lead_objective_without_classic_is_refused_before_any_drive(tmp_path, capsys):
     rc = main(["train-stage", "--inputs", "nn_plus", "--objective", "lead", "--random-worlds", "2",
                "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "x.onnx"), "--quiet"])

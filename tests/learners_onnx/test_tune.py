@@ -246,3 +246,30 @@ def test_data_out_of_scan_order_or_with_a_cell_twice_in_a_scan_is_refused(data):
     assert ds.scan_index[0] == ds.scan_index[1]
     with pytest.raises(TuneError, match="lists a cell twice"):
         _Fusion(replace(ds, cells=cells))
+
+
+def test_gains_choose_the_gains_searched_and_the_file_says_which(data, tmp_path, capsys):
+    from irmap.learners_onnx.tune import GAINS
+
+    d, ds = data
+    prior = load_model(d / "m.onnx").class_prior
+    low = (0.0125, 0.025)
+    cands = candidates(prior, low)
+    # the untuned default first, then every dead zone at each gain asked: as many as the default search per gain
+    assert cands[0] == IsmParams() and {c.gain for c in cands[1:]} == set(low)
+    assert len(cands) - 1 == (len(candidates(prior)) - 1) // len(GAINS) * len(low)
+    best, rows = tune(d / "m.onnx", ds, gains=low)
+    assert best.gain in low or best == IsmParams()
+    assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(tmp_path / "g.onnx"),
+                "--gains", "0.025", "0.0125", "0.025", "--quiet") == 0
+    assert load_model(tmp_path / "g.onnx").ism == best  # the order and repeats of --gains do not matter
+    ism = json.loads({p.key: p.value for p in onnx.load(tmp_path / "g.onnx").metadata_props}[ISM_KEY])
+    assert ism["objective"].endswith("gains searched 0.0125, 0.025")
+    # the default search says nothing of its gains (the shipped files' metadata stays as it was)
+    assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(tmp_path / "d.onnx"),
+                "--quiet") == 0
+    ism = json.loads({p.key: p.value for p in onnx.load(tmp_path / "d.onnx").metadata_props}[ISM_KEY])
+    assert "gains searched" not in ism["objective"]
+    for bad in ("0", "1.5"):
+        with pytest.raises(TuneError, match=r"--gains .*\(0, 1\]"):
+            _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--gains", "0.05", bad, "--quiet")
