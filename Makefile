@@ -93,7 +93,8 @@ IRMAP := $(BIN)/irmap
 # ada_plus and nb_plus: tuned so that "all" does not fall with the drive's length on their training arenas
 # (their maps' "all" fell on unseen arenas when tuned for the sum at the end of 60 s drives; docs/results.md).
 TUNE_RISING := --data out/models/tune_plus_long.npz --lengths 60 120 300 600 --objective rising
-# nb_plus's outputs are extreme (naive Bayes), so its gain is searched below the default grid's 0.05 too.
+# nb_plus's gain is searched from 0.00625 to 0.1 (the default grid: 0.05 to 0.3): at 0.05 most of its cells sit at the
+# grid's clamp after 60 s, and its map weighs fewer of the passes over a cell (docs/results.md, "Arenas 80 to 89").
 NB_PLUS_GAINS := --gains 0.00625 0.0125 0.025 0.05 0.1
 SQUARE := deploy/worlds/train_square.yaml
 NN_PLUS_ARGS ?=

@@ -48,8 +48,8 @@ GAINS = (0.5, 1.0, 2.0, 4.0, 8.0)
 #: the boosted trees: a few hundred shallow trees (HistGradientBoostingClassifier's defaults otherwise)
 #: how the threshold and gain are chosen on the held-out arenas (--objective)
 OBJECTIVES = {"lead": "the smallest lead over the classic model, in all or occupied, at any length",
-              "goal": "the smallest of those leads and of the margins above issue #13's all and occupied at "
-                      "its length (learners_onnx.protocol GOALS, GOAL_LENGTH_S)",
+              "goal": "the smallest of those leads and of all and occupied at 300 s above issue #13's goals, "
+                      "0.98 and 0.97 (learners_onnx.protocol.GOALS)",
               "sum": "the mean of all + occupied over the lengths"}
 HGB = {"max_iter": 200, "learning_rate": 0.1, "early_stopping": False}
 SCALE = 10.0  # log-odds are read up to the grid's clamp
@@ -178,7 +178,7 @@ def cmd_train_stage(args) -> int:
     from irmap.framework.progress import bar, info
     from irmap.learners_onnx.contract import load_model
     from irmap.learners_onnx.evaluate import MODELS_DIR
-    from irmap.learners_onnx.protocol import ProtocolError, ensure_run, run_manifest, scans_of
+    from irmap.learners_onnx.protocol import GOAL_LENGTH_S, ProtocolError, ensure_run, run_manifest, scans_of
     from irmap.learners_onnx.stage import StageParams, load_stage
 
     import hashlib
@@ -210,6 +210,14 @@ def cmd_train_stage(args) -> int:
     if args.random_worlds < HOLDOUT:
         raise ProtocolError(f"--random-worlds {args.random_worlds}: give at least {HOLDOUT} (the last "
                             f"{HOLDOUT} arenas choose the threshold and gain)")
+    objective = args.objective or ("lead" if "classic" in inputs else "sum")
+    if objective in ("lead", "goal") and "classic" not in inputs:
+        raise ProtocolError(f"--objective {objective}: the lead is over the classic model's maps, and classic is "
+                            "not among --inputs", ["add classic to --inputs, or give --objective sum"])
+    if objective == "goal" and GOAL_LENGTH_S not in lengths:
+        raise ProtocolError(f"--objective goal: issue #13's goals are at {GOAL_LENGTH_S:g} s, and --lengths "
+                            f"{' '.join(f'{t:g}' for t in lengths)} has no map then",
+                            [f"add {GOAL_LENGTH_S:g} to --lengths"])
     arenas = training_arenas(args.world, args.random_worlds, args.seed, args.runs / "worlds")
     held_n = max(HOLDOUT, math.ceil(len(arenas) / 5))
     try:
@@ -219,16 +227,6 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError("--inputs or --radius cannot make a stage",
                             [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()] +
                             ["give 1 to 8 stream names and a radius of 0 to 8"]) from None
-    objective = args.objective or ("lead" if "classic" in inputs else "sum")
-    if objective in ("lead", "goal") and "classic" not in inputs:
-        raise ProtocolError(f"--objective {objective}: the lead is over the classic model's maps, and classic is "
-                            "not among --inputs", ["add classic to --inputs, or give --objective sum"])
-    from irmap.learners_onnx.protocol import GOAL_LENGTH_S
-
-    if objective == "goal" and GOAL_LENGTH_S not in lengths:
-        raise ProtocolError(f"--objective goal: issue #13's goals are at {GOAL_LENGTH_S:g} s, and --lengths "
-                            f"{' '.join(f'{t:g}' for t in lengths)} has no map then",
-                            [f"add {GOAL_LENGTH_S:g} to --lengths"])
     rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
     classic_maps: list[tuple[float, object, int]] = []  # the held-out arenas' classic maps: the lead's reference
     truths = []
@@ -264,6 +262,10 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError(f"--objective {objective}: the classic model observed no occupied cell of the held-out arenas "
                             "at a length where the stage did, so there is no lead to measure",
                             ["give longer --lengths, or --objective sum"])
+    if objective == "goal" and not any(t == GOAL_LENGTH_S and y.any() for t, _, y in held):
+        raise ProtocolError(f"--objective goal: the held-out arenas' maps after {GOAL_LENGTH_S:g} s have no "
+                            "occupied cell observed, so there is no \"occupied\" to hold to its goal",
+                            ["give more --random-worlds, or --objective lead"])
     threshold, gain, score = choose(held, objective, reference)
     held_fit = held_scores([h for h in held if h[2].any()], threshold, gain)
     info(f"chosen on {', '.join(a.name for a in arenas[-held_n:])}: threshold {threshold}, gain {gain} "

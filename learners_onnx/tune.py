@@ -311,6 +311,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise TuneError(f"dataset {args.data} does not exist (record one with `irmap dataset ... --every 1`)")
     if not args.model.is_file():
         raise TuneError(f"model {args.model} does not exist (train one with `irmap train`)")
+    gains = tuple(sorted(set(args.gains))) if args.gains else GAINS
+    bad = [g for g in gains if not 0.0 < g <= 1.0]
+    if bad:
+        raise TuneError(f"--gains {' '.join(f'{g:g}' for g in bad)}: a gain weighs one scan's log-odds and lies in "
+                        "(0, 1], e.g. --gains 0.0125 0.025 0.05")
     raw = args.data.read_bytes()
     ds = Dataset.load(args.data)
     if int(ds.meta.get("every", 1)) != 1:
@@ -323,11 +328,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
                         f"the drives of {args.data} (or record longer ones with `irmap dataset --duration`)")
     from irmap.framework.progress import enabled
 
-    gains = tuple(sorted(set(args.gains))) if args.gains else GAINS
-    bad = [g for g in gains if not 0.0 < g <= 1.0]
-    if bad:
-        raise TuneError(f"--gains {' '.join(f'{g:g}' for g in bad)}: a gain weighs one scan's log-odds and lies in "
-                        "(0, 1], e.g. --gains 0.0125 0.025 0.05")
     best, rows = tune(args.model, ds, progress=enabled(args.quiet), lengths_s=lengths, objective=args.objective,
                       gains=gains)
     top = rows[0]
@@ -409,9 +409,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="sum: the best mean of fitness all + occupied (default); rising: the best of the candidates "
                         "whose fitness all does not fall from one of --lengths to the next")
     p.add_argument("--gains", type=float, nargs="+", metavar="G",
-                   help=f"the gains to search (default {' '.join(f'{g:g}' for g in GAINS)}); smaller ones weigh "
-                        "each scan less, for a model whose outputs are extreme (naive Bayes: make models gives "
-                        "nb_plus 0.0125 and up)")
+                   help=f"the gains to search (default {' '.join(f'{g:g}' for g in GAINS)}); a smaller one weighs "
+                        "each scan less, so that fewer cells sit at the grid's clamp and a map weighs more of "
+                        "the passes over a cell (make models searches nb_plus's from 0.00625)")
     p.set_defaults(func=cmd_tune)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 

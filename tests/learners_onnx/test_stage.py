@@ -126,14 +126,14 @@ def test_the_goal_objective_gives_some_of_the_lead_for_the_goals_occupied_at_300
 def test_the_goal_objective_needs_a_map_at_300_s_and_says_so_before_any_drive(tmp_path, capsys):
     rc = main(["train-stage", "--inputs", "nn_plus", "classic", "--objective", "goal", "--lengths", "60", "120",
                "--random-worlds", "2", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "x.onnx"), "--quiet"])
-    assert rc == 2 and not (tmp_path / "runs" / "runs").exists()
+    assert rc == 2 and not (tmp_path / "runs").exists()  # refused before any arena is written
     assert "add 300 to --lengths" in capsys.readouterr().err
 
 
 def test_the_lead_objective_without_classic_is_refused_before_any_drive(tmp_path, capsys):
     rc = main(["train-stage", "--inputs", "nn_plus", "--objective", "lead", "--random-worlds", "2",
                "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "x.onnx"), "--quiet"])
-    assert rc == 2 and not (tmp_path / "runs" / "runs").exists()
+    assert rc == 2 and not (tmp_path / "runs").exists()  # refused before any arena is written
     assert "classic is not among --inputs" in capsys.readouterr().err
 
 

@@ -260,6 +260,7 @@ def test_gains_choose_the_gains_searched_and_the_file_says_which(data, tmp_path,
     assert len(cands) - 1 == (len(candidates(prior)) - 1) // len(GAINS) * len(low)
     best, rows = tune(d / "m.onnx", ds, gains=low)
     assert best.gain in low or best == IsmParams()
+    assert {r["params"].gain for r in rows if r["params"] != IsmParams()} == set(low)  # only the gains asked
     assert _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--out", str(tmp_path / "g.onnx"),
                 "--gains", "0.025", "0.0125", "0.025", "--quiet") == 0
     assert load_model(tmp_path / "g.onnx").ism == best  # the order and repeats of --gains do not matter
