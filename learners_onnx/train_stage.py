@@ -51,6 +51,8 @@ OBJECTIVES = {"lead": "the smallest lead over the classic model, in all or occup
               "goal": "the smallest of those leads and of all and occupied at 300 s above issue #13's goals, "
                       "0.98 and 0.97 (learners_onnx.protocol.GOALS)",
               "sum": "the mean of all + occupied over the lengths"}
+#: the objectives scored against the classic model's maps of the held-out drives (classic must be an input)
+AGAINST_CLASSIC = ("lead", "goal")
 HGB = {"max_iter": 200, "learning_rate": 0.1, "early_stopping": False}
 SCALE = 10.0  # log-odds are read up to the grid's clamp
 
@@ -211,7 +213,7 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError(f"--random-worlds {args.random_worlds}: give at least {HOLDOUT} (the last "
                             f"{HOLDOUT} arenas choose the threshold and gain)")
     objective = args.objective or ("lead" if "classic" in inputs else "sum")
-    if objective in ("lead", "goal") and "classic" not in inputs:
+    if objective in AGAINST_CLASSIC and "classic" not in inputs:
         raise ProtocolError(f"--objective {objective}: the lead is over the classic model's maps, and classic is "
                             "not among --inputs", ["add classic to --inputs, or give --objective sum"])
     if objective == "goal" and GOAL_LENGTH_S not in lengths:
@@ -258,7 +260,7 @@ def cmd_train_stage(args) -> int:
     clf = fit(X, y, args.seed)
     held = [(t, clf.predict_proba(Xh)[:, 1], yh) for per in rows[-held_n:] for t, (Xh, yh) in zip(lengths, per)]
     reference = classic_scores(classic_maps, truths.__getitem__) if classic_maps else None
-    if objective in ("lead", "goal") and not set(reference or ()) & {t for t, _, y in held if y.any()}:
+    if objective in AGAINST_CLASSIC and not set(reference or ()) & {t for t, _, y in held if y.any()}:
         raise ProtocolError(f"--objective {objective}: the classic model observed no occupied cell of the held-out arenas "
                             "at a length where the stage did, so there is no lead to measure",
                             ["give longer --lengths, or --objective sum"])

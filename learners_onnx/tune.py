@@ -312,10 +312,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if not args.model.is_file():
         raise TuneError(f"model {args.model} does not exist (train one with `irmap train`)")
     gains = tuple(sorted(set(args.gains))) if args.gains else GAINS
-    bad = [g for g in gains if not 0.0 < g <= 1.0]
-    if bad:
-        raise TuneError(f"--gains {' '.join(f'{g:g}' for g in bad)}: a gain weighs one scan's log-odds and lies in "
-                        "(0, 1], e.g. --gains 0.0125 0.025 0.05")
+    for g in gains:  # the range is IsmParams' own
+        try:
+            IsmParams(gain=g)
+        except ValueError as exc:
+            raise TuneError(f"--gains {g:g}: {exc}; a gain weighs one scan's log-odds, e.g. --gains 0.0125 0.025 "
+                            "0.05") from None
     raw = args.data.read_bytes()
     ds = Dataset.load(args.data)
     if int(ds.meta.get("every", 1)) != 1:
