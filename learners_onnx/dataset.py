@@ -34,6 +34,7 @@ from irmap.framework.mapping.robot import DEFAULT_ROBOT, RobotDescription, robot
 from irmap.learners_onnx.features import cells_in_range
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION
 from irmap.framework.mapping.world import World, ground_truth, load_world, random_world
+from irmap.sim_pybullet.controller import DEFAULT_CONTROLLER
 
 _ARRAYS = ("ir", "pose", "world", "scan_index", "cells", "labels")
 
@@ -103,12 +104,12 @@ def world_sha256(world: World, path: str | Path | None = None) -> str:
 
 
 def _drive(world: World, sim_seed: int, duration_s: float, every: int, resolution: float, bar,
-           robot: RobotDescription):
+           robot: RobotDescription, controller: str):
     from irmap.sim_pybullet.simulation import Simulation
 
     gt = ground_truth(world, resolution)
     irs, poses, cells, sidx = [], [], [], []
-    with Simulation(world, sim_seed, robot=robot) as sim:
+    with Simulation(world, sim_seed, robot=robot, drive=controller) as sim:
         n_steps = int(round(duration_s / sim.step_s))
         for step in range(1, n_steps + 1):
             s = sim.step()
@@ -130,12 +131,13 @@ def _drive(world: World, sim_seed: int, duration_s: float, every: int, resolutio
 
 def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
                  resolution: float = PAPER_RESOLUTION, progress: bool = False,
-                 robot: RobotDescription | None = None) -> Dataset:
+                 robot: RobotDescription | None = None, controller: str = DEFAULT_CONTROLLER) -> Dataset:
     """Drive each world for ``duration_s`` simulated seconds (sim seed ``seed + k``) and record every ``every``-th scan.
 
     ``worlds``: World objects or paths of world files, in order. ``robot``: the robot that drives
     (default the shipped Khepera III); its name is recorded in ``meta["robot"]`` (absent for the Khepera
-    III), and ``irmap train`` writes it into the model's ``irmap.robot``.
+    III), and ``irmap train`` writes it into the model's ``irmap.robot``. ``controller``: how it drives
+    (``sim.controller``), recorded in ``meta["controller"]`` when it is not the default.
     """
     robot = robot or shipped_robot()
     if every < 1 or not duration_s > 0:
@@ -158,7 +160,7 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
         for k, (w, path) in enumerate(loaded):
             if bar is not None:
                 bar.set_postfix_str(w.name)
-            parts.append(_drive(w, seed + k, duration_s, every, resolution, bar, robot))
+            parts.append(_drive(w, seed + k, duration_s, every, resolution, bar, robot, controller))
     finally:
         if bar is not None:
             bar.close()
@@ -175,6 +177,8 @@ def make_dataset(worlds, duration_s: float, seed: int = 0, every: int = 1, *,
     }
     if robot.name != DEFAULT_ROBOT:  # absent: the Khepera III, so the shipped datasets keep their sha256
         meta["robot"] = robot.name
+    if controller != DEFAULT_CONTROLLER:  # absent for the wanderer, likewise
+        meta["controller"] = controller
     return Dataset(np.concatenate(ir), np.concatenate(pose), np.concatenate(widx), np.concatenate(sidx).astype(np.int32),
                    np.concatenate(cells).astype(np.int32), np.concatenate(labels).astype(np.uint8), meta)
 
@@ -190,7 +194,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     from irmap.framework.progress import enabled
 
     ds = make_dataset(worlds, args.duration, args.seed, args.every, progress=enabled(args.quiet),
-                      robot=robot_arg(args.robot))
+                      robot=robot_arg(args.robot), controller=args.controller)
     sha = ds.save(args.out)
     occ = float(ds.labels.mean()) if len(ds.labels) else float("nan")
     print(f"{args.out}: {ds.n_scans} scans, {len(ds.labels)} cells ({occ:.3f} occupied) from "
@@ -200,10 +204,10 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
 DATASET_DESCRIPTION = """\
 Record training data for the learned inverse sensor models (the paper's
-section IV-A). The simulated robot wanders each world; every k-th scan
-records the nine raw IR readings, the true pose, the cells in range on the
-paper's 2.5 cm lattice and each cell's ground-truth occupancy, all into one
-npz. World k (0 = the first --world) is driven with simulator seed seed + k;
+section IV-A). The simulated robot wanders each world (or explores it:
+--controller explore); every k-th scan records the nine raw IR readings, the
+true pose, the cells in range on the paper's 2.5 cm lattice and each cell's
+ground-truth occupancy, all into one npz. World k (0 = the first --world) is driven with simulator seed seed + k;
 --random-worlds N adds generated arenas. The same arguments write the same
 bytes."""
 
@@ -221,6 +225,8 @@ Needs the training stack (the train extra). A progress bar is drawn on a termina
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from irmap.sim_pybullet.cli import add_controller_option
+
     p = sub.add_parser("dataset", help="record IR scans, cells in range and their ground truth for training",
                        description=DATASET_DESCRIPTION, epilog=DATASET_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -234,6 +240,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robot", default=DEFAULT_ROBOT, metavar="NAME|FILE",
                    help=f"the robot that drives: a shipped one ({', '.join(shipped_robots())}) or a description "
                         f"file (docs/robots.md; default {DEFAULT_ROBOT})")
+    add_controller_option(p)
     p.set_defaults(func=cmd_dataset)  # --quiet: every command has it (irmap.framework.progress.add_quiet)
 
 

@@ -367,6 +367,35 @@ def aggregate(runs: list[dict], streams: list[str], lengths: list[float]) -> dic
     return out
 
 
+def paired(runs: list[dict], minus: tuple[str, float], plus: tuple[str, float], col: str = "fitness_all") -> dict:
+    """``{"mean", "ci95", "n", "falls"}`` of score(plus) - score(minus), run by run (the same drive: paired), over the
+    runs where both are defined; ``falls``: in how many of them it is below 0."""
+    d = []
+    for r in runs:
+        a, b = r["scores"][minus[0]][f"{minus[1]:g}"][col], r["scores"][plus[0]][f"{plus[1]:g}"][col]
+        if a is not None and b is not None and math.isfinite(a) and math.isfinite(b):
+            d.append(b - a)
+    m, ci = mean_ci(d)
+    return {"mean": m, "ci95": ci, "n": len(d), "falls": sum(x < 0 for x in d)}
+
+
+def length_steps(runs: list[dict], streams: list[str], lengths: list[float]) -> dict:
+    """{stream: {"<a> -> <b>": :func:`paired`}}: "all" after b minus after a, for each two consecutive lengths (the
+    same drive's two snapshots). A mean below 0 whose interval holds 0 is a fall these runs cannot tell from none."""
+    ordered = sorted(lengths)
+    return {s: {f"{a:g} -> {b:g}": paired(runs, (s, a), (s, b)) for a, b in zip(ordered, ordered[1:])}
+            for s in streams}
+
+
+def classic_leads(runs: list[dict], streams: list[str], lengths: list[float]) -> dict:
+    """{stream: {"<length>": {column: :func:`paired`}}}: a learned stream's "all" and "occupied" minus the classic
+    model's, run by run (both maps of one drive), at each length; ``falls`` counts the runs it is behind in."""
+    if "classic" not in streams:
+        return {}
+    return {s: {f"{t:g}": {c: paired(runs, ("classic", t), (s, t), c) for c in ("fitness_all", "fitness_occupied")}
+                for t in lengths} for s in streams if s != "classic"}
+
+
 def _pm(c: dict, runs: int) -> str:
     if not math.isfinite(c["mean"]):
         return "n/a"
@@ -374,9 +403,11 @@ def _pm(c: dict, runs: int) -> str:
             + (f" ({c['n']} of {runs} runs)" if c["n"] < runs else ""))
 
 
-def verdicts(agg: dict, streams: list[str], lengths: list[float]) -> list[str]:
+def verdicts(agg: dict, streams: list[str], lengths: list[float], steps: dict | None = None,
+             leads: dict | None = None) -> list[str]:
     """The issue's goals, each said met or not, of the best learned stream (the best mean "all" at GOAL_LENGTH_S,
-    else at the longest length)."""
+    else at the longest length). ``steps`` (:func:`length_steps`): each fall's paired size and interval is said;
+    ``leads`` (:func:`classic_leads`): the best stream's smallest lead over the classic model, likewise."""
     learned = [s for s in streams if s != "classic"]
     if not learned or "classic" not in streams:
         return []
@@ -390,7 +421,13 @@ def verdicts(agg: dict, streams: list[str], lengths: list[float]) -> list[str]:
     lines = [f"best learned stream (mean \"all\" at {at} s): `{best}`"]
     ahead = all(agg[best][f"{t:g}"][c]["mean"] > agg["classic"][f"{t:g}"][c]["mean"]
                 for t in lengths for c in ("fitness_all", "fitness_occupied"))
-    lines.append(f"- ahead of the classic model in both columns at every length: {'yes' if ahead else 'no'}")
+    smallest = ""
+    if leads and best in leads:
+        t, c = min(((t, c) for t in lengths for c in ("fitness_all", "fitness_occupied")),
+                   key=lambda tc: _or_inf(leads[best][f"{tc[0]:g}"][tc[1]]["mean"]))
+        said = _paired_text(leads[best][f"{t:g}"][c], "behind")
+        smallest = f" (smallest lead, \"{c.split('_')[1]}\" at {t:g} s{said})"
+    lines.append(f"- ahead of the classic model in both columns at every length: {'yes' if ahead else 'no'}{smallest}")
     like = all(agg[best][f"{t:g}"][f"classic_cells_{c}"]["mean"] > agg[best][f"{t:g}"][f"classic_there_{c}"]["mean"]
                for t in lengths for c in ("all", "occupied"))
     lines.append(f"- ahead of the classic model on the cells both observed, in both columns at every length: "
@@ -400,14 +437,31 @@ def verdicts(agg: dict, streams: list[str], lengths: list[float]) -> list[str]:
         lines.append(f"- {col} at {at} s >= {goal}: {'yes' if v >= goal else 'no'} ({v:.4f})")
     for s in learned:
         means = [agg[s][f"{t:g}"]["fitness_all"]["mean"] for t in sorted(lengths)]
-        falls = [f"{a:g} -> {b:g} s" for a, b, x, y in zip(sorted(lengths), sorted(lengths)[1:], means, means[1:])
-                 if y < x]
+        falls = [f"{a:g} -> {b:g} s" + _step(steps, s, f"{a:g} -> {b:g}")
+                 for a, b, x, y in zip(sorted(lengths), sorted(lengths)[1:], means, means[1:]) if y < x]
         if falls:
-            lines.append(f"- `{s}`: \"all\" falls as the drive gets longer ({', '.join(falls)})")
+            lines.append(f"- `{s}`: \"all\" falls as the drive gets longer ({'; '.join(falls)})")
     return lines
 
 
-def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: str, runs: int) -> str:
+def _or_inf(v: float) -> float:
+    return v if math.isfinite(v) else math.inf
+
+
+def _paired_text(c: dict | None, below: str = "falls") -> str:
+    """": -0.0041 ± 0.0062 paired, falls in 6 of 10 runs", of a :func:`paired` result."""
+    if c is None or not math.isfinite(c["mean"]):
+        return ""
+    ci = f" ± {c['ci95']:.4f}" if math.isfinite(c["ci95"]) else ""
+    return f": {c['mean']:+.4f}{ci} paired, {below} in {c['falls']} of {c['n']} runs"
+
+
+def _step(steps: dict | None, stream: str, key: str) -> str:
+    return _paired_text((steps or {}).get(stream, {}).get(key))
+
+
+def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: str, runs: int,
+                   steps: dict | None = None, leads: dict | None = None) -> str:
     parts = [f"# The evaluation protocol: fitness against drive length\n\n{header}\n"]
     for t in lengths:
         key = f"{t:g}"
@@ -450,14 +504,17 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
             for t in lengths:
                 lines.append(f"| {s} | {t:g} | " + means(agg[s][f"{t:g}"], LIKE_FOR_LIKE) + " |")
         parts.append("\n".join(lines) + "\n")
-    v = verdicts(agg, streams, lengths)
+    v = verdicts(agg, streams, lengths, steps, leads)
     if v:
         parts.append("## The goals (issue #13)\n\n" + "\n".join(v) + "\n")
     parts.append("Mean over the runs ± the half-width of a 95 % confidence interval (Student's t). \"all\" and "
                  "\"occupied\": equation (10) over the observed cells inside the world; \"arena-wide\": over every "
                  "cell of the world, an unobserved one counted as p = 0.5. Each length's map is the first part of "
                  "one longer drive (learners_onnx/protocol.py). \"k of n runs\": the score is defined in k runs "
-                 "only (\"occupied\" where no occupied cell was observed is not).\n")
+                 "only (\"occupied\" where no occupied cell was observed is not). A fall of \"all\" is also given "
+                 "paired: the mean of each run's own change between the two lengths ± its 95 % half-width, and in "
+                 "how many runs it fell; an interval that holds 0 is a fall these runs cannot tell from none. The "
+                 "smallest lead over the classic model is paired likewise (each run's two maps of one drive).\n")
     return "\n".join(parts)
 
 
@@ -586,20 +643,22 @@ def run_protocol(args) -> int:
             runs.append(done)
             progress.update(1)
     agg = aggregate(runs, streams, lengths)
+    steps, leads = length_steps(runs, streams, lengths), classic_leads(runs, streams, lengths)
     command = "irmap evaluate " + shlex.join(["--worlds", *args.worlds, "--lengths", *[f"{t:g}" for t in lengths],
                                               "--seeds", str(seeds), "--models", *models, "--stages", *stages,
                                               *controller_args(controller), "--out", str(out)])
     header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s"
               f"{driven_by(controller)}; "
               f"command: `{command}`")
-    text = table_markdown(agg, streams, lengths, header, len(runs))
+    text = table_markdown(agg, streams, lengths, header, len(runs), steps, leads)
     (out / "protocol.md").write_text(text)
     figure(agg, streams, lengths, out / "fitness_vs_length.png",
            f"fitness against drive length: {len(runs)} runs on {len(arenas)} unseen arenas")
     report = {"command": command, "arenas": [a.name for a in arenas], "seeds": seeds, "lengths_s": lengths,
               "controller": controller,
               "streams": streams, "runs": [{k: r[k] for k in ("arena", "world", "sim_seed", "scores")} for r in runs],
-              "summary": agg, "files": {"table": str(out / "protocol.md"), "figure": str(out / "fitness_vs_length.png")}}
+              "summary": agg, "all_steps": steps, "leads_over_classic": leads,
+              "files": {"table": str(out / "protocol.md"), "figure": str(out / "fitness_vs_length.png")}}
     (out / "protocol.json").write_text(json.dumps(_json_safe(report), indent=1))
     if args.json:
         print(json.dumps(_json_safe(report), indent=1))

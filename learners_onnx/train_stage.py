@@ -179,8 +179,9 @@ def cmd_train_stage(args) -> int:
     from irmap.framework.mapping.world import ground_truth, load_world
     from irmap.framework.progress import bar, info
     from irmap.learners_onnx.contract import load_model
+    from irmap.sim_pybullet.controller import DEFAULT_CONTROLLER
     from irmap.learners_onnx.evaluate import MODELS_DIR
-    from irmap.learners_onnx.protocol import GOAL_LENGTH_S, ProtocolError, ensure_run, run_manifest, scans_of
+    from irmap.learners_onnx.protocol import GOAL_LENGTH_S, ProtocolError, ensure_run, run_manifest, run_name, scans_of
     from irmap.learners_onnx.stage import StageParams, load_stage
 
     import hashlib
@@ -235,8 +236,9 @@ def cmd_train_stage(args) -> int:
     with bar(total=len(arenas), desc="stage drives", unit="arena", quiet=args.quiet, leave=True) as progress:
         for k, arena in enumerate(arenas):
             sim_seed = STAGE_SIM_SEED + k
-            run_dir = args.runs / "runs" / f"{arena.name}_s{sim_seed}"
-            manifest = run_manifest(arena, max(lengths), sim_seed, models, lengths, halves=halves)
+            run_dir = args.runs / "runs" / run_name(arena.name, sim_seed, args.controller)
+            manifest = run_manifest(arena, max(lengths), sim_seed, models, lengths, halves=halves,
+                                    controller=args.controller)
             manifest["session"] = "train-stage"
             # what the drive's maps depend on beyond its manifest's paths: a retrained model, an edited world
             run_inputs = {"models": {m: served[m].hash for m in models},
@@ -286,6 +288,8 @@ def cmd_train_stage(args) -> int:
                   "held_out_classic": ({f"{t:g}": {"all": round(a, 6), "occupied": round(o, 6)}
                                         for t, (a, o) in reference.items()} if reference else None),
                   "input_models": {m: served[m].hash for m in models}, "hgb": HGB, "seed": args.seed}
+    if args.controller != DEFAULT_CONTROLLER:  # the default unsaid: a file trained before the option is the same
+        fit_report["controller"] = args.controller
     meta = {"irmap.version": "1", "irmap.learner": args.name, "irmap.robot": DEFAULT_ROBOT,
             "irmap.trained_on": ",".join(a.name for a in arenas), "irmap.stage_fit": json.dumps(fit_report)}
     export(clf, params, meta, args.out)
@@ -307,6 +311,7 @@ learners_onnx/stages/README.md; a grid serves it with `stages: [{model: FILE}]`
 
 def register(sub: argparse._SubParsersAction) -> None:
     from irmap.framework.paths import shipped
+    from irmap.sim_pybullet.cli import add_controller_option
 
     p = sub.add_parser("train-stage", help="train a map stage (a learned model over the maps) and export it as ONNX",
                        description=TRAIN_STAGE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -323,6 +328,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lengths", nargs="+", type=float, default=list(DEFAULT_LENGTHS), metavar="S",
                    help="simulated seconds: one drive of the longest, a map after each (default 60 120 300)")
     p.add_argument("--radius", type=int, default=2, help="the window's half width in cells (default 2: 5 x 5)")
+    add_controller_option(p)
     p.add_argument("--runs", type=Path, default=Path("out/models/stage"),
                    help="where the drives go; finished ones are reused (default out/models/stage)")
     p.add_argument("--objective", choices=sorted(OBJECTIVES), default=None,

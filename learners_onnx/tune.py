@@ -342,6 +342,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         objective += ", among the candidates whose mean fitness_all does not fall from one length to the next"
     if gains != GAINS:
         objective += f"; gains searched {', '.join(f'{g:g}' for g in gains)}"
+    if "controller" in ds.meta:  # irmap dataset --controller: not the wanderer's drives
+        objective += f"; drives of the {ds.meta['controller']} controller"
     ism = {**best.as_dict(), "tuned_on": worlds, "dataset_sha256": hashlib.sha256(raw).hexdigest(),
            "objective": objective,
            "fitness_all": round(top["fitness_all"], 6), "fitness_occupied": round(top["fitness_occupied"], 6)}

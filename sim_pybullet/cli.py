@@ -132,7 +132,7 @@ def draw_path(world: World, poses: np.ndarray, resolution: float = PAPER_RESOLUT
 
 
 def add_controller_option(p: argparse.ArgumentParser) -> None:
-    """``--controller NAME``, as ``sim.controller``: for ``irmap world drive`` and ``irmap evaluate``."""
+    """``--controller NAME``, as ``sim.controller``: for ``irmap world drive``, ``evaluate``, ``train-stage`` and ``dataset``."""
     p.add_argument("--controller", choices=list(CONTROLLERS), default=DEFAULT_CONTROLLER,
                    help="how the simulated robot drives, as sim.controller (docs/architecture.md): wander, the random "
                         "walk the shipped models were trained on, or explore, which turns towards where it has not "

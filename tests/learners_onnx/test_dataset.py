@@ -64,6 +64,21 @@ def test_deterministic_per_seed(tiny, tmp_path):
     assert back.meta == tiny.meta and np.array_equal(back.cells, tiny.cells) and np.array_equal(back.ir, tiny.ir)
 
 
+def test_a_dataset_driven_by_the_explorer_records_its_drive_and_says_so(tiny):
+    """--controller explore: the scans are the explorer's drive (its true poses, step for step), meta names it;
+    the wanderer's dataset (the default, the shipped models' data) has no such key, so its bytes are as before."""
+    from irmap.sim_pybullet.simulation import Simulation
+
+    world, seconds, seed = random_world(3), 20.0, 5  # 20 s: the explorer has turned away from the wanderer's path
+    ds = make_dataset([world], duration_s=seconds, seed=seed, every=25, controller="explore")
+    with Simulation(world, seed, drive="explore") as sim:
+        poses = np.array([sim.step().pose_true for _ in range(int(round(seconds / sim.step_s)))])
+    assert np.array_equal(ds.pose, poses[24::25])
+    assert ds.meta["controller"] == "explore" and "controller" not in tiny.meta
+    wander = make_dataset([world], duration_s=seconds, seed=seed, every=25)
+    assert not np.array_equal(wander.pose, ds.pose) and "controller" not in wander.meta
+
+
 def test_cli_writes_the_npz(tmp_path, capsys):
     out = tmp_path / "cli.npz"
     rc = run_standalone(register, ["--world", str(SQUARE), "--random-worlds", "1", "--duration", "0.5",

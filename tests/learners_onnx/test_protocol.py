@@ -19,8 +19,8 @@ from irmap.learners_onnx.contract import load_model
 from irmap.learners_onnx.evaluate import MODELS_DIR, STAGES_DIR
 from irmap.learners_onnx.stage import load_stage
 from irmap.learners_onnx.train_stage import STAGE_SIM_SEED
-from irmap.learners_onnx.protocol import (EVAL_SIM_SEED, EVAL_WORLD_SEED, MAX_ARENAS, MAX_SEEDS, Arena,
-                                          ProtocolError, check_unseen, mean_ci, parse_worlds, scans_of, seen_arenas)
+from irmap.learners_onnx.protocol import (COLUMNS, DIAGNOSTICS, EVAL_SIM_SEED, EVAL_WORLD_SEED, MAX_ARENAS, MAX_SEEDS,
+                                          Arena, ProtocolError, check_unseen, mean_ci, parse_worlds, scans_of, seen_arenas)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -101,6 +101,37 @@ def test_mean_and_confidence_interval():
     assert mean_ci([0.5, None, float("nan")]) == (0.5, pytest.approx(float("nan"), nan_ok=True))
 
 
+def test_a_fall_of_all_is_measured_run_by_run_with_its_interval():
+    """length_steps: each run's own change between two lengths (paired), its mean and interval, and how many fell;
+    the goals' lines give it for each fall, and a stream that rises gets no line. classic_leads: the same of a
+    stream's lead over the classic model at one length; the goals' line gives the smallest."""
+    from irmap.learners_onnx.protocol import aggregate, classic_leads, length_steps, verdicts
+
+    def run(classic, learned):
+        return {"scores": {s: {f"{t:g}": {c: v for c in (*COLUMNS, *DIAGNOSTICS)} for t, v in zip((60, 300, 600), vals)}
+                           for s, vals in (("classic", classic), ("x", learned))}}
+
+    runs = [run((0.90, 0.91, 0.92), (0.95, 0.97, 0.96)), run((0.90, 0.91, 0.92), (0.95, 0.96, 0.97)),
+            run((0.90, 0.91, 0.92), (0.95, 0.98, 0.95))]
+    lengths = [600.0, 60.0, 300.0]
+    steps = length_steps(runs, ["classic", "x"], lengths)
+    assert list(steps["x"]) == ["60 -> 300", "300 -> 600"]
+    fall = steps["x"]["300 -> 600"]
+    m, ci = mean_ci([-0.01, 0.01, -0.03])
+    assert (fall["mean"], fall["ci95"], fall["n"], fall["falls"]) == (pytest.approx(m), pytest.approx(ci), 3, 2)
+    assert steps["classic"]["300 -> 600"] == {"mean": pytest.approx(0.01), "ci95": pytest.approx(0.0), "n": 3,
+                                              "falls": 0}
+    leads = classic_leads(runs, ["classic", "x"], lengths)
+    assert set(leads) == {"x"} and leads["x"]["600"]["fitness_all"]["mean"] == pytest.approx(0.04)
+    lines = verdicts(aggregate(runs, ["classic", "x"], lengths), ["classic", "x"], lengths, steps, leads)
+    lead = leads["x"]["600"]["fitness_all"]
+    assert f'at every length: yes (smallest lead, "all" at 600 s: +0.0400 ± {lead["ci95"]:.4f} paired, behind in 0 ' \
+           "of 3 runs)" in "\n".join(lines)
+    assert lines[-1] == f"- `x`: \"all\" falls as the drive gets longer (300 -> 600 s: {m:+.4f} ± {ci:.4f} paired, falls " \
+                        "in 2 of 3 runs)"
+    assert not any("`classic`" in line for line in lines)
+
+
 def world_cells(run: dict) -> int:
     from irmap.framework.mapping.world import ground_truth, load_world
 
@@ -142,6 +173,9 @@ def test_the_protocol_scores_every_length_of_one_drive_and_reuses_finished_runs(
         c = report["summary"][stream]["2"]["arena_all"]
         vals = [r["scores"][stream]["2"]["arena_all"] for r in report["runs"]]
         assert c["n"] == 2 and c["mean"] == pytest.approx(np.mean(vals))
+        step = report["all_steps"][stream]["1 -> 2"]  # paired: each run's own change, as in the goals' lines
+        assert step["n"] == 2 and step["mean"] == pytest.approx(np.mean(
+            [r["scores"][stream]["2"]["fitness_all"] - r["scores"][stream]["1"]["fitness_all"] for r in report["runs"]]))
     assert (out / "fitness_vs_length.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = (out / "protocol.md").read_text()
     assert "## 2 simulated s" in table and "| nn |" in table

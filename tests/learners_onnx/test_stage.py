@@ -137,6 +137,28 @@ def test_the_lead_objective_without_classic_is_refused_before_any_drive(tmp_path
     assert "classic is not among --inputs" in capsys.readouterr().err
 
 
+def test_the_explorer_drives_the_training_arenas_in_runs_of_their_own(tmp_path, monkeypatch, capsys):
+    """--controller explore: each drive's manifest (checked as a session's would be) names the controller, and its
+    run folder is not the wanderer's, so neither replaces the other's drives. The launch itself is stood in for
+    (it is a real session in the tests above): the first drive fails, and the command says so and stops."""
+    import irmap.framework.launcher as launcher
+
+    launched = []
+
+    def launch(manifest, run_dir):
+        launched.append((manifest, Path(run_dir)))
+        return 1
+
+    monkeypatch.setattr(launcher, "launch", launch)
+    rc = main(["train-stage", "--random-worlds", "2", "--lengths", "3", "6", "--runs", str(tmp_path / "runs"),
+               "--controller", "explore", "--out", str(tmp_path / "x.onnx"), "--quiet"])
+    assert rc == 1 and not (tmp_path / "x.onnx").exists()
+    [(manifest, run_dir)] = launched
+    assert run_dir == tmp_path / "runs" / "runs" / f"train_square_s{STAGE_SIM_SEED}_explore"
+    assert manifest.nodes["sim"].config["controller"] == "explore"
+    assert "the run of train_square" in capsys.readouterr().err
+
+
 def test_the_drives_seeds_are_disjoint_from_the_protocols():
     assert STAGE_SIM_SEED >= EVAL_SIM_SEED + MAX_SEEDS * MAX_ARENAS
 

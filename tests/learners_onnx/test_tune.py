@@ -274,3 +274,18 @@ def test_gains_choose_the_gains_searched_and_the_file_says_which(data, tmp_path,
     for bad in ("0", "1.5"):
         with pytest.raises(TuneError, match=r"--gains .*\(0, 1\]"):
             _run("--model", str(d / "m.onnx"), "--data", str(d / "tune.npz"), "--gains", "0.05", bad, "--quiet")
+
+
+def test_tuning_data_driven_by_the_explorer_is_named_in_the_objective(data, tmp_path):
+    """`irmap dataset --controller explore` records the controller; the tuned file's objective says whose drives
+    chose its setting (the wanderer's, the default, unsaid: the shipped files' metadata stays as it was)."""
+    from dataclasses import replace
+
+    d, ds = data
+    replace(ds, meta={**ds.meta, "controller": "explore"}).save(tmp_path / "explore.npz")
+    for data_file, out in ((tmp_path / "explore.npz", "e.onnx"), (d / "tune.npz", "w.onnx")):
+        assert _run("--model", str(d / "m.onnx"), "--data", str(data_file), "--out", str(tmp_path / out),
+                    "--gains", "0.05", "--quiet") == 0
+    said = [json.loads({p.key: p.value for p in onnx.load(tmp_path / f).metadata_props}[ISM_KEY])["objective"]
+            for f in ("e.onnx", "w.onnx")]
+    assert said[0].endswith("; drives of the explore controller") and "controller" not in said[1]
