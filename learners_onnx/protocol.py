@@ -453,7 +453,8 @@ def _paired_text(c: dict | None, below: str = "falls") -> str:
     if c is None or not math.isfinite(c["mean"]):
         return ""
     ci = f" ± {c['ci95']:.4f}" if math.isfinite(c["ci95"]) else ""
-    return f": {c['mean']:+.4f}{ci} paired, {below} in {c['falls']} of {c['n']} runs"
+    mean = f"{c['mean']:+.5f}" if 0 < abs(c["mean"]) < 5e-5 else f"{c['mean']:+.4f}"  # not "-0.0000"
+    return f": {mean}{ci} paired, {below} in {c['falls']} of {c['n']} runs"
 
 
 def _step(steps: dict | None, stream: str, key: str) -> str:
@@ -514,7 +515,9 @@ def table_markdown(agg: dict, streams: list[str], lengths: list[float], header: 
                  "only (\"occupied\" where no occupied cell was observed is not). A fall of \"all\" is also given "
                  "paired: the mean of each run's own change between the two lengths ± its 95 % half-width, and in "
                  "how many runs it fell; an interval that holds 0 is a fall these runs cannot tell from none. The "
-                 "smallest lead over the classic model is paired likewise (each run's two maps of one drive).\n")
+                 "smallest lead over the classic model is paired likewise (each run's two maps of one drive). The "
+                 "yes and no, and which steps fall, compare the means; a paired figure is over the runs where both "
+                 "scores are defined.\n")
     return "\n".join(parts)
 
 

@@ -90,6 +90,10 @@ def test_cli_writes_the_npz(tmp_path, capsys):
         assert json.loads(str(z["meta"])) == ds.meta
     assert ds.n_scans == 30  # 0.5 s / 16 ms = 31 steps, every 2nd: 15 per world
     assert f"{out}: 30 scans" in capsys.readouterr().out
+    rc = run_standalone(register, ["--world", str(SQUARE), "--duration", "0.5", "--every", "2", "--seed", "1",
+                                   "--controller", "explore", "--out", str(tmp_path / "explore.npz"), "--quiet"])
+    assert rc == 0 and Dataset.load(tmp_path / "explore.npz").meta["controller"] == "explore"
+    assert "controller" not in ds.meta
 
 
 def test_a_bad_file_is_a_dataset_error(tmp_path):

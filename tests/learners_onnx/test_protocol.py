@@ -105,7 +105,7 @@ def test_a_fall_of_all_is_measured_run_by_run_with_its_interval():
     """length_steps: each run's own change between two lengths (paired), its mean and interval, and how many fell;
     the goals' lines give it for each fall, and a stream that rises gets no line. classic_leads: the same of a
     stream's lead over the classic model at one length; the goals' line gives the smallest."""
-    from irmap.learners_onnx.protocol import aggregate, classic_leads, length_steps, verdicts
+    from irmap.learners_onnx.protocol import _paired_text, aggregate, classic_leads, length_steps, verdicts
 
     def run(classic, learned):
         return {"scores": {s: {f"{t:g}": {c: v for c in (*COLUMNS, *DIAGNOSTICS)} for t, v in zip((60, 300, 600), vals)}
@@ -130,6 +130,12 @@ def test_a_fall_of_all_is_measured_run_by_run_with_its_interval():
     assert lines[-1] == f"- `x`: \"all\" falls as the drive gets longer (300 -> 600 s: {m:+.4f} ± {ci:.4f} paired, falls " \
                         "in 2 of 3 runs)"
     assert not any("`classic`" in line for line in lines)
+    # a score not defined in a run ("occupied" with no occupied cell observed) leaves that run out of the pair
+    runs[0]["scores"]["x"]["300"]["fitness_occupied"] = None
+    lead = classic_leads(runs, ["classic", "x"], lengths)["x"]["300"]["fitness_occupied"]
+    assert lead["n"] == 2 and lead["mean"] == pytest.approx(np.mean([0.96 - 0.91, 0.98 - 0.91]))
+    tiny = {"mean": -4.7e-05, "ci95": 0.0088, "n": 10, "falls": 4}  # arenas 90 to 99's lead at 60 s: not "-0.0000"
+    assert _paired_text(tiny, "behind") == ": -0.00005 ± 0.0088 paired, behind in 4 of 10 runs"
 
 
 def world_cells(run: dict) -> int:
