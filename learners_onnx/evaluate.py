@@ -315,6 +315,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from irmap.framework.progress import stdout_elsewhere
 
     _known_models(args.models)
+    if args.pool:
+        from irmap.learners_onnx.protocol import ProtocolError, pool_protocols
+
+        if args.worlds or args.lengths is not None or args.seeds is not None:
+            raise ProtocolError("--pool reads finished protocol folders: --worlds, --lengths and --seeds are theirs",
+                                ["give --pool DIR... and --out only"])
+        return pool_protocols(args.pool, args.out, as_json=args.json)
     if args.worlds:
         from irmap.learners_onnx.protocol import run_protocol
 
@@ -391,6 +398,7 @@ EVALUATE_EPILOG = """\
 examples:
   irmap evaluate --world deploy/worlds/test_unstructured.yaml --duration 120 --seed 1 --out out/evaluate
   irmap evaluate --worlds random:20 --lengths 60 120 300 600 --seeds 3 --models nn_plus dt_plus --out out/protocol
+  irmap evaluate --pool out/protocol_a out/protocol_b --out out/protocol_ab   (one table over both, nothing run)
 """
 
 
@@ -420,4 +428,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"(default {' '.join(f'{t:g}' for t in DEFAULT_LENGTHS)})")
     g.add_argument("--seeds", type=int, default=None, metavar="N",
                    help="runs per arena, each with its own simulator seed (default 1)")
+    g.add_argument("--pool", nargs="+", type=Path, metavar="DIR",
+                   help="no run: one table over finished protocol folders (their protocol.json), as if one command "
+                        "had run them all; they must have the same streams, lengths, controller and files, and "
+                        "disjoint arenas")
     p.set_defaults(func=cmd_evaluate)

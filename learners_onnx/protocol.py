@@ -645,27 +645,84 @@ def run_protocol(args) -> int:
                 return done
             runs.append(done)
             progress.update(1)
-    agg = aggregate(runs, streams, lengths)
-    steps, leads = length_steps(runs, streams, lengths), classic_leads(runs, streams, lengths)
     command = "irmap evaluate " + shlex.join(["--worlds", *args.worlds, "--lengths", *[f"{t:g}" for t in lengths],
                                               "--seeds", str(seeds), "--models", *models, "--stages", *stages,
                                               *controller_args(controller), "--out", str(out)])
     header = (f"{len(arenas)} arenas x {seeds} seed(s) = {len(runs)} runs of {duration:g} simulated s"
               f"{driven_by(controller)}; "
               f"command: `{command}`")
+    report = {"command": command, "arenas": [a.name for a in arenas], "seeds": seeds, "lengths_s": lengths,
+              "controller": controller, "streams": streams,
+              "runs": [{k: r[k] for k in ("arena", "world", "sim_seed", "scores")} for r in runs]}
+    return write_report(out, report, header, f"{len(runs)} runs on {len(arenas)} unseen arenas", as_json=args.json)
+
+
+def write_report(out: Path, report: dict, header: str, what: str, *, as_json: bool = False) -> int:
+    """The table, figure and JSON of ``report`` (its ``runs``, ``streams``, ``lengths_s``) in ``out``; printed."""
+    runs, streams, lengths = report["runs"], report["streams"], report["lengths_s"]
+    agg = aggregate(runs, streams, lengths)
+    steps, leads = length_steps(runs, streams, lengths), classic_leads(runs, streams, lengths)
     text = table_markdown(agg, streams, lengths, header, len(runs), steps, leads)
     (out / "protocol.md").write_text(text)
-    figure(agg, streams, lengths, out / "fitness_vs_length.png",
-           f"fitness against drive length: {len(runs)} runs on {len(arenas)} unseen arenas")
-    report = {"command": command, "arenas": [a.name for a in arenas], "seeds": seeds, "lengths_s": lengths,
-              "controller": controller,
-              "streams": streams, "runs": [{k: r[k] for k in ("arena", "world", "sim_seed", "scores")} for r in runs],
-              "summary": agg, "all_steps": steps, "leads_over_classic": leads,
+    figure(agg, streams, lengths, out / "fitness_vs_length.png", f"fitness against drive length: {what}")
+    report = {**report, "summary": agg, "all_steps": steps, "leads_over_classic": leads,
               "files": {"table": str(out / "protocol.md"), "figure": str(out / "fitness_vs_length.png")}}
     (out / "protocol.json").write_text(json.dumps(_json_safe(report), indent=1))
-    if args.json:
+    if as_json:
         print(json.dumps(_json_safe(report), indent=1))
     else:
         print(text)
         print(f"table: {out / 'protocol.md'}\nfigure: {out / 'fitness_vs_length.png'}\njson: {out / 'protocol.json'}")
     return 0
+
+
+def pool_protocols(folders: list[Path], out: Path, *, as_json: bool = False) -> int:
+    """``irmap evaluate --pool DIR...``: one table over the runs of several protocol folders, as if one command had
+    run them all. Refused unless every folder scored the same streams at the same lengths, driven by the same
+    controller, with the same model and stage files (each run's ``scores.json`` ``inputs``), on arenas no other
+    folder has."""
+    if out.resolve() in {d.resolve() for d in folders}:
+        raise ProtocolError(f"--out {out} is one of the folders pooled: its report would be overwritten",
+                            ["give another --out, e.g. --out out/protocol_pooled"])
+    reports, files = [], set()
+    for d in folders:
+        path = d / "protocol.json"
+        try:
+            r = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ProtocolError(f"--pool {d}: no protocol report there ({path}: {exc})",
+                                ["give folders written by `irmap evaluate --worlds ... --out DIR`"]) from None
+        for run in r["runs"]:
+            done = d / "runs" / run_name(run["arena"], run["sim_seed"], r.get("controller", DEFAULT_CONTROLLER))
+            try:
+                models = json.loads((done / "scores.json").read_text())["inputs"]["models"]
+            except (OSError, ValueError, KeyError):
+                raise ProtocolError(f"--pool {d}: run {done.name} has no scores.json with the files it served",
+                                    ["run the folder's own command again (protocol.json, command)"]) from None
+            files.add(json.dumps(models, sort_keys=True))
+        reports.append(r)
+    first = reports[0]
+    for d, r in zip(folders, reports):
+        for key in ("streams", "lengths_s", "controller"):
+            if r.get(key) != first.get(key):
+                raise ProtocolError(f"--pool {d}: its {key} {r.get(key)} are not {folders[0]}'s {first.get(key)}",
+                                    ["pool folders made by the same command but --worlds"])
+    if len(files) > 1:
+        raise ProtocolError("--pool: the folders served different model or stage files (their runs' inputs differ)",
+                            ["pool folders run with the same files, or run the others again"])
+    arenas = [run["arena"] for r in reports for run in r["runs"]]  # an arena's seeds are its folder's runs
+    per_folder = [{run["arena"] for run in r["runs"]} for r in reports]
+    twice = sorted({a for i, x in enumerate(per_folder) for y in per_folder[i + 1:] for a in x & y})
+    if twice:
+        raise ProtocolError(f"--pool: {', '.join(twice)} in more than one folder", ["pool disjoint sets of arenas"])
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [run for r in reports for run in r["runs"]]
+    names = list(dict.fromkeys(arenas))
+    command = "irmap evaluate --pool " + " ".join(str(d) for d in folders) + f" --out {out}"
+    header = (f"{len(names)} arenas, {len(runs)} runs pooled from {len(folders)} protocol folders; command: "
+              f"`{command}`; their commands: " + "; ".join(f"`{r['command']}`" for r in reports))
+    report = {"command": command, "pooled": [r["command"] for r in reports], "arenas": names,
+              "seeds": max(r.get("seeds", 1) for r in reports), "lengths_s": first["lengths_s"],
+              "controller": first.get("controller", DEFAULT_CONTROLLER), "streams": first["streams"], "runs": runs}
+    return write_report(out, report, header, f"{len(runs)} runs on {len(names)} unseen arenas, pooled",
+                        as_json=as_json)

@@ -281,6 +281,51 @@ def test_protocol_options_without_worlds_are_refused_not_ignored(capsys):
     assert "--lengths and --seeds belong to the protocol: give --worlds too" in capsys.readouterr().err
 
 
+def _folder(d: Path, arenas: list[str], values: list[float], streams=("classic", "x"), models=None) -> Path:
+    """A finished protocol folder as `irmap evaluate --worlds` leaves it: protocol.json and each run's scores.json."""
+    runs = []
+    for k, (arena, v) in enumerate(zip(arenas, values)):
+        scores = {s: {f"{t:g}": {c: v + 0.01 * i + 0.001 * j for c in (*COLUMNS, *DIAGNOSTICS)}
+                      for j, t in enumerate((60, 300))} for i, s in enumerate(streams)}
+        run = {"arena": arena, "world": f"{d}/worlds/{arena}.yaml", "sim_seed": EVAL_SIM_SEED + k, "scores": scores}
+        done = d / "runs" / f"{arena}_s{EVAL_SIM_SEED + k}_explore"
+        done.mkdir(parents=True)
+        (done / "scores.json").write_text(json.dumps({**run, "inputs": {"models": models or {"x": "abc"}}}))
+        runs.append(run)
+    (d / "protocol.json").write_text(json.dumps({"command": f"irmap evaluate --worlds ... --out {d}", "arenas": arenas,
+                                                 "seeds": 1, "lengths_s": [60.0, 300.0], "controller": "explore",
+                                                 "streams": list(streams), "runs": runs}))
+    return d
+
+
+def test_pooled_folders_give_one_table_over_all_their_runs_and_refuse_what_cannot_be_pooled(tmp_path, capsys):
+    a = _folder(tmp_path / "a", ["random_100080", "random_100081"], [0.90, 0.92])
+    b = _folder(tmp_path / "b", ["random_100090", "random_100090"], [0.97, 0.98])  # one arena, two seeds
+    assert main(["evaluate", "--pool", str(a), str(b), "--out", str(tmp_path / "pooled"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["arenas"] == ["random_100080", "random_100081", "random_100090"] and len(report["runs"]) == 4
+    assert report["summary"]["x"]["300"]["fitness_all"]["mean"] == pytest.approx(np.mean([0.911, 0.931, 0.981, 0.991]))
+    assert report["summary"]["x"]["300"]["fitness_all"]["n"] == 4
+    assert report["all_steps"]["x"]["60 -> 300"]["mean"] == pytest.approx(0.001)
+    assert report["pooled"] == [json.loads((d / "protocol.json").read_text())["command"] for d in (a, b)]
+    assert "3 arenas, 4 runs pooled from 2 protocol folders" in (tmp_path / "pooled" / "protocol.md").read_text()
+    assert (tmp_path / "pooled" / "fitness_vs_length.png").read_bytes()[:4] == b"\x89PNG"
+    refused = {
+        "twice": _folder(tmp_path / "c", ["random_100090"], [0.95]),
+        "streams": _folder(tmp_path / "d", ["random_100095"], [0.95], streams=("classic", "y")),
+        "files": _folder(tmp_path / "e", ["random_100096"], [0.95], models={"x": "def"}),
+    }
+    said = {"twice": "random_100090 in more than one folder", "streams": "its streams",
+            "files": "served different model or stage files"}
+    for why, other in refused.items():
+        assert main(["evaluate", "--pool", str(a), str(b), str(other), "--out", str(tmp_path / why)]) == 2
+        assert said[why] in capsys.readouterr().err and not (tmp_path / why).exists()
+    assert main(["evaluate", "--pool", str(a), str(b), "--out", str(a)]) == 2  # its own report would be overwritten
+    assert "is one of the folders pooled" in capsys.readouterr().err
+    assert main(["evaluate", "--pool", str(a), "--worlds", "random:2", "--out", str(tmp_path / "w")]) == 2
+    assert "--pool reads finished protocol folders" in capsys.readouterr().err
+
+
 def test_another_controllers_run_has_a_folder_of_its_own():
     from irmap.learners_onnx.protocol import run_name
 
