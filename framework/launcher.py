@@ -22,6 +22,7 @@ At the end the nodes' metrics are merged into ``<out>/metrics.json``.
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import logging
 import os
@@ -468,6 +469,8 @@ class Launcher:
 
         for s in old_handlers:
             signal.signal(s, on_signal)
+        # like every node's runner: `kill -USR1 <launcher pid>` prints its threads' stacks, for a session that hangs
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             run_dir = self.out_dir / ".run"

@@ -15,6 +15,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +93,20 @@ def undisturbed(tmp_path_factory):
     return maps(out)
 
 
+def hang_report(proc: subprocess.Popen, out: Path, log: Path) -> str:
+    """What a hung session was doing: every process's stacks (SIGUSR1, framework/runner.py and the launcher), then
+    the ends of the session's log and of each node's."""
+    for hb in (out / ".run").glob("*.hb.json"):
+        try:
+            os.kill(json.loads(hb.read_text() or "{}")["pid"], signal.SIGUSR1)
+        except (KeyError, ValueError, ProcessLookupError):
+            pass
+    proc.send_signal(signal.SIGUSR1)
+    time.sleep(1.0)
+    return log.read_text()[-20000:] + "".join(f"\n--- {f.name} ---\n" + f.read_text()[-6000:]
+                                             for f in sorted((out / "logs").glob("*.log")))
+
+
 def disturbed(tmp: Path, victim: str, sig: int, realtime: bool = False, *sets: str) -> tuple[Path, str]:
     proc, out, log = start(tmp, f"hit-{victim}", realtime, *sets)
     try:
@@ -99,7 +114,10 @@ def disturbed(tmp: Path, victim: str, sig: int, realtime: bool = False, *sets: s
         # mid-run: once the grid has checkpointed (128 scans), well before the 1250th
         wait_until(lambda: (out / "state" / "grid" / "checkpoint.npz").exists(), 120, "the grid's first checkpoint")
         os.kill(pid, sig)
-        rc = proc.wait(timeout=300)
+        try:
+            rc = proc.wait(timeout=150)  # under pytest's own timeout: a hang shows the session's logs, not a stack
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the session did not end 150 s after {victim} was hit:\n{hang_report(proc, out, log)}")
     finally:
         if proc.poll() is None:
             proc.kill()
