@@ -88,7 +88,9 @@ test: install-test browser
 # halves (classic_hits, classic_free: where beams ended, where they crossed), on drives of its own, of the
 # square and 49 generated arenas (its held-out "occupied" still rose from 20 to 40 fitted arenas; docs/results.md),
 # its threshold chosen for issue #13's goals: the largest smallest margin of the leads over classic and of all and
-# occupied at 300 s above 0.98 and 0.97 (--objective goal).
+# occupied at 300 s above 0.98 and 0.97 (--objective goal), and with it where the stage leaves a cell that classic
+# did not observe unobserved (--anchors classic: below |log-odds| 4, the level the held-out arenas could tell from
+# no cost arena-wide; learners_onnx/stages/README.md).
 IRMAP := $(BIN)/irmap
 # ada_plus and nb_plus: tuned so that "all" does not fall with the drive's length on their training arenas
 # (their maps' "all" fell on unseen arenas when tuned for the sum at the end of 60 s drives; docs/results.md).
@@ -120,7 +122,7 @@ models: install-test
 	$(IRMAP) train-stage --name refined_plus --inputs nn_plus classic --world $(SQUARE) --random-worlds 24 --seed 0 \
 	  --lengths 60 120 300 --runs out/models/stage --quiet --out learners_onnx/stages/refined_plus.onnx
 	$(IRMAP) train-stage --name refined_halves --inputs nn_plus classic classic_hits classic_free --world $(SQUARE) \
-	  --random-worlds 49 --seed 0 --lengths 60 120 300 --runs out/models/stage_split --objective goal --quiet \
+	  --random-worlds 49 --seed 0 --lengths 60 120 300 --runs out/models/stage_split --objective goal --anchors classic --quiet \
 	  --out learners_onnx/stages/refined_halves.onnx
 
 clean:

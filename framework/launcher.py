@@ -94,6 +94,8 @@ class Child:
     restart_reasons: list[str] = field(default_factory=list)
     #: set when the watchdog kills the process: the reason its exit is given
     kill_reason: str | None = None
+    #: when its current process was started (monotonic): one that never comes up is hung too
+    started_at: float = 0.0
 
 
 class Launcher:
@@ -154,6 +156,7 @@ class Launcher:
             env=env, start_new_session=True, text=True, errors="replace",
         )
         child.restart_at = None
+        child.started_at = time.monotonic()
         threading.Thread(target=self._pump, args=(child.name, child.proc), daemon=True).start()
 
     def _pump(self, name: str, proc: subprocess.Popen) -> None:
@@ -271,11 +274,17 @@ class Launcher:
         if proc is None or child.kill_reason is not None:
             return
         hb = read_json(heartbeat_path(self.out_dir, child.name))
-        if not isinstance(hb, dict) or hb.get("pid") != proc.pid or hb.get("phase") != "run":
-            return  # not up yet (setup is never a hang), or stopping
         timeout = child.spec.hang_timeout_s
         why = None
-        if now - float(hb.get("t", now)) > timeout:
+        if not isinstance(hb, dict) or hb.get("pid") != proc.pid:
+            # not up yet: a setup may be slow (imports, a checkpoint, the replay), but no slower than a first start
+            # may be (ALIVE_TIMEOUT_S); a restarted process stuck there would otherwise hold the session for ever
+            if now - child.started_at <= ALIVE_TIMEOUT_S + timeout:
+                return
+            why = f"not up {now - child.started_at:.1f} s after its start"
+        elif hb.get("phase") != "run":
+            return  # stopping: writing its outputs takes what it takes (its bus's close is bounded: runner.py)
+        elif now - float(hb.get("t", now)) > timeout:
             why = f"no heartbeat for {now - float(hb['t']):.1f} s (stopped or frozen)"
         elif hb.get("pending", 0) > 0 and not hb.get("exempt") and now - float(hb.get("last_dispatch", now)) > timeout:
             why = f"{hb['pending']} messages waiting and no handler returned for {now - float(hb['last_dispatch']):.1f} s"

@@ -202,8 +202,23 @@ def run_node(spec: RunSpec, stop_event: threading.Event) -> int:
             log.debug("heartbeat failed", exc_info=True)
         if node is not None:
             rc = _finish(ctx, node, started, out_dir, rc)
-        bus.close()
+        _close_bus(bus, log)
     return rc
+
+
+#: how long a node's bus may take to close once its outputs are written, s; the process then exits anyway
+BUS_CLOSE_S = 5.0
+
+
+def _close_bus(bus, log: logging.Logger) -> None:
+    """Close the bus, BUS_CLOSE_S at most: everything is written by then, and a close stuck in the bus library
+    (a callback thread that does not end) must not keep the process, and the session waiting on it, alive."""
+    closer = threading.Thread(target=bus.close, name="bus close", daemon=True)
+    closer.start()
+    closer.join(BUS_CLOSE_S)
+    if closer.is_alive():
+        log.warning("the bus did not close within %g s: exiting without it; every thread's stack follows", BUS_CLOSE_S)
+        faulthandler.dump_traceback(all_threads=True)
 
 
 def _finish(ctx: NodeContext, node: Node, started: float, out_dir: Path, rc: int) -> int:

@@ -14,7 +14,7 @@ and decides each observed cell again.
 - output ``probabilities``: float32 ``[N, 2]``, column 1 = P(occupied);
 - metadata ``irmap.stage``: a JSON object, :class:`StageParams`
   (``inputs``: the learner streams it reads, in order; ``radius`` R; ``scale``;
-  ``threshold`` and ``gain``), plus ``irmap.learner`` (the stage's stream name),
+  ``threshold`` and ``gain``; from version 2, ``anchors`` and ``sure``), plus ``irmap.learner`` (the stage's stream name),
   ``irmap.trained_on`` (the arenas its training maps were driven in, comma
   separated) and ``irmap.robot``.
 
@@ -38,6 +38,13 @@ over those cells (observed = observed by any input), so p = threshold is
 log-odds 0 and ``gain`` says how sure the map is; both are chosen by
 ``irmap train-stage`` on training arenas (learners_onnx/train_stage.py).
 
+**Unsure beyond the anchors** (version 2). ``anchors`` names inputs (a subset
+of ``inputs``, e.g. the hand-written ``classic``) whose observed cells the
+stage always decides. A cell that no anchor observed (only another input, say
+a learner that sees further) stays *unobserved* in the stage's map where
+``|l| < sure``: there the stage is no surer than a guess would be. With no
+anchors (version 1, and ``sure`` 0) every cell any input observed is kept.
+
 The serving side needs numpy and onnxruntime only.
 """
 
@@ -49,7 +56,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from irmap.framework.errors import ModelError
 from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, DenseMap, origin_cell
@@ -58,8 +65,9 @@ from irmap.learners_onnx.contract import file_hash
 
 #: the metadata key of a stage's parameters
 STAGE_KEY = "irmap.stage"
-#: the stage contract's version (``StageParams.version``)
-STAGE_VERSION = 1
+#: the stage contract's version (``StageParams.version``): 2 adds ``anchors`` and ``sure``; a file without them
+#: is written as version 1, which every irmap that serves stages reads
+STAGE_VERSION = 2
 INPUT_NAME = "windows"
 OUTPUT_NAME = "probabilities"
 _P_EPS = 1e-6  # p is kept in [eps, 1 - eps] before its logit: a tree ensemble says 0 and 1
@@ -85,6 +93,30 @@ class StageParams(BaseModel):
     gain: Annotated[float, Field(gt=0, le=100)]
     #: the cell size the stage was trained at, in m
     resolution: Annotated[float, Field(gt=0)]
+    #: version 2: the inputs whose observed cells are always decided (empty: every input's are)
+    anchors: Annotated[list[Name], Field(max_length=8)] = []
+    #: version 2: a cell no anchor observed stays unobserved where the stage's |log-odds| is below this
+    sure: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 0.0
+
+    @model_validator(mode="after")
+    def _anchors_among_inputs(self) -> StageParams:
+        stray = [a for a in self.anchors if a not in self.inputs]
+        if stray:
+            raise ValueError(f"anchors {stray} are not among the inputs {self.inputs}")
+        if len(set(self.anchors)) != len(self.anchors):
+            raise ValueError(f"anchors {self.anchors} name an input twice")
+        if self.sure > 0 and not self.anchors:
+            raise ValueError(f"sure {self.sure:g} needs anchors: with none, every cell is an anchor's")
+        if self.anchors and self.version < 2:
+            raise ValueError(f"anchors and sure are version 2 of the stage contract; the file says {self.version}")
+        return self
+
+    def contract_json(self) -> str:
+        """``irmap.stage`` as a file carries it: the lowest version that says it (a stage with no anchors is a
+        version-1 stage, written as before version 2 existed)."""
+        if self.anchors:
+            return self.model_copy(update={"version": 2}).model_dump_json()
+        return self.model_copy(update={"version": 1}).model_dump_json(exclude={"anchors", "sure"})
 
     @property
     def width(self) -> int:
@@ -174,6 +206,11 @@ class ServedStage:
             rr, cc = r[k:k + CHUNK_ROWS], c[k:k + CHUNK_ROWS]
             p = np.clip(self.probabilities(_rows(pad, rr, cc, self.params)).astype(np.float64), _P_EPS, 1 - _P_EPS)
             out[rr, cc] = np.clip(self.params.gain * (np.log(p / (1 - p)) - np.log(t / (1 - t))), *clamp)
+        if self.params.anchors:  # version 2: unsure beyond the anchors' cells is unobserved
+            anchored = O[[self.params.inputs.index(a) for a in self.params.anchors]].any(axis=0)
+            unsure = seen & ~anchored & (np.abs(out) < self.params.sure)
+            seen = seen & ~unsure
+            out[unsure] = 0.0
         return DenseMap(out, seen, res, origin)
 
 

@@ -30,6 +30,7 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -45,12 +46,15 @@ DEFAULT_RANDOM_WORLDS = 24
 HOLDOUT = 2
 THRESHOLDS = tuple(round(0.05 + 0.05 * k, 2) for k in range(14))  # 0.05 .. 0.7
 GAINS = (0.5, 1.0, 2.0, 4.0, 8.0)
+#: with --anchors, the levels of |log-odds| below which a cell no anchor observed may be left unobserved
+SURE_LEVELS = (0.0, 1.0, 2.0, 4.0, 8.0)
 #: the boosted trees: a few hundred shallow trees (HistGradientBoostingClassifier's defaults otherwise)
 #: how the threshold and gain are chosen on the held-out arenas (--objective)
 OBJECTIVES = {"lead": "the smallest lead over the classic model, in all or occupied, at any length",
               "goal": "the smallest of those leads and of all and occupied at 300 s above issue #13's goals, "
                       "0.98 and 0.97 (learners_onnx.protocol.GOALS)",
               "sum": "the mean of all + occupied over the lengths"}
+OBJECTIVES_SHORT = {"lead": "smallest lead", "goal": "smallest margin", "sum": "mean all + occupied"}
 #: the objectives scored against the classic model's maps of the held-out drives (classic must be an input)
 AGAINST_CLASSIC = ("lead", "goal")
 HGB = {"max_iter": 200, "learning_rate": 0.1, "early_stopping": False}
@@ -85,18 +89,55 @@ def map_rows(maps, params, truth) -> tuple[np.ndarray, np.ndarray]:
     return X[keep], np.asarray(truth.lookup(cells[keep]), dtype=bool).reshape(-1)
 
 
-def held_scores(p_maps: list[tuple[float, np.ndarray, np.ndarray]], threshold: float, gain: float) -> dict:
-    """Per length, the mean all and occupied (equation 10) of the stage's maps at (threshold, gain):
-    {length: (all, occupied)}; ``p_maps`` are (length, P(occupied), truth) of the held-out maps."""
+class Held(NamedTuple):
+    """One held-out (arena, length) map: its cells' P(occupied) and truth, whether an anchor observed each
+    (None: every cell is an anchor's), and how many cells the world has (0: unknown, no arena-wide score)."""
+
+    t: float
+    p: np.ndarray
+    y: np.ndarray
+    anchored: np.ndarray | None = None
+    world_cells: int = 0
+
+
+def held_scores(p_maps, threshold: float, gain: float, sure: float = 0.0) -> dict:
+    """Per length, the mean all and occupied (equation 10) of the stage's maps at (threshold, gain), a cell no
+    anchor observed left out where |log-odds| < ``sure``, and the mean arena-wide all (every world cell, one
+    unobserved counted as p = 0.5; nan without ``world_cells``): {length: (all, occupied, arena-wide)};
+    ``p_maps`` are :class:`Held` maps, or (length, P(occupied), truth) tuples."""
+    per = per_map_scores(p_maps, threshold, gain, sure)
+    return {t: tuple(float(v) for v in np.mean(s, axis=0)) for t, s in sorted(per.items())}
+
+
+def per_map_scores(p_maps, threshold: float, gain: float, sure: float = 0.0) -> dict:
+    """:func:`held_scores` map by map, in ``p_maps`` order: {length: [(all, occupied, arena-wide), ...]}."""
     from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, fitness, probability
 
-    per: dict[float, list[tuple[float, float]]] = {}
-    for t, p, y in p_maps:
-        q = np.clip(p, 1e-6, 1 - 1e-6)
-        prob = probability(np.clip(gain * (np.log(q / (1 - q)) - math.log(threshold / (1 - threshold))),
-                                   *DEFAULT_CLAMP))
-        per.setdefault(t, []).append((fitness(prob, y), fitness(prob[y], y[y])))
-    return {t: tuple(float(v) for v in np.mean(s, axis=0)) for t, s in sorted(per.items())}
+    per: dict[float, list[tuple[float, float, float]]] = {}
+    for h in map(lambda m: Held(*m), p_maps):
+        q = np.clip(h.p, 1e-6, 1 - 1e-6)
+        l = np.clip(gain * (np.log(q / (1 - q)) - math.log(threshold / (1 - threshold))), *DEFAULT_CLAMP)
+        keep = np.ones(len(l), bool) if h.anchored is None or sure <= 0 else h.anchored | (np.abs(l) >= sure)
+        prob, y = probability(l[keep]), h.y[keep]
+        # the world's other cells, unobserved or left out, count 0.5 each
+        arena = (1.0 - (np.abs(prob - y).sum() + 0.5 * (h.world_cells - len(y))) / h.world_cells
+                 if h.world_cells else math.nan)
+        per.setdefault(h.t, []).append((fitness(prob, y), fitness(prob[y], y[y]), arena))
+    return per
+
+
+def arena_cost(kept: dict, left: dict) -> dict:
+    """Per length, the arena-wide change of leaving cells out, map by map (``left`` minus ``kept``, both
+    :func:`per_map_scores`): {length: (mean, 95 % half-width)}."""
+    from irmap.learners_onnx.protocol import mean_ci
+
+    return {t: mean_ci([b[2] - a[2] for a, b in zip(kept[t], left[t], strict=True)]) for t in kept}
+
+
+def costs_nothing(cost: dict) -> bool:
+    """Whether leaving the cells out costs nothing arena-wide that the held-out maps can tell from none: at every
+    length the mean change is at least 0, or its 95 % interval holds 0 (one map: the mean alone)."""
+    return all(m >= -1e-12 or (math.isfinite(ci) and m + ci >= 0) for m, ci in cost.values())
 
 
 def objective_score(scores: dict, objective: str, reference: dict | None) -> float:
@@ -105,34 +146,56 @@ def objective_score(scores: dict, objective: str, reference: dict | None) -> flo
     ``goal``: the smallest of those leads and of "all" and "occupied" at GOAL_LENGTH_S above issue #13's goals
     (``learners_onnx.protocol.GOALS``): positive when the held-out maps meet every goal a stage can meet in-world."""
     if objective == "sum":
-        return float(np.mean([a + o for a, o in scores.values()]))
+        return float(np.mean([s[0] + s[1] for s in scores.values()]))
     assert reference is not None
-    lead = min(min(a - reference[t][0], o - reference[t][1]) for t, (a, o) in scores.items() if t in reference)
+    lead = min(min(s[0] - reference[t][0], s[1] - reference[t][1]) for t, s in scores.items() if t in reference)
     if objective == "lead":
         return lead
     from irmap.learners_onnx.protocol import GOAL_LENGTH_S, GOALS
 
-    a, o = scores[GOAL_LENGTH_S]
+    a, o = scores[GOAL_LENGTH_S][:2]
     return min(lead, a - GOALS["fitness_all"], o - GOALS["fitness_occupied"])
 
 
-def choose(p_maps: list[tuple[float, np.ndarray, np.ndarray]], objective: str = "sum",
-           reference: dict | None = None) -> tuple[float, float, float]:
-    """The (threshold, gain) of the best ``objective`` over the held-out maps (ties: the first in search order),
-    and that score."""
+class Choice(NamedTuple):
+    threshold: float
+    gain: float
+    score: float
+    #: the level below which a cell no anchor observed is left unobserved (0: every cell kept)
+    sure: float = 0.0
+
+
+def choose(p_maps, objective: str = "sum", reference: dict | None = None,
+           sure_levels: tuple[float, ...] = (0.0,)) -> Choice:
+    """The (threshold, gain, sure) of the best ``objective`` over the held-out maps (ties: the first in search
+    order, the lowest level first), and that score.
+
+    A level above 0 leaves out cells no anchor observed, and the in-world scores count only the cells a map
+    observed: so a level is allowed at a (threshold, gain) only where it costs nothing arena-wide
+    (:func:`costs_nothing`: map by map against the same (threshold, gain) keeping every cell, at every length,
+    no fall the held-out maps can tell from none). The cells it leaves out are then no better than a guess
+    (issue #13: a map must not win by observing less).
+    """
     from irmap.learners_onnx.protocol import ProtocolError
 
-    p_maps = [(t, p, y) for t, p, y in p_maps if y.any()]  # a map with no occupied cell has no "occupied" score
+    p_maps = [Held(*m) for m in p_maps]
+    p_maps = [m for m in p_maps if m.y.any()]  # a map with no occupied cell has no "occupied" score
     if not p_maps:
         raise ProtocolError("the held-out arenas' maps have no occupied cell observed: nothing to choose the "
                             "threshold and gain on", ["give longer --lengths or more --random-worlds"])
-    best = (-math.inf, THRESHOLDS[0], GAINS[0])
+    levels = sorted(set(sure_levels) | {0.0})
+    best = Choice(THRESHOLDS[0], GAINS[0], -math.inf)
     for t in THRESHOLDS:
         for g in GAINS:
-            score = objective_score(held_scores(p_maps, t, g), objective, reference)
-            if score > best[0] + 1e-12:
-                best = (score, t, g)
-    return best[1], best[2], best[0]
+            kept = per_map_scores(p_maps, t, g)
+            for level in levels:
+                maps = kept if level == 0 else per_map_scores(p_maps, t, g, level)
+                if level and not costs_nothing(arena_cost(kept, maps)):
+                    continue  # it would win by observing less
+                score = objective_score({n: tuple(np.mean(v, axis=0)) for n, v in maps.items()}, objective, reference)
+                if score > best.score + 1e-12:
+                    best = Choice(t, g, score, level)
+    return best
 
 
 def classic_scores(maps: list[tuple[float, object]], truth_of) -> dict:
@@ -167,7 +230,7 @@ def export(clf, params, meta: dict[str, str], path: Path) -> None:
 
     onx = convert_sklearn(clf, initial_types=[(INPUT_NAME, FloatTensorType([None, params.n_features]))],
                           options={id(clf): {"zipmap": False}}, target_opset=OPSET)
-    data = _with_metadata(onx.SerializeToString(), {**meta, STAGE_KEY: params.model_dump_json()}, meta["irmap.learner"],
+    data = _with_metadata(onx.SerializeToString(), {**meta, STAGE_KEY: params.contract_json()}, meta["irmap.learner"],
                           doc="irmap map stage (learners_onnx.train_stage)")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(data)
@@ -221,15 +284,25 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError(f"--objective goal: issue #13's goals are at {GOAL_LENGTH_S:g} s, and --lengths "
                             f"{' '.join(f'{t:g}' for t in lengths)} has no map then",
                             [f"add {GOAL_LENGTH_S:g} to --lengths"])
-    arenas = training_arenas(args.world, args.random_worlds, args.seed, args.runs / "worlds")
-    held_n = max(HOLDOUT, math.ceil(len(arenas) / 5))
+    anchors = list(dict.fromkeys(args.anchors or ()))
+    if args.sure is not None and not anchors:
+        raise ProtocolError("--sure: the levels leave out cells no anchor observed, and there is no --anchors",
+                            ["add --anchors classic (the inputs whose cells are always kept), or leave out --sure"])
+    levels = tuple(sorted({0.0, *(args.sure if args.sure is not None else SURE_LEVELS)})) if anchors else (0.0,)
+    if levels[0] < 0:
+        raise ProtocolError(f"--sure {' '.join(f'{v:g}' for v in levels)}: give levels of log-odds >= 0")
     try:
         params = StageParams(inputs=inputs, radius=args.radius, scale=SCALE, threshold=0.5, gain=1.0,
-                             resolution=PAPER_RESOLUTION)
+                             resolution=PAPER_RESOLUTION, anchors=anchors, sure=0.0)
     except ValidationError as exc:
-        raise ProtocolError("--inputs or --radius cannot make a stage",
+        raise ProtocolError("--inputs, --anchors or --radius cannot make a stage",
                             [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()] +
-                            ["give 1 to 8 stream names and a radius of 0 to 8"]) from None
+                            ["give 1 to 8 stream names, anchors among them and a radius of 0 to 8"]) from None
+    # a row's own cell's observed flag, per anchor (the contract's column layout)
+    W, R = params.width, params.radius
+    anchor_cols = [(2 * inputs.index(a) + 1) * W * W + R * W + R for a in anchors]
+    arenas = training_arenas(args.world, args.random_worlds, args.seed, args.runs / "worlds")
+    held_n = max(HOLDOUT, math.ceil(len(arenas) / 5))
     rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
     classic_maps: list[tuple[float, object, int]] = []  # the held-out arenas' classic maps: the lead's reference
     truths = []
@@ -260,36 +333,58 @@ def cmd_train_stage(args) -> int:
     X, y = np.concatenate([r[0] for r in fit_part]), np.concatenate([r[1] for r in fit_part])
     info(f"fitting on {len(y)} cells of {len(arenas) - held_n} arenas ({y.mean():.3f} occupied)", quiet=args.quiet)
     clf = fit(X, y, args.seed)
-    held = [(t, clf.predict_proba(Xh)[:, 1], yh) for per in rows[-held_n:] for t, (Xh, yh) in zip(lengths, per)]
+    held = [Held(t, clf.predict_proba(Xh)[:, 1], yh, (Xh[:, anchor_cols] > 0.5).any(axis=1) if anchors else None,
+                 truths[len(arenas) - held_n + k].occupied.size)
+            for k, per in enumerate(rows[-held_n:]) for t, (Xh, yh) in zip(lengths, per)]
     reference = classic_scores(classic_maps, truths.__getitem__) if classic_maps else None
-    if objective in AGAINST_CLASSIC and not set(reference or ()) & {t for t, _, y in held if y.any()}:
+    if objective in AGAINST_CLASSIC and not set(reference or ()) & {h.t for h in held if h.y.any()}:
         raise ProtocolError(f"--objective {objective}: the classic model observed no occupied cell of the held-out arenas "
                             "at a length where the stage did, so there is no lead to measure",
                             ["give longer --lengths, or --objective sum"])
-    if objective == "goal" and not any(t == GOAL_LENGTH_S and y.any() for t, _, y in held):
+    if objective == "goal" and not any(h.t == GOAL_LENGTH_S and h.y.any() for h in held):
         raise ProtocolError(f"--objective goal: the held-out arenas' maps after {GOAL_LENGTH_S:g} s have no "
                             "occupied cell observed, so there is no \"occupied\" to hold to its goal",
                             ["give more --random-worlds, or --objective lead"])
-    threshold, gain, score = choose(held, objective, reference)
-    held_fit = held_scores([h for h in held if h[2].any()], threshold, gain)
-    info(f"chosen on {', '.join(a.name for a in arenas[-held_n:])}: threshold {threshold}, gain {gain} "
+    threshold, gain, score, sure = choose(held, objective, reference, levels)
+    held_fit = held_scores([h for h in held if h.y.any()], threshold, gain, sure)
+    kept_all = held_scores([h for h in held if h.y.any()], threshold, gain) if sure else held_fit
+    unsure = (f", unsure below |log-odds| {sure:g} beyond {' '.join(anchors)}" if sure else
+              f", every cell kept (--sure {' '.join(f'{v:g}' for v in levels)})" if anchors else "")
+    info(f"chosen on {', '.join(a.name for a in arenas[-held_n:])}: threshold {threshold}, gain {gain}{unsure} "
          f"({OBJECTIVES[objective]} {score:.4f})", quiet=args.quiet)
-    for t, (a, o) in held_fit.items():
+    for t, (a, o, w) in held_fit.items():
         ref = f"; classic {reference[t][0]:.4f} / {reference[t][1]:.4f}" if reference and t in reference else ""
-        info(f"  held out, {t:g} s: all {a:.4f} / occupied {o:.4f}{ref}", quiet=args.quiet)
+        kept = f" (every cell kept: {kept_all[t][0]:.4f} / {kept_all[t][1]:.4f} / {kept_all[t][2]:.4f})" if sure else ""
+        info(f"  held out, {t:g} s: all {a:.4f} / occupied {o:.4f} / arena-wide {w:.4f}{kept}{ref}", quiet=args.quiet)
+    scored = [h for h in held if h.y.any()]
+    for level in levels[1:]:  # what each level would do at the chosen threshold and gain: why it was taken or not
+        s = held_scores(scored, threshold, gain, level)
+        cost = arena_cost(per_map_scores(scored, threshold, gain), per_map_scores(scored, threshold, gain, level))
+        info(f"  at |log-odds| < {level:g} left out: {OBJECTIVES_SHORT[objective]} "
+             f"{objective_score(s, objective, reference):.4f}, all at {lengths[0]:g} s {s[lengths[0]][0]:.4f}; "
+             f"arena-wide {', '.join(f'{t:g} s {m:+.5f} ± {ci:.5f}' for t, (m, ci) in cost.items())}: "
+             + ("no cost it can tell from none" if costs_nothing(cost) else "a cost: not allowed"), quiet=args.quiet)
     X, y = np.concatenate([r[0] for per in rows for r in per]), np.concatenate([r[1] for per in rows for r in per])
     clf = fit(X, y, args.seed)
-    params = params.model_copy(update={"threshold": threshold, "gain": gain})
+    params = params.model_copy(update={"threshold": threshold, "gain": gain, "sure": sure,
+                                       "anchors": anchors if sure else []})
     fit_report = {"cells": int(len(y)), "occupied": round(float(y.mean()), 6), "lengths_s": lengths,
                   "sim_seeds": [STAGE_SIM_SEED + k for k in range(len(arenas))],
                   "chosen_on": [a.name for a in arenas[-held_n:]], "objective": objective,
                   "chosen_score": round(score, 6),
-                  "held_out": {f"{t:g}": {"all": round(a, 6), "occupied": round(o, 6)} for t, (a, o) in held_fit.items()},
+                  "held_out": {f"{t:g}": {"all": round(s[0], 6), "occupied": round(s[1], 6)} for t, s in held_fit.items()},
                   "held_out_classic": ({f"{t:g}": {"all": round(a, 6), "occupied": round(o, 6)}
                                         for t, (a, o) in reference.items()} if reference else None),
                   "input_models": {m: served[m].hash for m in models}, "hgb": HGB, "seed": args.seed}
     if args.controller != DEFAULT_CONTROLLER:  # the default unsaid: a file trained before the option is the same
         fit_report["controller"] = args.controller
+    if anchors:  # unsaid without: a file trained before the option is the same
+        fit_report["sure_levels"] = list(levels)
+        fit_report["held_out_arena"] = {f"{t:g}": round(s[2], 6) for t, s in held_fit.items()}
+        fit_report["held_out_arena_every_cell"] = {f"{t:g}": round(s[2], 6) for t, s in kept_all.items()}
+        chosen_cost = arena_cost(per_map_scores(scored, threshold, gain), per_map_scores(scored, threshold, gain, sure))
+        fit_report["held_out_arena_change"] = {f"{t:g}": {"mean": round(m, 6), "ci95": round(ci, 6)}
+                                               for t, (m, ci) in chosen_cost.items()}
     meta = {"irmap.version": "1", "irmap.learner": args.name, "irmap.robot": DEFAULT_ROBOT,
             "irmap.trained_on": ",".join(a.name for a in arenas), "irmap.stage_fit": json.dumps(fit_report)}
     export(clf, params, meta, args.out)
@@ -337,6 +432,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "all and occupied, at every length), goal (the same, and all and occupied at 300 s "
                         "above issue #13's 0.98 and 0.97: the largest smallest margin of them all) or sum "
                         "(the default otherwise: the best mean all + occupied, as irmap tune chooses)")
+    p.add_argument("--anchors", nargs="+", metavar="STREAM", default=None,
+                   help="inputs whose observed cells the stage always decides (e.g. classic); a cell none of them "
+                        "observed is then left unobserved where the stage is unsure, |log-odds| below a level "
+                        "chosen on the held-out arenas with the threshold and gain, among --sure (default none: "
+                        "every cell kept)")
+    p.add_argument("--sure", nargs="+", type=float, metavar="L", default=None,
+                   help=f"the levels of log-odds searched with --anchors (default {' '.join(f'{v:g}' for v in SURE_LEVELS)}); "
+                        "a level is taken only where the held-out arena-wide score, every world cell, does not "
+                        "fall at any length: the cells left out are no better than a guess")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     p.set_defaults(func=cmd_train_stage)

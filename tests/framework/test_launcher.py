@@ -325,3 +325,46 @@ def test_only_splits_a_session_across_two_launchers(tmp_path, monkeypatch):
     assert "ticker (remote) finished" in log_a.read_text()
     assert json.loads((out_b / "metrics.json").read_text())["nodes"]["ticker"]["ticks"] == 150
     assert json.loads((out_a / "metrics.json").read_text())["nodes"]["counter"]["counted"] == {"ticker": 150}
+
+
+def test_a_process_that_never_comes_up_is_hung_once_a_first_start_would_have_failed(tmp_path, capsys):
+    """The watchdog (Launcher._check_hang) on real processes that write no heartbeat: one started less than
+    ALIVE_TIMEOUT_S + hang_timeout_s ago is left to its setup; one started longer ago (a restart stuck before it
+    came up: nothing else would ever end it) is killed with reason "hung"; one whose heartbeat says it is
+    closing is left to write its outputs."""
+    import time
+
+    from irmap.framework.launcher import ALIVE_TIMEOUT_S, Child, Launcher
+    from irmap.framework.manifest import load_manifest
+    from irmap.framework.runner import heartbeat_path
+
+    path = tmp_path / "m.yaml"
+    path.write_text("session: notup\nnodes:\n  classic:\n    kind: classic\n")
+    manifest = load_manifest(path)
+    launcher = Launcher(manifest, tmp_path / "out")
+    heartbeat_path(launcher.out_dir, "classic").parent.mkdir(parents=True)
+    spec = manifest.nodes["classic"]
+    limit = ALIVE_TIMEOUT_S + spec.hang_timeout_s
+    procs = []
+
+    def child(started_ago: float) -> Child:
+        procs.append(subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"]))
+        return Child("classic", spec, tmp_path / "spec.json", proc=procs[-1], started_at=time.monotonic() - started_ago)
+
+    try:
+        young, stuck, closing = child(limit - 10), child(limit + 1), child(limit + 1)
+        now = time.monotonic()
+        launcher._check_hang(young, now)
+        launcher._check_hang(stuck, now)
+        assert young.kill_reason is None and young.proc.poll() is None
+        # SIGUSR1 (its stacks; a bare interpreter dies of it), then SIGKILL
+        assert stuck.kill_reason == "hung" and stuck.proc.wait(timeout=10) in (-signal.SIGUSR1, -signal.SIGKILL)
+        assert "WARNING classic is hung (not up" in capsys.readouterr().out
+        heartbeat_path(launcher.out_dir, "classic").write_text(
+            json.dumps({"pid": closing.proc.pid, "t": now - 600, "phase": "closing"}))
+        launcher._check_hang(closing, now)
+        assert closing.kill_reason is None and closing.proc.poll() is None
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()

@@ -84,8 +84,8 @@ def test_the_lead_objective_chooses_the_threshold_ahead_of_the_reference_in_both
         p = np.where(y, rng.beta(3, 2, y.size), rng.beta(1, 6, y.size))  # occupied cells sure, free ones less so
         maps.append((t, p, y))
     reference = {60.0: (0.95, 0.80), 300.0: (0.96, 0.82)}
-    t_sum, g_sum, _ = choose(maps, "sum")
-    t_lead, g_lead, lead = choose(maps, "lead", reference)
+    t_sum, g_sum, _, _ = choose(maps, "sum")
+    t_lead, g_lead, lead, _ = choose(maps, "lead", reference)
     at = {(t, g): objective_score(held_scores(maps, t, g), "lead", reference) for t in THRESHOLDS for g in GAINS}
     assert lead == pytest.approx(max(at.values())) and at[(t_lead, g_lead)] == pytest.approx(lead)
     assert t_lead > t_sum and lead > at[(t_sum, g_sum)]
@@ -106,8 +106,8 @@ def test_the_goal_objective_gives_some_of_the_lead_for_the_goals_occupied_at_300
         y = rng.random(20000) < 0.12
         maps.append((t, np.where(y, rng.beta(3, 1.2, y.size), rng.beta(1, 15, y.size)), y))
     reference = {60.0: (0.97, 0.80), 300.0: (0.975, 0.82)}
-    t_lead, g_lead, _ = choose(maps, "lead", reference)
-    t_goal, g_goal, score = choose(maps, "goal", reference)
+    t_lead, g_lead, _, _ = choose(maps, "lead", reference)
+    t_goal, g_goal, score, _ = choose(maps, "goal", reference)
     lead_300, goal_300 = held_scores(maps, t_lead, g_lead)[300.0], held_scores(maps, t_goal, g_goal)[300.0]
     assert lead_300[1] < GOALS["fitness_occupied"] and t_goal < t_lead
     assert goal_300[0] >= GOALS["fitness_all"] and goal_300[1] >= GOALS["fitness_occupied"] and score > 0
@@ -271,3 +271,153 @@ def test_a_session_serving_a_stage_that_reads_the_classic_halves_gets_their_node
     with pytest.raises(ManifestError) as err:
         load_manifest(path)
     assert "classic_hits" in str(err.value) and "classic_free" in str(err.value)
+
+
+def test_anchors_are_version_2_of_the_contract_and_a_stage_without_them_is_written_as_before():
+    from pydantic import ValidationError
+
+    base = dict(inputs=["nn_plus", "classic"], radius=2, scale=10.0, threshold=0.3, gain=8.0, resolution=0.025)
+    for bad, why in (({"anchors": ["nn"]}, "not among the inputs"), ({"anchors": ["classic", "classic"]}, "twice"),
+                     ({"sure": 4.0}, "needs anchors"), ({"anchors": ["classic"], "version": 1}, "version 2")):
+        with pytest.raises(ValidationError, match=why):
+            StageParams(**base, **bad)
+    two = StageParams(**base, anchors=["classic"], sure=4.0)
+    assert json.loads(two.contract_json()) == {**base, "version": 2, "anchors": ["classic"], "sure": 4.0}
+    assert json.loads(StageParams(**base).contract_json()) == {**base, "version": 1}
+    # the shipped stages: their metadata is what contract_json writes of it, byte for byte
+    import onnx
+
+    for name in ("refined_plus", "refined_halves"):
+        text = next(p.value for p in onnx.load(REPO / "learners_onnx" / "stages" / f"{name}.onnx").metadata_props
+                    if p.key == "irmap.stage")
+        assert StageParams.model_validate_json(text).contract_json() == text
+
+
+def _with_stage_params(src: Path, dst: Path, **update) -> None:
+    import onnx
+
+    m = onnx.load(src)
+    for p in m.metadata_props:
+        if p.key == "irmap.stage":
+            p.value = json.dumps({**json.loads(p.value), **update})
+    onnx.save(m, dst)
+
+
+def test_a_stage_with_anchors_leaves_unobserved_only_the_unsure_cells_no_anchor_observed(trained, tmp_path):
+    """The tiny stage served as is and with anchors [classic], sure 2 (a real onnxruntime session each): every
+    cell classic observed is kept with the same log-odds; a cell only nn_plus observed is kept, unchanged, where
+    |log-odds| >= 2, and is unobserved (log-odds 0) where it is below."""
+    _with_stage_params(trained / "tiny.onnx", tmp_path / "anchored.onnx", version=2, anchors=["classic"], sure=2.0)
+    plain, anchored = load_stage(trained / "tiny.onnx"), load_stage(tmp_path / "anchored.onnx")
+    assert anchored.params.anchors == ["classic"] and anchored.params.sure == 2.0
+    run = next((trained / "runs" / "runs").glob("random_2_*"))
+    maps = [load_npz(run / "maps" / f"after_{scans_of(6.0)}" / f"{i}.npz") for i in plain.inputs]
+    a, b = plain.apply(maps), anchored.apply(maps)
+    _, O, _ = common_lattice(maps, plain.params.resolution)
+    by_classic, only_nn = O[1], O[0] & ~O[1]
+    unsure = only_nn & (np.abs(a.logodds) < 2.0)
+    assert by_classic.any() and unsure.any() and (only_nn & ~unsure).any()  # each case occurs in this map
+    assert np.array_equal(b.observed, a.observed & ~unsure)
+    assert np.array_equal(b.logodds[b.observed], a.logodds[b.observed]) and not b.logodds[unsure].any()
+
+
+def _held(rng, n, occupied_share, p_anchored, p_beyond, t, beyond_share=0.3):
+    """A held-out map: a share of its cells beyond the anchors, each part's P(occupied) drawn by its rule."""
+    from irmap.learners_onnx.train_stage import Held
+
+    y = rng.random(n) < occupied_share
+    beyond = rng.random(n) < beyond_share
+    p = np.where(beyond, p_beyond(y), p_anchored(y))
+    return Held(t, p, y, ~beyond, int(n * 1.5))
+
+
+def test_a_sure_level_is_chosen_only_where_the_cells_it_leaves_out_are_no_better_than_a_guess():
+    """Held-out maps with a band of cells beyond the anchors. Where those cells are called the wrong way round
+    near the threshold (worse than a guess), a level above 0 is chosen: it raises the objective and the
+    arena-wide score. Where they are right, but less often than the anchors' cells, leaving them out would
+    still raise the in-world objective: it is refused, as it would lower the arena-wide score."""
+    from irmap.learners_onnx.train_stage import (GAINS, SURE_LEVELS, THRESHOLDS, arena_cost, choose, costs_nothing,
+                                                 held_scores, objective_score, per_map_scores)
+
+    rng = np.random.default_rng(1)
+
+    def anchored(y):
+        return np.where(y, rng.beta(6, 1.5, y.size), rng.beta(1, 12, y.size))
+
+    def wrong(y):  # just above the threshold where free, just below where occupied
+        return np.where(y, rng.uniform(0.2, 0.29, y.size), rng.uniform(0.31, 0.4, y.size))
+
+    def weaker(y):  # free, and called so at most thresholds, less surely than the anchors' cells
+        return np.where(y, rng.beta(6, 1.5, y.size), rng.uniform(0.1, 0.3, y.size))
+
+    reference = {60.0: (0.9, 0.7), 300.0: (0.9, 0.7)}
+    maps = [_held(rng, 8000, 0.15, anchored, wrong, t) for t in (60.0, 300.0)]
+    got = choose(maps, "lead", reference, SURE_LEVELS)
+    kept = held_scores(maps, got.threshold, got.gain)
+    left = held_scores(maps, got.threshold, got.gain, got.sure)
+    assert got.sure > 0 and got.score > choose(maps, "lead", reference).score
+    assert all(left[t][2] >= kept[t][2] for t in kept) and got.score == pytest.approx(
+        objective_score(left, "lead", reference))
+
+    maps = [_held(rng, 8000, 0.15, anchored, weaker, t, 0.3) for t in (60.0, 300.0)]
+    got = choose(maps, "lead", reference, SURE_LEVELS)
+    assert got.sure == 0 and got == choose(maps, "lead", reference)
+    # the guard is what refuses it: some level would have scored higher in-world, at a cost arena-wide
+    tempted = [(t, g, level) for t in THRESHOLDS for g in GAINS for level in SURE_LEVELS[1:]
+               if objective_score(held_scores(maps, t, g, level), "lead", reference) > got.score]
+    assert tempted and all(
+        not costs_nothing(arena_cost(per_map_scores(maps, t, g), per_map_scores(maps, t, g, level)))
+        for t, g, level in tempted)
+
+
+def test_a_cost_arena_wide_is_one_the_held_out_maps_can_tell_from_none():
+    """Map by map: a small loss on every map is a cost; the same mean loss, with maps that gain and maps that
+    lose (an interval holding 0), is not; a gain never is; one map alone is judged by its sign."""
+    from irmap.learners_onnx.train_stage import arena_cost, costs_nothing
+
+    def scores(values):
+        return {60.0: [(0.0, 0.0, v) for v in values]}
+
+    kept = scores([0.9] * 6)
+    assert not costs_nothing(arena_cost(kept, scores([0.899, 0.8992, 0.8988, 0.899, 0.8991, 0.8989])))
+    noisy = arena_cost(kept, scores([0.9 + d for d in (0.004, -0.006, 0.003, -0.005, 0.002, -0.004)]))
+    assert noisy[60.0][0] < 0 and costs_nothing(noisy)
+    assert costs_nothing(arena_cost(kept, scores([0.91] * 6)))
+    assert not costs_nothing(arena_cost(scores([0.9]), scores([0.8999]))) and costs_nothing(
+        arena_cost(scores([0.9]), scores([0.9])))
+
+
+def test_sure_levels_without_anchors_or_anchors_beyond_the_inputs_are_refused_before_any_drive(tmp_path, capsys):
+    common = ["--random-worlds", "2", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "x.onnx"), "--quiet"]
+    assert main(["train-stage", "--sure", "2", "4", *common]) == 2
+    assert "add --anchors classic" in capsys.readouterr().err
+    assert main(["train-stage", "--anchors", "classic_hits", *common]) == 2
+    assert "anchors ['classic_hits'] are not among the inputs" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_train_stage_with_anchors_records_its_levels_and_keeps_the_arena_wide_score(trained, tmp_path):
+    """The tiny stage's drives again (reused), with --anchors classic: the file says which level it took and the
+    held-out arena-wide scores with and without it; a level taken cost nothing there that the maps can tell from
+    none, and a file that took none is a version-1 stage."""
+    rc = main(["train-stage", "--random-worlds", "2", "--lengths", "3", "6", "--runs", str(trained / "runs"),
+               "--name", "tiny", "--anchors", "classic", "--sure", "0.5", "2", "--out", str(tmp_path / "a.onnx"),
+               "--quiet"])
+    assert rc == 0
+    stage = load_stage(tmp_path / "a.onnx")
+    fit = json.loads(stage.meta["irmap.stage_fit"])
+    from irmap.learners_onnx.train_stage import costs_nothing
+
+    assert fit["sure_levels"] == [0.0, 0.5, 2.0] and set(fit["held_out_arena"]) == {"3", "6"}
+    change = fit["held_out_arena_change"]
+    assert costs_nothing({t: (c["mean"], c["ci95"]) for t, c in change.items()})
+    for t in ("3", "6"):
+        assert fit["held_out_arena"][t] - fit["held_out_arena_every_cell"][t] == pytest.approx(change[t]["mean"],
+                                                                                               abs=2e-6)
+    text = next(v for k, v in stage.meta.items() if k == "irmap.stage")
+    if stage.params.sure:
+        assert stage.params.anchors == ["classic"] and json.loads(text)["version"] == 2
+    else:
+        assert json.loads(text)["version"] == 1 and "anchors" not in json.loads(text)
+        assert fit["held_out_arena"] == fit["held_out_arena_every_cell"] and all(
+            c == {"mean": 0.0, "ci95": 0.0} for c in change.values())
