@@ -479,7 +479,11 @@ class Launcher:
         for s in old_handlers:
             signal.signal(s, on_signal)
         # like every node's runner: `kill -USR1 <launcher pid>` prints its threads' stacks, for a session that hangs
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+        try:
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
+            dumps = True
+        except (OSError, ValueError, AttributeError):  # no real stderr (a test's capture, an embedding program's)
+            dumps = False
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             run_dir = self.out_dir / ".run"
@@ -508,6 +512,8 @@ class Launcher:
             entry_path.unlink(missing_ok=True)
             for s, h in old_handlers.items():
                 signal.signal(s, h)
+            if dumps:
+                faulthandler.unregister(signal.SIGUSR1)
             if self.audit is not None:
                 self.audit.stop()
             raise
@@ -567,6 +573,8 @@ class Launcher:
                 self._stop(child)
             for s, h in old_handlers.items():
                 signal.signal(s, h)
+            if dumps:
+                faulthandler.unregister(signal.SIGUSR1)
             self.bus.close()
             if self.audit is not None:
                 self.audit.stop()  # after the router: every refusal it logged is counted before the merge

@@ -32,7 +32,9 @@ ISM's ``tuned_on``): an overlap is refused.
 A run that finished is not run again: its scores (``runs/<arena>_s<seed>/scores.json``; ``_explore`` after
 the seed for ``--controller explore``,
 with the manifest they came from) are reused when the same command is given
-again, so a long protocol that was interrupted goes on where it stopped.
+again, so a long protocol that was interrupted goes on where it stopped. A
+run whose stage files alone changed is not driven again: the stages' maps are
+made again from its input maps (:func:`restage`) and scored.
 """
 
 from __future__ import annotations
@@ -565,19 +567,59 @@ def _json_safe(v):
     return v
 
 
+def changed_stages(done: dict | None, manifest: dict, inputs: dict, stages: dict) -> list[str]:
+    """The stages whose files alone changed since ``done`` (a run's ``scores.json``) was driven: the same manifest,
+    world and every other model's file. Empty when the run is the same, or when anything else changed."""
+    if done is None or done.get("manifest") != manifest or not isinstance(done.get("inputs"), dict):
+        return []
+    old, new = done["inputs"], inputs
+    if {k: v for k, v in old.items() if k != "models"} != {k: v for k, v in new.items() if k != "models"}:
+        return []
+    before, now = old.get("models") or {}, new.get("models") or {}
+    differ = sorted(m for m in set(before) | set(now) if before.get(m) != now.get(m))
+    return differ if differ and set(before) == set(now) and all(m in stages for m in differ) else []
+
+
+def restage(run_dir: Path, stages: list, lengths: list[float], clamp: tuple[float, float]) -> None:
+    """Each stage's map after each length made again from its inputs' maps of the run, as the grid makes it
+    (``plugins/grid.py`` ``_stages_after``: ``stage.apply`` of the input files of ``maps/after_<N>``): a stage is
+    a function of the maps, so a retrained one needs no drive. Only those snapshots, which the protocol scores,
+    are written; the run's final maps and metrics stay the session's own."""
+    from irmap.framework.mapping.occupancy import load_npz, save_npz
+
+    for t in lengths:
+        folder = run_dir / "maps" / f"after_{scans_of(t)}"
+        for stage in stages:
+            m = stage.apply([load_npz(folder / f"{i}.npz") for i in stage.inputs], clamp)
+            save_npz(folder / f"{stage.name}.npz", m.logodds, m.observed, m.resolution, m.origin)
+
+
 def ensure_run(arena: Arena, sim_seed: int, run_dir: Path, manifest: dict, inputs: dict, streams: list[str],
-               lengths: list[float], *, quiet: bool = False) -> dict | int:
+               lengths: list[float], *, quiet: bool = False, stages: dict | None = None) -> dict | int:
     """The scored run of ``manifest`` in ``run_dir`` (its ``scores.json``): reused when it is there with the same
-    manifest and inputs, scored again from its maps when an older scorer scored it, else launched afresh. A
-    failed launch is said on stderr and its exit code returned."""
+    manifest and inputs, scored again from its maps when an older scorer scored it, its stages' maps made again
+    from its maps when only the files of some of ``stages`` (name: served stage) changed, else launched afresh.
+    A failed launch is said on stderr and its exit code returned."""
     import sys
 
     from irmap.framework.launcher import launch
     from irmap.framework.manifest import load_manifest
+    from irmap.framework.mapping.occupancy import DEFAULT_CLAMP
     from irmap.framework.progress import info, stdout_elsewhere
 
     scores_path = run_dir / "scores.json"
     done = json.loads(scores_path.read_text()) if scores_path.exists() else None
+    again = changed_stages(done, manifest, inputs, stages or {})
+    if again:
+        clamp = tuple(manifest["nodes"]["grid"]["config"].get("clamp", DEFAULT_CLAMP))
+        restage(run_dir, [stages[s] for s in again], lengths, clamp)
+        info(f"{arena.name}, seed {sim_seed}: {', '.join(again)} made again from its maps (the stage's file changed; "
+             "nothing driven)", quiet=quiet)
+        restaged = dict(done.get("restaged") or {})
+        for s in again:
+            restaged[s] = {"driven_with": restaged.get(s, {}).get("driven_with", done["inputs"]["models"][s]),
+                           "now": inputs["models"][s]}
+        done = {**done, "inputs": inputs, "restaged": restaged, "scorer": None}
     if done is None or (done.get("manifest"), done.get("inputs")) != (manifest, inputs):
         if run_dir.exists():
             shutil.rmtree(run_dir)  # a run cut short: its checkpoints must not be taken up again
@@ -640,7 +682,8 @@ def run_protocol(args) -> int:
             # what the run's maps depend on beyond the manifest's paths: a retrained model, an edited world
             inputs = {"models": {m: served[m].hash for m in served},
                       "world_sha256": hashlib.sha256(arena.path.read_bytes()).hexdigest()}
-            done = ensure_run(arena, sim_seed, run_dir, manifest, inputs, streams, lengths, quiet=args.quiet)
+            done = ensure_run(arena, sim_seed, run_dir, manifest, inputs, streams, lengths, quiet=args.quiet,
+                              stages=stages)
             if isinstance(done, int):
                 return done
             runs.append(done)

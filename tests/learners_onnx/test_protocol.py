@@ -332,3 +332,77 @@ def test_another_controllers_run_has_a_folder_of_its_own():
     assert run_name("random_100003", 200003) == "random_100003_s200003"  # as before the explorer: runs reused
     assert run_name("random_100003", 200003, "wander") == "random_100003_s200003"
     assert run_name("random_100003", 200003, "explore") == "random_100003_s200003_explore"
+
+
+def test_only_a_changed_stage_file_is_made_again_from_the_maps_anything_else_drives_again():
+    from irmap.learners_onnx.protocol import changed_stages
+
+    manifest = {"session": "p", "nodes": {}}
+    inputs = {"models": {"nn_plus": "a", "refined_halves": "s1"}, "world_sha256": "w"}
+    done = {"manifest": manifest, "inputs": inputs}
+    stages = {"refined_halves": object()}
+    again = {**inputs, "models": {"nn_plus": "a", "refined_halves": "s2"}}
+    assert changed_stages(done, manifest, again, stages) == ["refined_halves"]
+    assert changed_stages(done, manifest, inputs, stages) == []  # nothing changed: reused as it is
+    for other in ({**again, "models": {"nn_plus": "b", "refined_halves": "s2"}},  # a learner changed too
+                  {**again, "world_sha256": "x"},  # the world was edited
+                  {**again, "models": {"nn_plus": "a", "refined_halves": "s2", "refined_plus": "t"}}):  # one more
+        assert changed_stages(done, manifest, other, stages) == []
+    assert changed_stages(done, {**manifest, "session": "q"}, again, stages) == []
+    assert changed_stages(None, manifest, again, stages) == []
+    assert changed_stages(done, manifest, again, {}) == []  # not served as a stage
+
+
+def test_a_retrained_stage_is_scored_on_a_finished_protocol_without_driving_again(tmp_path, monkeypatch, capfd):
+    """A protocol serving a stage, then its file changed (here its sure level, so its maps change) and the same
+    command again: nothing is launched, the stage's maps after each length are its file applied to the run's
+    input maps, as the grid applies it; the other streams' scores are those of the drive, and scores.json says
+    which stage was made again, from which file to which."""
+    import irmap.framework.launcher as launcher
+    import irmap.learners_onnx.evaluate as evaluate
+    from irmap.framework.mapping.occupancy import load_npz
+    from irmap.learners_onnx.stage import load_stage
+
+    stages = tmp_path / "stages"
+    stages.mkdir()
+    shipped = evaluate.STAGES_DIR / "refined_halves.onnx"
+    (stages / "refined_halves.onnx").write_bytes(shipped.read_bytes())
+    monkeypatch.setattr(evaluate, "STAGES_DIR", stages)
+    out = tmp_path / "protocol"
+    argv = ["evaluate", "--worlds", "random:1", "--lengths", "2", "3", "--models", "nn_plus", "--stages",
+            "refined_halves", "--out", str(out), "--json"]
+    assert main(argv) == 0
+    first = json.loads(capfd.readouterr().out)["runs"][0]
+    before = load_stage(stages / "refined_halves.onnx")
+    import onnx
+
+    m = onnx.load(stages / "refined_halves.onnx")
+    for p in m.metadata_props:
+        if p.key == "irmap.stage":
+            p.value = json.dumps({**json.loads(p.value), "version": 2, "anchors": ["classic"], "sure": 9.5})
+    onnx.save(m, stages / "refined_halves.onnx")
+    after = load_stage(stages / "refined_halves.onnx")
+
+    def no_launch(*_a, **_k):
+        raise AssertionError("a run was launched: only the stage changed")
+
+    monkeypatch.setattr(launcher, "launch", no_launch)
+    assert main(argv) == 0
+    captured = capfd.readouterr()
+    assert "refined_halves made again from its maps" in captured.err
+    second = json.loads(captured.out)["runs"][0]
+    run = out / "runs" / f"random_{EVAL_WORLD_SEED}_s{EVAL_SIM_SEED}"
+    for t in (2.0, 3.0):
+        folder = run / "maps" / f"after_{scans_of(t)}"
+        got = load_npz(folder / "refined_halves.npz")
+        want = after.apply([load_npz(folder / f"{i}.npz") for i in after.inputs])
+        assert np.array_equal(got.observed, want.observed) and np.array_equal(got.logodds, want.logodds)
+        assert got.observed.sum() < before.apply([load_npz(folder / f"{i}.npz") for i in before.inputs]).observed.sum()
+    for stream in ("classic", "nn_plus"):
+        assert second["scores"][stream] == first["scores"][stream]
+    assert second["scores"]["refined_halves"] != first["scores"]["refined_halves"]
+    done = json.loads((run / "scores.json").read_text())
+    assert done["restaged"] == {"refined_halves": {"driven_with": before.hash, "now": after.hash}}
+    assert done["inputs"]["models"]["refined_halves"] == after.hash
+    # and once more: reused as it is now
+    assert main(argv) == 0 and "reused" in capfd.readouterr().err
