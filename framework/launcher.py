@@ -164,10 +164,14 @@ class Launcher:
         for line in proc.stdout:
             say(name, line)
 
-    def _stop(self, child: Child) -> None:
+    def _stop(self, child: Child) -> bool:
+        """SIGTERM, then SIGKILL after ``grace_s``. True when the node died of another signal meanwhile (killed from
+        outside as it stopped: its outputs may be unwritten) and its policy restarts it: the caller finishes that
+        restart, then stops it again."""
         proc = child.proc
         if proc is None:
-            return
+            return False
+        killed = False
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
             try:
@@ -178,6 +182,12 @@ class Launcher:
                 time.sleep(0.5)
                 proc.kill()
                 proc.wait()
+                killed = True
+        rc = proc.returncode
+        if not killed and rc < 0 and rc != -signal.SIGTERM and not child.spec.ends_session \
+                and child.spec.restart.policy != "never":
+            self._handle_exit(child, rc, time.monotonic())  # counted and said as any crash, restarted by its policy
+            return child.restart_at is not None
         child.exit_codes.append(proc.returncode)
         child.proc = None
         with self._alive_lock:
@@ -570,7 +580,14 @@ class Launcher:
                     self._finish_restarts()
                     self._drain()
                     child.restart_at = None
-                self._stop(child)
+                if self._stop(child):  # killed from outside as it stopped: it comes back and finishes, once
+                    self._finish_restarts()
+                    self._drain()
+                    child.restart_at = None
+                    if self._stop(child):
+                        say("launch", f"{child.name} killed again as it stopped: its outputs may be unwritten")
+                        child.restart_at = None
+                        self.failed_nodes.append(child.name)
             for s, h in old_handlers.items():
                 signal.signal(s, h)
             if dumps:

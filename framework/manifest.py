@@ -182,7 +182,8 @@ class NodeSpec(BaseModel):
     #: seconds between SIGTERM and SIGKILL when stopping this node
     grace_s: Annotated[float, Field(gt=0, le=3600)] = 10.0
     #: a node with input waiting and no handler returning for this long (or whose process stopped
-    #: answering, SIGSTOP) is hung: killed and restarted by its policy (not during setup or a swap)
+    #: answering, SIGSTOP) is hung: killed and restarted by its policy (not during a swap, nor a setup
+    #: shorter than the launcher's ALIVE_TIMEOUT_S plus this)
     hang_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 5.0
     #: the host it runs on, in a distributed session (``hosts``)
     host: Name | None = None

@@ -275,7 +275,8 @@ def error_split(dense, truth, cover: np.ndarray | None = None) -> dict[str, floa
 
 def same_cells_all(dense, first: np.ndarray, truth) -> float:
     """Equation (10) "all" of ``dense`` over the global cells ``first`` (those the stream had observed, inside the
-    world, at the shortest length: observed cells stay observed, so a later map holds them all). Beside "all",
+    world, at the shortest length: a later map's lattice holds them all, and one a version-2 stage leaves
+    unobserved later counts as p = 0.5, log-odds 0). Beside "all",
     which a longer drive also scores on the cells it adds, this says whether the map got worse where it was."""
     from irmap.framework.mapping.occupancy import fitness, origin_cell, probability
 

@@ -122,6 +122,11 @@ class StageParams(BaseModel):
     def width(self) -> int:
         return 2 * self.radius + 1
 
+    def observed_column(self, k: int) -> int:
+        """The feature column of input ``k``'s observed flag at the row's own cell (plane 2k + 1, offset 0, 0)."""
+        W, R = self.width, self.radius
+        return (2 * k + 1) * W * W + R * W + R
+
     @property
     def n_features(self) -> int:
         return 2 * len(self.inputs) * self.width ** 2

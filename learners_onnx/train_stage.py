@@ -289,8 +289,9 @@ def cmd_train_stage(args) -> int:
         raise ProtocolError("--sure: the levels leave out cells no anchor observed, and there is no --anchors",
                             ["add --anchors classic (the inputs whose cells are always kept), or leave out --sure"])
     levels = tuple(sorted({0.0, *(args.sure if args.sure is not None else SURE_LEVELS)})) if anchors else (0.0,)
-    if levels[0] < 0:
-        raise ProtocolError(f"--sure {' '.join(f'{v:g}' for v in levels)}: give levels of log-odds >= 0")
+    if not all(math.isfinite(v) and 0 <= v <= 100 for v in levels):
+        raise ProtocolError(f"--sure {' '.join(f'{v:g}' for v in levels)}: give levels of log-odds from 0 to 100",
+                            ["e.g. --sure 1 2 4 8 (the grid's log-odds are clamped to +-10)"])
     try:
         params = StageParams(inputs=inputs, radius=args.radius, scale=SCALE, threshold=0.5, gain=1.0,
                              resolution=PAPER_RESOLUTION, anchors=anchors, sure=0.0)
@@ -299,8 +300,7 @@ def cmd_train_stage(args) -> int:
                             [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()] +
                             ["give 1 to 8 stream names, anchors among them and a radius of 0 to 8"]) from None
     # a row's own cell's observed flag, per anchor (the contract's column layout)
-    W, R = params.width, params.radius
-    anchor_cols = [(2 * inputs.index(a) + 1) * W * W + R * W + R for a in anchors]
+    anchor_cols = [params.observed_column(inputs.index(a)) for a in anchors]
     arenas = training_arenas(args.world, args.random_worlds, args.seed, args.runs / "worlds")
     held_n = max(HOLDOUT, math.ceil(len(arenas) / 5))
     rows: list[list[tuple[np.ndarray, np.ndarray]]] = []  # per arena, per length
@@ -361,7 +361,7 @@ def cmd_train_stage(args) -> int:
         s = held_scores(scored, threshold, gain, level)
         cost = arena_cost(per_map_scores(scored, threshold, gain), per_map_scores(scored, threshold, gain, level))
         info(f"  at |log-odds| < {level:g} left out: {OBJECTIVES_SHORT[objective]} "
-             f"{objective_score(s, objective, reference):.4f}, all at {lengths[0]:g} s {s[lengths[0]][0]:.4f}; "
+             f"{objective_score(s, objective, reference):.4f}, all at {min(s):g} s {s[min(s)][0]:.4f}; "
              f"arena-wide {', '.join(f'{t:g} s {m:+.5f} ± {ci:.5f}' for t, (m, ci) in cost.items())}: "
              + ("no cost it can tell from none" if costs_nothing(cost) else "a cost: not allowed"), quiet=args.quiet)
     X, y = np.concatenate([r[0] for per in rows for r in per]), np.concatenate([r[1] for per in rows for r in per])
@@ -391,7 +391,8 @@ def cmd_train_stage(args) -> int:
     stage = load_stage(args.out)  # what a grid will load: refused here, not in a session
     info(f"wrote {args.out} (stage {stage.name}, hash {stage.hash})", quiet=args.quiet)
     if args.json:
-        print(json.dumps({"out": str(args.out), "hash": stage.hash, "params": params.model_dump(), **fit_report}))
+        print(json.dumps({"out": str(args.out), "hash": stage.hash, "params": json.loads(params.contract_json()),
+                          **fit_report}))
     return ExitCode.OK
 
 
@@ -438,9 +439,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "chosen on the held-out arenas with the threshold and gain, among --sure (default none: "
                         "every cell kept)")
     p.add_argument("--sure", nargs="+", type=float, metavar="L", default=None,
-                   help=f"the levels of log-odds searched with --anchors (default {' '.join(f'{v:g}' for v in SURE_LEVELS)}); "
-                        "a level is taken only where the held-out arena-wide score, every world cell, does not "
-                        "fall at any length: the cells left out are no better than a guess")
+                   help=f"the levels of log-odds searched with --anchors, 0 to 100 (default "
+                        f"{' '.join(f'{v:g}' for v in SURE_LEVELS)}); a level is taken only where the held-out "
+                        "arena-wide score, every world cell, shows no fall the held-out maps can tell from none, at "
+                        "any length: the cells left out are no better than a guess")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     p.set_defaults(func=cmd_train_stage)

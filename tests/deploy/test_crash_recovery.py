@@ -98,8 +98,11 @@ def hang_report(proc: subprocess.Popen, out: Path, log: Path) -> str:
     the ends of the session's log and of each node's."""
     for hb in (out / ".run").glob("*.hb.json"):
         try:
-            os.kill(json.loads(hb.read_text() or "{}")["pid"], signal.SIGUSR1)
-        except (KeyError, ValueError, ProcessLookupError):
+            pid = int(json.loads(hb.read_text() or "{}")["pid"])
+            # only a node's runner still there (it dumps its stacks): a pid since reused is left alone
+            if b"irmap.framework.runner" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                os.kill(pid, signal.SIGUSR1)
+        except (KeyError, ValueError, TypeError, OSError):
             pass
     proc.send_signal(signal.SIGUSR1)
     time.sleep(1.0)
@@ -107,17 +110,23 @@ def hang_report(proc: subprocess.Popen, out: Path, log: Path) -> str:
                                              for f in sorted((out / "logs").glob("*.log")))
 
 
+#: a test's wall-clock budget for its session, under pytest's own timeout (pyproject.toml): a hang is reported
+SESSION_BUDGET_S = 120
+
+
 def disturbed(tmp: Path, victim: str, sig: int, realtime: bool = False, *sets: str) -> tuple[Path, str]:
+    t0 = time.monotonic()
     proc, out, log = start(tmp, f"hit-{victim}", realtime, *sets)
     try:
         pid = pid_of(out, victim)
         # mid-run: once the grid has checkpointed (128 scans), well before the 1250th
         wait_until(lambda: (out / "state" / "grid" / "checkpoint.npz").exists(), 120, "the grid's first checkpoint")
         os.kill(pid, sig)
+        left = max(10.0, SESSION_BUDGET_S - (time.monotonic() - t0))
         try:
-            rc = proc.wait(timeout=150)  # under pytest's own timeout: a hang shows the session's logs, not a stack
+            rc = proc.wait(timeout=left)  # under pytest's own timeout: a hang shows the session's logs, not a stack
         except subprocess.TimeoutExpired:
-            pytest.fail(f"the session did not end 150 s after {victim} was hit:\n{hang_report(proc, out, log)}")
+            pytest.fail(f"the session did not end {left:.0f} s after {victim} was hit:\n{hang_report(proc, out, log)}")
     finally:
         if proc.poll() is None:
             proc.kill()

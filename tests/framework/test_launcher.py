@@ -327,17 +327,20 @@ def test_only_splits_a_session_across_two_launchers(tmp_path, monkeypatch):
     assert json.loads((out_a / "metrics.json").read_text())["nodes"]["counter"]["counted"] == {"ticker": 150}
 
 
-def test_a_process_that_never_comes_up_is_hung_once_a_first_start_would_have_failed(tmp_path, capsys):
-    """The watchdog (Launcher._check_hang) on real processes that write no heartbeat: one started less than
+def test_a_process_that_never_comes_up_is_hung_once_a_first_start_would_have_failed(tmp_path, capsys, monkeypatch):
+    """The watchdog (Launcher._check_hang) on real processes: one with no heartbeat of its own started less than
     ALIVE_TIMEOUT_S + hang_timeout_s ago is left to its setup; one started longer ago (a restart stuck before it
-    came up: nothing else would ever end it) is killed with reason "hung"; one whose heartbeat says it is
-    closing is left to write its outputs."""
+    came up, the heartbeat file still its predecessor's: nothing else would ever end it) is killed with reason
+    "hung"; as old, one that is up (a fresh heartbeat of its pid) or whose heartbeat says it is closing is left
+    alone."""
     import time
 
+    import irmap.framework.launcher as launcher_module
     from irmap.framework.launcher import ALIVE_TIMEOUT_S, Child, Launcher
     from irmap.framework.manifest import load_manifest
     from irmap.framework.runner import heartbeat_path
 
+    monkeypatch.setattr(launcher_module, "_out", sys.stdout)  # bound at its import, before this test's capture
     path = tmp_path / "m.yaml"
     path.write_text("session: notup\nnodes:\n  classic:\n    kind: classic\n")
     manifest = load_manifest(path)
@@ -351,20 +354,52 @@ def test_a_process_that_never_comes_up_is_hung_once_a_first_start_would_have_fai
         procs.append(subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"]))
         return Child("classic", spec, tmp_path / "spec.json", proc=procs[-1], started_at=time.monotonic() - started_ago)
 
+    def beat(c: Child, t: float, phase: str) -> None:
+        heartbeat_path(launcher.out_dir, "classic").write_text(json.dumps({"pid": c.proc.pid, "t": t, "phase": phase}))
+
     try:
-        young, stuck, closing = child(limit - 10), child(limit + 1), child(limit + 1)
+        old, young, stuck, up, closing = (child(limit - 10), child(limit - 10), child(limit + 1), child(limit + 1),
+                                          child(limit + 1))
         now = time.monotonic()
+        beat(old, now - 300, "run")  # the process before the restart: its file is still there
         launcher._check_hang(young, now)
         launcher._check_hang(stuck, now)
         assert young.kill_reason is None and young.proc.poll() is None
         # SIGUSR1 (its stacks; a bare interpreter dies of it), then SIGKILL
         assert stuck.kill_reason == "hung" and stuck.proc.wait(timeout=10) in (-signal.SIGUSR1, -signal.SIGKILL)
         assert "WARNING classic is hung (not up" in capsys.readouterr().out
-        heartbeat_path(launcher.out_dir, "classic").write_text(
-            json.dumps({"pid": closing.proc.pid, "t": now - 600, "phase": "closing"}))
+        beat(up, now - 0.5, "run")
+        launcher._check_hang(up, now)
+        assert up.kill_reason is None and up.proc.poll() is None
+        beat(closing, now - 600, "closing")
         launcher._check_hang(closing, now)
         assert closing.kill_reason is None and closing.proc.poll() is None
     finally:
         for p in procs:
             p.kill()
             p.wait()
+
+
+def test_a_node_killed_from_outside_as_it_stops_comes_back_to_finish(tmp_path):
+    """The session ends (the ticker that ends it is done) and the crasher, stopped, dies of SIGKILL in its close
+    (its outputs may be unwritten): its policy restarts it, it stops cleanly, and the session ends 0 with that
+    restart counted."""
+    marker = tmp_path / "killed"
+    proc, out, log = launch(tmp_path, f"""\
+        session: stopkill
+        nodes:
+          ticker:
+            kind: ticker
+            ends_session: true
+            config: {{count: 20, rate_hz: 100}}
+          victim:
+            kind: crasher
+            restart: {{policy: on-failure, max_restarts: 3, window_s: 60, backoff_s: 0.1}}
+            config: {{killed_on_stop: {marker}}}
+    """, name="stopkill")
+    rc = proc.wait(timeout=120)
+    text = log.read_text()
+    assert rc == 0, text
+    assert marker.exists() and "victim exited (signal 9); restarting" in text
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["nodes"]["victim"]["restarts"] == 1 and metrics["nodes"]["victim"]["restart_reasons"] == ["signal 9"]

@@ -21,8 +21,9 @@ class StuckBus:
 
 
 def test_a_bus_that_does_not_close_keeps_neither_the_process_nor_the_session(monkeypatch, caplog, capfd):
-    """_close_bus gives the close BUS_CLOSE_S, then returns (main() exits the process), saying so with every
-    thread's stack; a bus that closes in time returns at once, saying nothing."""
+    """_close_bus gives the close BUS_CLOSE_S, then returns, saying so with every thread's stack (main() then
+    exits the process with os._exit, which no thread left behind can hold up); a bus that closes in time
+    returns at once, saying nothing."""
     monkeypatch.setattr(runner, "BUS_CLOSE_S", 0.2)
     bus = StuckBus()
     with caplog.at_level(logging.WARNING):

@@ -47,6 +47,9 @@ def test_the_features_are_the_documented_layout():
     assert f(2, 0, 1) == pytest.approx(0.5) and f(3, 0, 1) == 1.0  # b's cell (1, 2)
     assert f(1, 1, 0) == 0.0  # beyond the maps
     assert X.shape == (4, params.n_features) == (4, 36)
+    # the column of an input's observed flag at the row's own cell (train-stage finds the anchors' cells by it)
+    for k in range(2):
+        assert np.array_equal(X[:, params.observed_column(k)], O[k][rc[:, 0], rc[:, 1]])
 
 
 @pytest.fixture(scope="module")
