@@ -14,8 +14,11 @@
    ``lead``: the largest smallest lead over the classic model's maps of the same drives, in
    "all" and "occupied", at every length (issue #13's goal, ahead of it in both columns at
    every length); ``goal`` adds issue #13's all and occupied goals at 300 s to those leads
-   (the smallest margin of them all); ``sum`` is the best mean all + occupied, as ``irmap tune`` chooses. Then
-   again on every arena, exported with them to ONNX.
+   (the smallest margin of them all); ``sum`` is the best mean all + occupied, as ``irmap tune`` chooses.
+   With ``--anchors``, the same search also takes a level ``sure`` (stage contract version 2: a cell no
+   anchor observed is left unobserved where the stage is less sure), allowed only where the held-out
+   arena-wide score shows no cost it can tell from none (:func:`choose`). Then again on every arena,
+   exported with them to ONNX.
 
 The training arenas are the square and ``random_1`` .. ``random_24`` by default:
 the six the ``_plus`` learners were trained on and 18 they have not seen (so the
