@@ -236,6 +236,12 @@ class Launcher:
             while not up() and time.monotonic() < deadline and child.proc is not None and child.proc.poll() is None:
                 time.sleep(POLL_S)
 
+    def _come_back(self, child: Child) -> None:
+        """At the session's end: the restart ``child`` waits for, now, and the scans in flight finished; no other."""
+        self._finish_restarts()
+        self._drain()
+        child.restart_at = None
+
     def _drain(self) -> None:
         """After a stop (Ctrl-C, SIGTERM), wait up to DRAIN_S for every node's Progress to reach the last scan."""
         published = None
@@ -577,13 +583,9 @@ class Launcher:
                 child.restart_at = None
             for child in reversed(self.children):
                 if self._revive(child):
-                    self._finish_restarts()
-                    self._drain()
-                    child.restart_at = None
+                    self._come_back(child)
                 if self._stop(child):  # killed from outside as it stopped: it comes back and finishes, once
-                    self._finish_restarts()
-                    self._drain()
-                    child.restart_at = None
+                    self._come_back(child)
                     if self._stop(child):
                         say("launch", f"{child.name} killed again as it stopped: its outputs may be unwritten")
                         child.restart_at = None

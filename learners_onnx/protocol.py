@@ -583,15 +583,15 @@ def changed_stages(done: dict | None, manifest: dict, inputs: dict, stages: dict
 
 def restage(run_dir: Path, stages: list, lengths: list[float], clamp: tuple[float, float]) -> None:
     """Each stage's map after each length made again from its inputs' maps of the run, as the grid makes it
-    (``plugins/grid.py`` ``_stages_after``: ``stage.apply`` of the input files of ``maps/after_<N>``): a stage is
-    a function of the maps, so a retrained one needs no drive. Only those snapshots, which the protocol scores,
-    are written; the run's final maps and metrics stay the session's own."""
-    from irmap.framework.mapping.occupancy import load_npz, save_npz
+    (``ServedStage.apply_files`` of ``maps/after_<N>``, as ``plugins/grid.py`` does): a stage is a function of the
+    maps, so a retrained one needs no drive. Only those snapshots, which the protocol scores, are written; the
+    run's final maps and metrics stay the session's own."""
+    from irmap.framework.mapping.occupancy import save_npz
 
     for t in lengths:
         folder = run_dir / "maps" / f"after_{scans_of(t)}"
         for stage in stages:
-            m = stage.apply([load_npz(folder / f"{i}.npz") for i in stage.inputs], clamp)
+            m = stage.apply_files(folder, clamp)
             save_npz(folder / f"{stage.name}.npz", m.logodds, m.observed, m.resolution, m.origin)
 
 

@@ -218,6 +218,17 @@ class ServedStage:
             out[unsure] = 0.0
         return DenseMap(out, seen, res, origin)
 
+    def input_files(self, folder: Path, suffix: str = "") -> list[Path]:
+        """The files of its inputs' maps in ``folder`` as a grid writes them (``<input><suffix>.npz``)."""
+        return [Path(folder) / f"{i}{suffix}.npz" for i in self.inputs]
+
+    def apply_files(self, folder: Path, clamp: tuple[float, float] = DEFAULT_CLAMP, suffix: str = "") -> DenseMap:
+        """Its map of the input maps in ``folder`` (:meth:`input_files`): a grid's ``after_<N>`` snapshot of the
+        stage is this, so a finished run's stage maps can be made again from its files."""
+        from irmap.framework.mapping.occupancy import load_npz
+
+        return self.apply([load_npz(f) for f in self.input_files(folder, suffix)], clamp)
+
 
 def load_stage(path: str | Path, *, resolution: float | None = None) -> ServedStage:
     """Load ``path`` and check it against the stage contract; raise :class:`ModelError` naming every problem."""

@@ -108,25 +108,46 @@ def held_scores(p_maps, threshold: float, gain: float, sure: float = 0.0) -> dic
     anchor observed left out where |log-odds| < ``sure``, and the mean arena-wide all (every world cell, one
     unobserved counted as p = 0.5; nan without ``world_cells``): {length: (all, occupied, arena-wide)};
     ``p_maps`` are :class:`Held` maps, or (length, P(occupied), truth) tuples."""
-    per = per_map_scores(p_maps, threshold, gain, sure)
+    return _means(per_map_scores(p_maps, threshold, gain, sure))
+
+
+def _means(per: dict) -> dict:
+    """{length: the mean of each score over the maps} of :func:`per_map_scores`."""
     return {t: tuple(float(v) for v in np.mean(s, axis=0)) for t, s in sorted(per.items())}
+
+
+def _logodds(p: np.ndarray, threshold: float, gain: float) -> np.ndarray:
+    """The stage's map log-odds of P(occupied) ``p`` at (threshold, gain), as ``ServedStage.apply`` makes them."""
+    from irmap.framework.mapping.occupancy import DEFAULT_CLAMP
+
+    q = np.clip(p, 1e-6, 1 - 1e-6)
+    return np.clip(gain * (np.log(q / (1 - q)) - math.log(threshold / (1 - threshold))), *DEFAULT_CLAMP)
+
+
+def _map_scores(h: Held, l: np.ndarray, sure: float) -> tuple[float, float, float]:
+    """(all, occupied, arena-wide) of one held-out map whose cells have log-odds ``l``, a cell no anchor observed
+    left out where |l| < ``sure``."""
+    from irmap.framework.mapping.occupancy import fitness, probability
+
+    keep = np.ones(len(l), bool) if h.anchored is None or sure <= 0 else h.anchored | (np.abs(l) >= sure)
+    prob, y = probability(l[keep]), h.y[keep]
+    # the world's other cells, unobserved or left out, count 0.5 each
+    arena = (1.0 - (np.abs(prob - y).sum() + 0.5 * (h.world_cells - len(y))) / h.world_cells
+             if h.world_cells else math.nan)
+    return fitness(prob, y), fitness(prob[y], y[y]), arena
+
+
+def _grouped(p_maps: list[Held], scores) -> dict:
+    per: dict[float, list[tuple[float, float, float]]] = {}
+    for h, s in zip(p_maps, scores, strict=True):
+        per.setdefault(h.t, []).append(s)
+    return per
 
 
 def per_map_scores(p_maps, threshold: float, gain: float, sure: float = 0.0) -> dict:
     """:func:`held_scores` map by map, in ``p_maps`` order: {length: [(all, occupied, arena-wide), ...]}."""
-    from irmap.framework.mapping.occupancy import DEFAULT_CLAMP, fitness, probability
-
-    per: dict[float, list[tuple[float, float, float]]] = {}
-    for h in map(lambda m: Held(*m), p_maps):
-        q = np.clip(h.p, 1e-6, 1 - 1e-6)
-        l = np.clip(gain * (np.log(q / (1 - q)) - math.log(threshold / (1 - threshold))), *DEFAULT_CLAMP)
-        keep = np.ones(len(l), bool) if h.anchored is None or sure <= 0 else h.anchored | (np.abs(l) >= sure)
-        prob, y = probability(l[keep]), h.y[keep]
-        # the world's other cells, unobserved or left out, count 0.5 each
-        arena = (1.0 - (np.abs(prob - y).sum() + 0.5 * (h.world_cells - len(y))) / h.world_cells
-                 if h.world_cells else math.nan)
-        per.setdefault(h.t, []).append((fitness(prob, y), fitness(prob[y], y[y]), arena))
-    return per
+    p_maps = [Held(*m) for m in p_maps]
+    return _grouped(p_maps, [_map_scores(h, _logodds(h.p, threshold, gain), sure) for h in p_maps])
 
 
 def arena_cost(kept: dict, left: dict) -> dict:
@@ -190,12 +211,13 @@ def choose(p_maps, objective: str = "sum", reference: dict | None = None,
     best = Choice(THRESHOLDS[0], GAINS[0], -math.inf)
     for t in THRESHOLDS:
         for g in GAINS:
-            kept = per_map_scores(p_maps, t, g)
+            ls = [_logodds(h.p, t, g) for h in p_maps]  # once, whatever the levels
+            kept = _grouped(p_maps, [_map_scores(h, l, 0.0) for h, l in zip(p_maps, ls)])
             for level in levels:
-                maps = kept if level == 0 else per_map_scores(p_maps, t, g, level)
+                maps = kept if level == 0 else _grouped(p_maps, [_map_scores(h, l, level) for h, l in zip(p_maps, ls)])
                 if level and not costs_nothing(arena_cost(kept, maps)):
                     continue  # it would win by observing less
-                score = objective_score({n: tuple(np.mean(v, axis=0)) for n, v in maps.items()}, objective, reference)
+                score = objective_score(_means(maps), objective, reference)
                 if score > best.score + 1e-12:
                     best = Choice(t, g, score, level)
     return best
@@ -349,8 +371,10 @@ def cmd_train_stage(args) -> int:
                             "occupied cell observed, so there is no \"occupied\" to hold to its goal",
                             ["give more --random-worlds, or --objective lead"])
     threshold, gain, score, sure = choose(held, objective, reference, levels)
-    held_fit = held_scores([h for h in held if h.y.any()], threshold, gain, sure)
-    kept_all = held_scores([h for h in held if h.y.any()], threshold, gain) if sure else held_fit
+    scored = [h for h in held if h.y.any()]
+    kept_maps = per_map_scores(scored, threshold, gain)
+    chosen_maps = per_map_scores(scored, threshold, gain, sure) if sure else kept_maps
+    held_fit, kept_all = _means(chosen_maps), _means(kept_maps)
     unsure = (f", unsure below |log-odds| {sure:g} beyond {' '.join(anchors)}" if sure else
               f", every cell kept (--sure {' '.join(f'{v:g}' for v in levels)})" if anchors else "")
     info(f"chosen on {', '.join(a.name for a in arenas[-held_n:])}: threshold {threshold}, gain {gain}{unsure} "
@@ -359,10 +383,9 @@ def cmd_train_stage(args) -> int:
         ref = f"; classic {reference[t][0]:.4f} / {reference[t][1]:.4f}" if reference and t in reference else ""
         kept = f" (every cell kept: {kept_all[t][0]:.4f} / {kept_all[t][1]:.4f} / {kept_all[t][2]:.4f})" if sure else ""
         info(f"  held out, {t:g} s: all {a:.4f} / occupied {o:.4f} / arena-wide {w:.4f}{kept}{ref}", quiet=args.quiet)
-    scored = [h for h in held if h.y.any()]
     for level in levels[1:]:  # what each level would do at the chosen threshold and gain: why it was taken or not
-        s = held_scores(scored, threshold, gain, level)
-        cost = arena_cost(per_map_scores(scored, threshold, gain), per_map_scores(scored, threshold, gain, level))
+        maps = per_map_scores(scored, threshold, gain, level)
+        s, cost = _means(maps), arena_cost(kept_maps, maps)
         info(f"  at |log-odds| < {level:g} left out: {OBJECTIVES_SHORT[objective]} "
              f"{objective_score(s, objective, reference):.4f}, all at {min(s):g} s {s[min(s)][0]:.4f}; "
              f"arena-wide {', '.join(f'{t:g} s {m:+.5f} ± {ci:.5f}' for t, (m, ci) in cost.items())}: "
@@ -385,7 +408,7 @@ def cmd_train_stage(args) -> int:
         fit_report["sure_levels"] = list(levels)
         fit_report["held_out_arena"] = {f"{t:g}": round(s[2], 6) for t, s in held_fit.items()}
         fit_report["held_out_arena_every_cell"] = {f"{t:g}": round(s[2], 6) for t, s in kept_all.items()}
-        chosen_cost = arena_cost(per_map_scores(scored, threshold, gain), per_map_scores(scored, threshold, gain, sure))
+        chosen_cost = arena_cost(kept_maps, chosen_maps)
         fit_report["held_out_arena_change"] = {f"{t:g}": {"mean": round(m, 6), "ci95": round(ci, 6)}
                                                for t, (m, ci) in chosen_cost.items()}
     meta = {"irmap.version": "1", "irmap.learner": args.name, "irmap.robot": DEFAULT_ROBOT,

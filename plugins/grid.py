@@ -65,7 +65,7 @@ from irmap.framework.statefile import node_state_dir, write_atomic
 from irmap.framework.png import write_png
 from irmap.plugins.map_image import map_rgb, side_by_side, truth_on
 from irmap.framework.mapping.occupancy import (DEFAULT_CLAMP, DEFAULT_TILE, DenseMap, TiledGrid, dense_cells, fuse,
-                                               load_npz, map_fitness, save_npz, save_ros_map)
+                                               map_fitness, save_npz, save_ros_map)
 from irmap.framework.mapping.occupancy import PAPER_RESOLUTION, cell_bounds
 from irmap.framework.mapping.world import WorldFile
 from irmap.framework.paths import ValidFile
@@ -502,12 +502,11 @@ class GridNode(Node):
         """Each stage's ``after_<N>`` map, from its inputs' files in ``folder``, once every input has written
         its own (the files, not the live maps: those have moved on, and a restarted grid finds them there)."""
         for stage in self.stages:
-            files = [folder / f"{i}{suffix}.npz" for i in stage.inputs]
-            if not all(f.exists() for f in files):
+            if not all(f.exists() for f in stage.input_files(folder, suffix)):
                 continue
             target = folder / f"{stage.name}{suffix}.npz"
             try:
-                m = stage.apply([load_npz(f) for f in files], tuple(self.config.clamp))
+                m = stage.apply_files(folder, tuple(self.config.clamp), suffix)
                 save_npz(target, m.logodds, m.observed, self.config.resolution, m.origin)
             except OSError as exc:
                 self.map_write_errors += 1
